@@ -1,0 +1,3 @@
+"""Type stubs for the private Rust extension `focus_rs._core`."""
+
+__version__: str

@@ -1,0 +1,1 @@
+"""Sub-commands of the `focus-rs` command line (see `focus_rs.cli`)."""

@@ -3,6 +3,11 @@
 //!
 //! Pure Rust; the Python binding lives behind the `python` feature in `python.rs`.
 
+pub mod error;
+pub mod gp;
+
+pub use error::{FocusError, Result};
+
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
 #[cfg(feature = "python")]

@@ -1,0 +1,556 @@
+//! The FOCUS sweep: every (input i at t, state j at t+1) test over one data matrix in one call.
+//!
+//! Parallelism: rayon across tests on a local pool of `n_jobs` threads, faer sequential inside.
+//! Every test's seed is derived from (seed, repeat, i, j) and results are collected by index,
+//! so the output is bit-identical for any thread count.
+//!
+//! Sharing under the `temporal` rule (the default): for input i, x = X_i and z = X_{-i} are the
+//! same for every target j, so R_i = eps (K~z + eps I)^-1 and A_i = R_i K~x R_i are computed once
+//! per i; each target kernel K~y_j is computed once per j, as a pivoted-Cholesky factor Q_j when
+//! one exists at residual trace <= 1e-10 n (the p-value moves by < 1e-6 in the tests), so
+//! B_ij = (R_i Q_j)(R_i Q_j)^T costs O(n^2 r) per test. Live n x n matrices per worker: at most 5
+//! (K~z/L, R, K~x, a product temporary, A) while building A_i, then R_i, A_i, B_ij.
+//!
+//! Subsampling with votes: when n > max_samples, `repeats` seeded subsamples of max_samples rows
+//! (without replacement) are each tested and thresholded on their own; `edge_frequency` is the
+//! share of repeats with the edge, `mask` the majority vote (frequency > 0.5), `pvalues` and
+//! `statistics` the element-wise medians, `threshold` the median of the repeat thresholds
+//! (informational: with several repeats the mask is the vote, not `pvalues <= threshold`).
+//! When n <= max_samples there is one run on all rows whatever `repeats` says.
+use crate::error::{FocusError, Result};
+use crate::fisherz::fisher_z_zscored;
+use crate::kci::{self, CenteredKernel, KciOptions, TestResult, WidthRule};
+use crate::kernel;
+use crate::rules::{conditioning_columns, ConditioningRule, Target};
+use crate::threshold::{choose_threshold, ThresholdRule};
+use faer::{Mat, MatRef};
+use rand::seq::index::sample;
+use rand_chacha::rand_core::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+/// The conditional-independence test of the sweep.
+#[derive(Debug, Clone)]
+pub enum CiTest {
+    Kci(KciOptions),
+    /// Linear partial correlation (the paper's FOCUS(-KCI)).
+    FisherZ,
+}
+
+/// Options of [`discover`].
+#[derive(Debug, Clone)]
+pub struct DiscoverOptions {
+    pub test: CiTest,
+    pub rule: ConditioningRule,
+    pub target: Target,
+    pub threshold: ThresholdRule,
+    /// Rows per run; larger data are subsampled (>= 5).
+    pub max_samples: usize,
+    /// Seeded subsamples when n > max_samples (>= 1).
+    pub repeats: usize,
+    pub seed: u64,
+    /// Worker threads; None = all available cores; Some(0) is rejected.
+    pub n_jobs: Option<usize>,
+    /// For i != j, test s'_j - s_j instead of s'_j: the same hypothesis whenever s_j is in Z
+    /// (rules `temporal` and `all`), and an easier regression (spec/kci.md). Only with
+    /// `Target::Next` and a rule other than `none` (else InvalidOption).
+    pub subtract_own_state: bool,
+}
+
+impl Default for DiscoverOptions {
+    fn default() -> Self {
+        Self {
+            test: CiTest::Kci(KciOptions::default()),
+            rule: ConditioningRule::Temporal,
+            target: Target::Next,
+            threshold: ThresholdRule::Auto,
+            max_samples: 2000,
+            repeats: 1,
+            seed: 0,
+            n_jobs: None,
+            subtract_own_state: false,
+        }
+    }
+}
+
+/// Result of [`discover`]. Matrices are row-major `n_inputs x n_outputs`: row i = input at t
+/// (states then actions), column j = state j at t+1; entry (i, j) is at `i * n_outputs + j`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Structure {
+    pub n_inputs: usize,
+    pub n_outputs: usize,
+    pub pvalues: Vec<f64>,
+    pub statistics: Vec<f64>,
+    pub mask: Vec<bool>,
+    pub threshold: f64,
+    pub edge_frequency: Vec<f64>,
+    /// One p-matrix per repeat (row-major as above).
+    pub repeat_pvalues: Vec<Vec<f64>>,
+    pub repeat_thresholds: Vec<f64>,
+    /// Rows used by each run.
+    pub samples_used: usize,
+}
+
+/// Bytes of `n_mats` n x n f64 matrices for each of `workers` workers.
+pub fn bytes_for(n: usize, n_mats: usize, workers: usize) -> u64 {
+    (n as u64) * (n as u64) * 8 * n_mats as u64 * workers as u64
+}
+
+/// Live n x n matrices per worker of a KCI test or sweep.
+fn matrices_per_worker(test: &CiTest) -> usize {
+    match test {
+        CiTest::FisherZ => 0,
+        CiTest::Kci(o) if o.exact_reference => 9,
+        CiTest::Kci(_) => 6,
+    }
+}
+
+/// Estimated peak bytes of a sweep run on n rows with `workers` threads.
+pub fn estimate_sweep_bytes(n: usize, workers: usize, test: &CiTest) -> u64 {
+    bytes_for(n, matrices_per_worker(test), workers)
+}
+
+/// Used when /proc/meminfo cannot be read.
+pub const FALLBACK_MEMORY_CAP: u64 = 8 << 30;
+
+fn available_memory() -> u64 {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("MemAvailable:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<u64>().ok())
+                .map(|kb| kb * 1024)
+        })
+        .unwrap_or(FALLBACK_MEMORY_CAP)
+}
+
+/// Errors with TooLarge when `matrices` n x n f64 matrices would not fit in the available
+/// memory (MemAvailable, or [`FALLBACK_MEMORY_CAP`]); the message says how much and suggests
+/// a `max_samples` that fits.
+pub fn check_memory(n: usize, matrices: usize) -> Result<()> {
+    check_memory_with(n, matrices, available_memory())
+}
+
+pub(crate) fn check_memory_with(n: usize, matrices: usize, available: u64) -> Result<()> {
+    let need = bytes_for(n, matrices, 1);
+    // Keep a margin for everything else in the process.
+    let budget = available / 10 * 8;
+    if need <= budget || matrices == 0 {
+        return Ok(());
+    }
+    let fit = ((budget as f64) / (8.0 * matrices as f64)).sqrt().floor() as usize;
+    Err(FocusError::TooLarge(format!(
+        "the test on {n} rows needs about {:.2} GiB ({matrices} matrices of {n} x {n} float64) but only \
+         {:.2} GiB of memory is available; use max_samples={fit} or fewer (with repeats for more data) \
+         or fewer n_jobs",
+        need as f64 / (1u64 << 30) as f64,
+        available as f64 / (1u64 << 30) as f64
+    )))
+}
+
+/// SplitMix64 mixing: independent-looking seeds from (seed, a, b, c).
+pub(crate) fn derive_seed(seed: u64, a: u64, b: u64, c: u64) -> u64 {
+    let mut x = seed;
+    for v in [a, b, c] {
+        x = x.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_add(v.wrapping_mul(0xD1B5_4A32_D192_ED03));
+        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        x ^= x >> 31;
+    }
+    x
+}
+
+/// Runs the sweep. `cancel` is polled between tests (set it from a signal handler: the call
+/// then returns Interrupted); `progress(done, total)` is called after every test from worker
+/// threads, total = n_inputs * n_outputs * runs.
+pub fn discover(
+    states: MatRef<'_, f64>,
+    actions: MatRef<'_, f64>,
+    next_states: MatRef<'_, f64>,
+    opts: &DiscoverOptions,
+    cancel: &AtomicBool,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Structure> {
+    let n = states.nrows();
+    let n_s = states.ncols();
+    let n_a = actions.ncols();
+    if n_s == 0 {
+        return Err(FocusError::InvalidInput("states must have at least one column".into()));
+    }
+    if n_a > 0 && actions.nrows() != n {
+        return Err(FocusError::InvalidInput(format!("states has {n} rows but actions has {} rows", actions.nrows())));
+    }
+    if next_states.nrows() != n {
+        return Err(FocusError::InvalidInput(format!(
+            "states has {n} rows but next_states has {} rows",
+            next_states.nrows()
+        )));
+    }
+    if next_states.ncols() != n_s {
+        return Err(FocusError::InvalidInput(format!(
+            "next_states must have {n_s} columns (as states), got {}",
+            next_states.ncols()
+        )));
+    }
+    kernel::check_finite(states, "states")?;
+    kernel::check_finite(actions, "actions")?;
+    kernel::check_finite(next_states, "next_states")?;
+    validate(opts)?;
+    if n < kci::MIN_ROWS {
+        return Err(FocusError::InvalidInput(format!("states has {n} rows; the sweep needs at least {}", kci::MIN_ROWS)));
+    }
+    let n_x = n_s + n_a;
+    // X = [states, actions]; Y = next (or delta) targets.
+    let x_all = Mat::from_fn(n, n_x, |r, c| if c < n_s { states[(r, c)] } else { actions[(r, c - n_s)] });
+    let y_all = Mat::from_fn(n, n_s, |r, c| match opts.target {
+        Target::Next => next_states[(r, c)],
+        Target::Delta => next_states[(r, c)] - states[(r, c)],
+    });
+    let workers = opts.n_jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|v| v.get()).unwrap_or(1));
+    let (runs, m) = if n > opts.max_samples { (opts.repeats, opts.max_samples) } else { (1, n) };
+    // The exact-reference temporal path also caches the n_s full target kernels.
+    let cached = match &opts.test {
+        CiTest::Kci(k) if k.exact_reference && opts.rule == ConditioningRule::Temporal => n_s,
+        _ => 0,
+    };
+    check_memory(m, matrices_per_worker(&opts.test) * workers.min(n_x * n_s) + cached)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(workers)
+        .build()
+        .map_err(|e| FocusError::Numerical(format!("could not start {workers} worker threads: {e}")))?;
+    let total = n_x * n_s * runs;
+    let done = AtomicUsize::new(0);
+    let mut repeat_p = Vec::with_capacity(runs);
+    let mut repeat_s = Vec::with_capacity(runs);
+    let mut repeat_t = Vec::with_capacity(runs);
+    let mut repeat_m = Vec::with_capacity(runs);
+    for run in 0..runs {
+        let run_seed = derive_seed(opts.seed, 0xA11CE, run as u64, 0);
+        let (xr, yr, xraw_for_delta) = if m < n {
+            let mut rng = ChaCha8Rng::seed_from_u64(run_seed);
+            let mut idx = sample(&mut rng, n, m).into_vec();
+            idx.sort_unstable();
+            (
+                Mat::from_fn(m, n_x, |r, c| x_all[(idx[r], c)]),
+                Mat::from_fn(m, n_s, |r, c| y_all[(idx[r], c)]),
+                (),
+            )
+        } else {
+            (x_all.clone(), y_all.clone(), ())
+        };
+        let _ = xraw_for_delta;
+        let ctx = SweepContext { opts, run_seed, cancel, progress, done: &done, total };
+        let results = pool.install(|| sweep(xr.as_ref(), yr.as_ref(), &ctx))?;
+        let pv: Vec<f64> = results.iter().map(|r| r.pvalue).collect();
+        let st: Vec<f64> = results.iter().map(|r| r.statistic).collect();
+        let thr = choose_threshold(&pv, &opts.threshold)?;
+        repeat_m.push(pv.iter().map(|&p| p <= thr).collect::<Vec<bool>>());
+        repeat_p.push(pv);
+        repeat_s.push(st);
+        repeat_t.push(thr);
+    }
+    let cells = n_x * n_s;
+    let median_of = |rows: &Vec<Vec<f64>>, k: usize| median(rows.iter().map(|r| r[k]).collect());
+    let edge_frequency: Vec<f64> =
+        (0..cells).map(|k| repeat_m.iter().filter(|m| m[k]).count() as f64 / runs as f64).collect();
+    Ok(Structure {
+        n_inputs: n_x,
+        n_outputs: n_s,
+        pvalues: (0..cells).map(|k| median_of(&repeat_p, k)).collect(),
+        statistics: (0..cells).map(|k| median_of(&repeat_s, k)).collect(),
+        mask: edge_frequency.iter().map(|&f| f > 0.5).collect(),
+        threshold: median(repeat_t.clone()),
+        edge_frequency,
+        repeat_pvalues: repeat_p,
+        repeat_thresholds: repeat_t,
+        samples_used: m,
+    })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    let k = v.len();
+    if k % 2 == 1 {
+        v[k / 2]
+    } else {
+        0.5 * (v[k / 2 - 1] + v[k / 2])
+    }
+}
+
+fn validate(opts: &DiscoverOptions) -> Result<()> {
+    if let CiTest::Kci(k) = &opts.test {
+        k.validate()?;
+    }
+    opts.threshold.validate()?;
+    if opts.max_samples < kci::MIN_ROWS {
+        return Err(FocusError::InvalidOption(format!(
+            "max_samples must be >= {}, got {}",
+            kci::MIN_ROWS,
+            opts.max_samples
+        )));
+    }
+    if opts.repeats == 0 {
+        return Err(FocusError::InvalidOption("repeats must be >= 1".into()));
+    }
+    if opts.n_jobs == Some(0) {
+        return Err(FocusError::InvalidOption("n_jobs must be >= 1 (or None for all cores)".into()));
+    }
+    if opts.subtract_own_state && (opts.rule == ConditioningRule::None || opts.target == Target::Delta) {
+        return Err(FocusError::InvalidOption(
+            "subtract_own_state needs target 'next' and rule 'temporal' or 'all' (s_j must be conditioned on)".into(),
+        ));
+    }
+    Ok(())
+}
+
+struct SweepContext<'a> {
+    opts: &'a DiscoverOptions,
+    run_seed: u64,
+    cancel: &'a AtomicBool,
+    progress: &'a (dyn Fn(usize, usize) + Sync),
+    done: &'a AtomicUsize,
+    total: usize,
+}
+
+impl SweepContext<'_> {
+    fn check_cancel(&self) -> Result<()> {
+        if self.cancel.load(Ordering::Relaxed) {
+            Err(FocusError::Interrupted)
+        } else {
+            Ok(())
+        }
+    }
+    fn tick(&self) {
+        let d = self.done.fetch_add(1, Ordering::Relaxed) + 1;
+        (self.progress)(d, self.total);
+    }
+    fn test_seed(&self, i: usize, j: usize) -> u64 {
+        derive_seed(self.run_seed, 0x7E57, i as u64, j as u64)
+    }
+}
+
+/// Z-scored data of one run: inputs, targets, optional own-state-subtracted targets.
+struct Prepared {
+    xs: Mat<f64>,
+    x_const: Vec<usize>,
+    ys: Mat<f64>,
+    y_const: Vec<usize>,
+    /// z-scored s'_j - s_j (only with subtract_own_state).
+    ds: Option<(Mat<f64>, Vec<usize>)>,
+}
+
+impl Prepared {
+    /// The z-scored target column for test (i, j) and whether it is constant.
+    fn target(&self, i: usize, j: usize) -> (MatRef<'_, f64>, bool) {
+        match &self.ds {
+            Some((d, dc)) if i != j => (d.col(j).as_mat(), dc.contains(&j)),
+            _ => (self.ys.col(j).as_mat(), self.y_const.contains(&j)),
+        }
+    }
+    fn uses_delta(&self, i: usize, j: usize) -> bool {
+        self.ds.is_some() && i != j
+    }
+}
+
+/// All n_x * n_s tests on one data matrix (row-major results).
+fn sweep(x: MatRef<'_, f64>, y: MatRef<'_, f64>, ctx: &SweepContext<'_>) -> Result<Vec<TestResult>> {
+    let (n_x, n_s) = (x.ncols(), y.ncols());
+    let (xs, x_const) = kernel::zscore(x);
+    let (ys, y_const) = kernel::zscore(y);
+    let ds = ctx.opts.subtract_own_state.then(|| {
+        let d = Mat::from_fn(x.nrows(), n_s, |r, c| y[(r, c)] - x[(r, c)]);
+        kernel::zscore(d.as_ref())
+    });
+    let prep = Prepared { xs, x_const, ys, y_const, ds };
+    match (&ctx.opts.test, ctx.opts.rule) {
+        (CiTest::Kci(k), ConditioningRule::Temporal) => temporal_kci(&prep, n_x, n_s, k, ctx),
+        _ => {
+            let cells: Vec<(usize, usize)> = (0..n_x).flat_map(|i| (0..n_s).map(move |j| (i, j))).collect();
+            cells
+                .par_iter()
+                .map(|&(i, j)| {
+                    ctx.check_cancel()?;
+                    let r = single_cell(&prep, i, j, n_x, n_s, ctx)?;
+                    ctx.tick();
+                    Ok(r)
+                })
+                .collect()
+        }
+    }
+}
+
+/// z-scored conditioning matrix for (i, j) without constant columns.
+fn conditioning_matrix(prep: &Prepared, i: usize, j: usize, n_x: usize, n_s: usize, rule: ConditioningRule) -> Mat<f64> {
+    let (xc, yc) = conditioning_columns(rule, i, j, n_x, n_s);
+    let xc: Vec<usize> = xc.into_iter().filter(|c| !prep.x_const.contains(c)).collect();
+    // t+1 variables in Z are the plain (or delta) targets of the run.
+    let yc: Vec<usize> = yc.into_iter().filter(|c| !prep.y_const.contains(c)).collect();
+    let n = prep.xs.nrows();
+    Mat::from_fn(n, xc.len() + yc.len(), |r, c| if c < xc.len() { prep.xs[(r, xc[c])] } else { prep.ys[(r, yc[c - xc.len()])] })
+}
+
+/// One test of the generic path (rules `all` / `none`, and Fisher-z under any rule).
+fn single_cell(prep: &Prepared, i: usize, j: usize, n_x: usize, n_s: usize, ctx: &SweepContext<'_>) -> Result<TestResult> {
+    if prep.x_const.contains(&i) {
+        return Ok(TestResult::INDEPENDENT);
+    }
+    let (yj, y_constant) = prep.target(i, j);
+    if y_constant {
+        return Ok(TestResult::INDEPENDENT);
+    }
+    let xi = prep.xs.col(i).as_mat();
+    let z = conditioning_matrix(prep, i, j, n_x, n_s, ctx.opts.rule);
+    match &ctx.opts.test {
+        CiTest::FisherZ => fisher_z_zscored(xi, yj, z.as_ref()),
+        CiTest::Kci(k) => {
+            let mut o = k.clone();
+            o.seed = ctx.test_seed(i, j);
+            if z.ncols() == 0 {
+                kci::unconditional_zscored(xi, yj, &o)
+            } else {
+                kci::conditional_zscored(xi, yj, z.as_ref(), &o)
+            }
+        }
+    }
+}
+
+/// The shared temporal KCI sweep: R_i, A_i once per i; target kernels once per j.
+fn temporal_kci(prep: &Prepared, n_x: usize, n_s: usize, k: &KciOptions, ctx: &SweepContext<'_>) -> Result<Vec<TestResult>> {
+    let n = prep.xs.nrows();
+    let width = k.width.resolved();
+    // Target kernels under the typical d_z (no constant input column), once per target
+    // (plain and, with subtract_own_state, delta); other thetas are computed on demand.
+    let d_z_typical = n_x - 1 - prep.x_const.len().min(n_x - 1);
+    let theta_y_shared = match &width {
+        WidthRule::Median | WidthRule::Manual(_) => None,
+        _ => Some(kernel::empirical_theta_kci(n, d_z_typical.max(1))),
+    };
+    let factor_ok = !k.exact_reference;
+    let shared_targets: Vec<Option<(CenteredKernel, Option<CenteredKernel>)>> = (0..n_s)
+        .into_par_iter()
+        .map(|j| {
+            let theta = match (&width, theta_y_shared) {
+                (_, Some(t)) => t,
+                (WidthRule::Manual(w), _) => 1.0 / (w * w),
+                _ => kernel::median_theta(prep.ys.col(j).as_mat(), ctx.run_seed),
+            };
+            if matches!(width, WidthRule::Gp(_)) {
+                return None; // the GP path builds its own regressed target kernels
+            }
+            let plain = kci::centered_target_kernel(prep.ys.col(j).as_mat(), theta, factor_ok);
+            let delta = prep.ds.as_ref().map(|(d, _)| {
+                let theta_d = match &width {
+                    WidthRule::Median => kernel::median_theta(d.col(j).as_mat(), ctx.run_seed),
+                    _ => theta,
+                };
+                kci::centered_target_kernel(d.col(j).as_mat(), theta_d, factor_ok)
+            });
+            Some((plain, delta))
+        })
+        .collect();
+    let per_i: Vec<Result<Vec<TestResult>>> = (0..n_x)
+        .into_par_iter()
+        .map(|i| temporal_row(prep, i, n_x, n_s, k, &width, &shared_targets, theta_y_shared, ctx))
+        .collect();
+    let mut out = Vec::with_capacity(n_x * n_s);
+    for row in per_i {
+        out.extend(row?);
+    }
+    Ok(out)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn temporal_row(
+    prep: &Prepared,
+    i: usize,
+    n_x: usize,
+    n_s: usize,
+    k: &KciOptions,
+    width: &WidthRule,
+    shared: &[Option<(CenteredKernel, Option<CenteredKernel>)>],
+    theta_y_shared: Option<f64>,
+    ctx: &SweepContext<'_>,
+) -> Result<Vec<TestResult>> {
+    ctx.check_cancel()?;
+    let mut row = Vec::with_capacity(n_s);
+    let finish_trivial = |row: &mut Vec<TestResult>| {
+        for _ in 0..n_s {
+            row.push(TestResult::INDEPENDENT);
+            ctx.tick();
+        }
+    };
+    if prep.x_const.contains(&i) {
+        finish_trivial(&mut row);
+        return Ok(row);
+    }
+    let zs = conditioning_matrix(prep, i, 0, n_x, n_s, ConditioningRule::Temporal);
+    if zs.ncols() == 0 {
+        for j in 0..n_s {
+            ctx.check_cancel()?;
+            let (yj, yc) = prep.target(i, j);
+            let r = if yc {
+                TestResult::INDEPENDENT
+            } else {
+                let mut o = k.clone();
+                o.seed = ctx.test_seed(i, j);
+                kci::unconditional_zscored(prep.xs.col(i).as_mat(), yj, &o)?
+            };
+            row.push(r);
+            ctx.tick();
+        }
+        return Ok(row);
+    }
+    let xaug = kernel::hstack_scaled(prep.xs.col(i).as_mat(), zs.as_ref(), 0.5);
+    let n = zs.nrows();
+    if let WidthRule::Gp(g) = width {
+        let theta = kernel::empirical_theta_kci(n, zs.ncols());
+        let a = kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false)?.full().into_owned();
+        for j in 0..n_s {
+            ctx.check_cancel()?;
+            let (yj, yc) = prep.target(i, j);
+            let r = if yc {
+                TestResult::INDEPENDENT
+            } else {
+                let b = kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference)?;
+                kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?
+            };
+            row.push(r);
+            ctx.tick();
+        }
+        return Ok(row);
+    }
+    let (tx, _, tz) = kci::conditional_thetas(xaug.as_ref(), prep.ys.col(0).as_mat(), zs.as_ref(), width, ctx.run_seed);
+    let mut kz = kernel::gaussian_kernel(zs.as_ref(), tz);
+    kernel::center_in_place(&mut kz);
+    let r = kci::regression_operator(kz, k.epsilon)?;
+    let mut kx = kernel::gaussian_kernel(xaug.as_ref(), tx);
+    kernel::center_in_place(&mut kx);
+    let a = crate::linalg::sandwich(r.as_ref(), kx.as_ref());
+    drop(kx);
+    let theta_here = kernel::empirical_theta_kci(n, zs.ncols());
+    for j in 0..n_s {
+        ctx.check_cancel()?;
+        let (yj, yc) = prep.target(i, j);
+        if yc {
+            row.push(TestResult::INDEPENDENT);
+            ctx.tick();
+            continue;
+        }
+        let cached = shared[j].as_ref().and_then(|(plain, delta)| if prep.uses_delta(i, j) { delta.as_ref() } else { Some(plain) });
+        let b = match (cached, theta_y_shared) {
+            // The shared kernel used the typical theta; recompute if this z has another d_z.
+            (Some(ky), Some(t)) if t == theta_here => kci::regressed(&r, ky),
+            (Some(ky), None) => kci::regressed(&r, ky),
+            _ => {
+                let ky = kci::centered_target_kernel(yj, theta_here, !k.exact_reference);
+                kci::regressed(&r, &ky)
+            }
+        };
+        row.push(kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?);
+        ctx.tick();
+    }
+    Ok(row)
+}

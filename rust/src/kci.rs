@@ -1,0 +1,532 @@
+//! Kernel (conditional) independence tests with the reference semantics of spec/kci.md
+//! (causal-learn 0.1.4.8's `KCI_UInd` / `KCI_CInd`), plus the GP-calibrated conditional test.
+//!
+//! Constant columns (a defined result instead of the reference's NaN):
+//! - every column of x constant, or every column of y constant: statistic 0, p-value 1
+//!   (a constant is independent of everything);
+//! - a constant column among several of x or y: z-scored to zeros, as the reference
+//!   (it then contributes nothing to the kernel);
+//! - constant columns of z are dropped (d_z in the empirical width counts the rest); when every
+//!   column of z is constant the test is the unconditional one.
+use crate::error::{FocusError, Result};
+use crate::gp::{self, GpOptions};
+use crate::kernel::{self, center_in_place, gaussian_kernel};
+use crate::linalg::{self, fused_pair_sums};
+use crate::null::{gamma_pvalue, spectral_pvalue, truncate_spectrum};
+use faer::{Mat, MatRef};
+
+/// Kernel-width rule for the Gaussian kernels.
+#[derive(Debug, Clone)]
+pub enum WidthRule {
+    /// The reference rule (kci.md): fixed widths by sample size and dimension.
+    Empirical,
+    /// theta = 1 / (2 md^2), md = median non-zero pairwise distance of the z-scored data
+    /// (seeded 1000-row subsample when n > 1000). (causal-learn's unconditional test takes the
+    /// median before z-scoring; this core always uses z-scored data, as kci.md says.)
+    Median,
+    /// theta = 1 / width^2 for every kernel; width > 0.
+    Manual(f64),
+    /// Calibrated conditional test: empirical widths for x and y, the z-kernel (ARD length
+    /// scales, signal variance) and epsilon learned by GP marginal likelihood (`gp.rs`),
+    /// separately for the x and the y regression, as causal-learn's `use_gp=True`.
+    /// Without z it is the empirical unconditional test.
+    Gp(GpOptions),
+    /// The project default, resolved by [`WidthRule::resolved`] to [`auto_width_rule`].
+    Auto,
+}
+
+/// What `WidthRule::Auto` means. PROVISIONAL: `Empirical`; the GP engineer's calibration
+/// bench decides and the lead fixes this. Why not `Gp` yet (measured with this core, null
+/// x = sin(1.5 s) + e, y = 2 tanh(s) + e', s = a sum of correlated z, rejection rate at 0.05):
+/// n = 500, |z| = 3: Gp 4/30, Empirical 2/30; n = 1000, |z| = 6: Gp 24/24, Empirical 4/24.
+/// causal-learn's own `use_gp=True` also returns p = 0 on the null fixture case 8
+/// (rust/tests/data, n = 800, |z| = 5), so the reference GP recipe does not calibrate here.
+/// On the other hand, on a 6-state 1-action nonlinear chain system (benches/kci_core.rs
+/// `toy_system`, n = 500, temporal rule, alpha 0.01) Gp recovered 42/42 cells and Empirical
+/// 37/42, at 95 s against 0.5 s wall on the shared 2-core machine (49 GP fits of about 1 CPU-s).
+pub fn auto_width_rule() -> WidthRule {
+    WidthRule::Empirical
+}
+
+impl WidthRule {
+    /// `Auto` replaced by the rule it stands for.
+    pub fn resolved(&self) -> WidthRule {
+        match self {
+            WidthRule::Auto => auto_width_rule(),
+            other => other.clone(),
+        }
+    }
+}
+
+/// Null distribution of the statistic.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum NullDistribution {
+    /// Gamma approximation by moment matching; p from the survival function.
+    Gamma,
+    /// Weighted chi^2_1 sum over the spectrum, `samples` seeded draws.
+    Spectral { samples: usize },
+}
+
+/// Options of one test.
+#[derive(Debug, Clone)]
+pub struct KciOptions {
+    pub width: WidthRule,
+    pub null: NullDistribution,
+    /// Ridge of the kernel regression on z (reference 1e-3); ignored by `WidthRule::Gp`,
+    /// which learns it.
+    pub epsilon: f64,
+    /// Seed of the spectral draws and of the median-width subsample.
+    pub seed: u64,
+    /// Conditional Gamma/spectral null exactly as the reference (eigenpairs of A and B above
+    /// 1e-5 of the largest); `false` (default) uses the untruncated trace identities
+    /// (no eigendecomposition on the Gamma path; p moves by about 1e-5).
+    pub exact_reference: bool,
+}
+
+impl Default for KciOptions {
+    fn default() -> Self {
+        Self { width: WidthRule::Auto, null: NullDistribution::Gamma, epsilon: 1e-3, seed: 0, exact_reference: false }
+    }
+}
+
+impl KciOptions {
+    /// Rejects out-of-domain option values, naming the option.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.epsilon > 0.0 && self.epsilon.is_finite()) {
+            return Err(FocusError::InvalidOption(format!("epsilon must be a positive finite number, got {}", self.epsilon)));
+        }
+        if let WidthRule::Manual(w) = self.width {
+            if !(w > 0.0 && w.is_finite()) {
+                return Err(FocusError::InvalidOption(format!("kernel_width must be a positive finite number, got {w}")));
+            }
+        }
+        if let WidthRule::Gp(g) = &self.width {
+            if g.max_fit_samples < 2 || g.max_iter == 0 {
+                return Err(FocusError::InvalidOption(format!(
+                    "gp options need max_fit_samples >= 2 and max_iter >= 1, got {} and {}",
+                    g.max_fit_samples, g.max_iter
+                )));
+            }
+        }
+        if let NullDistribution::Spectral { samples } = self.null {
+            if samples == 0 {
+                return Err(FocusError::InvalidOption("null_samples must be >= 1".into()));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Result of one test.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TestResult {
+    pub statistic: f64,
+    pub pvalue: f64,
+}
+
+impl TestResult {
+    /// The defined result of a trivially true independence (constant x or y).
+    pub const INDEPENDENT: TestResult = TestResult { statistic: 0.0, pvalue: 1.0 };
+}
+
+/// Fewest rows a test accepts.
+pub const MIN_ROWS: usize = 5;
+
+/// KCI test of x independent of y (given z when `z` is Some with >= 1 column).
+/// x: n x d_x, y: n x d_y, z: n x d_z; rows are samples. Errors: mismatched rows, zero columns
+/// in x or y, fewer than [`MIN_ROWS`] rows, non-finite values (naming array, row, column),
+/// invalid options, and [`FocusError::TooLarge`] when the n x n matrices would not fit in memory.
+pub fn kci_test(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64>>, opts: &KciOptions) -> Result<TestResult> {
+    opts.validate()?;
+    let n = x.nrows();
+    check_shapes(x, y, z)?;
+    kernel::check_finite(x, "x")?;
+    kernel::check_finite(y, "y")?;
+    if let Some(z) = z {
+        kernel::check_finite(z, "z")?;
+    }
+    let n_mats = if opts.exact_reference { 9 } else { 6 };
+    crate::batch::check_memory(n, n_mats)?;
+    let (xs, x_const) = kernel::zscore(x);
+    let (ys, y_const) = kernel::zscore(y);
+    if x_const.len() == x.ncols() || y_const.len() == y.ncols() {
+        return Ok(TestResult::INDEPENDENT);
+    }
+    let zs = z.map(|z| {
+        let (zs, z_const) = kernel::zscore(z);
+        let keep: Vec<usize> = (0..z.ncols()).filter(|c| !z_const.contains(c)).collect();
+        kernel::select_columns(zs.as_ref(), &keep)
+    });
+    match zs {
+        Some(zs) if zs.ncols() > 0 => conditional_zscored(xs.as_ref(), ys.as_ref(), zs.as_ref(), opts),
+        _ => unconditional_zscored(xs.as_ref(), ys.as_ref(), opts),
+    }
+}
+
+fn check_shapes(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64>>) -> Result<()> {
+    let n = x.nrows();
+    if y.nrows() != n {
+        return Err(FocusError::InvalidInput(format!("x has {n} rows but y has {} rows", y.nrows())));
+    }
+    if let Some(z) = z {
+        if z.nrows() != n {
+            return Err(FocusError::InvalidInput(format!("x has {n} rows but z has {} rows", z.nrows())));
+        }
+    }
+    if x.ncols() == 0 || y.ncols() == 0 {
+        return Err(FocusError::InvalidInput(format!(
+            "x and y need at least one column, got {} and {}",
+            x.ncols(),
+            y.ncols()
+        )));
+    }
+    if n < MIN_ROWS {
+        return Err(FocusError::InvalidInput(format!("x has {n} rows; the test needs at least {MIN_ROWS}")));
+    }
+    Ok(())
+}
+
+/// Unconditional test (HSIC) on z-scored x, y.
+pub(crate) fn unconditional_zscored(xs: MatRef<'_, f64>, ys: MatRef<'_, f64>, opts: &KciOptions) -> Result<TestResult> {
+    let n = xs.nrows();
+    let (tx, ty) = match opts.width.resolved() {
+        WidthRule::Empirical | WidthRule::Gp(_) | WidthRule::Auto => {
+            (kernel::empirical_theta_hsic(n, xs.ncols()), kernel::empirical_theta_hsic(n, ys.ncols()))
+        }
+        WidthRule::Median => (kernel::median_theta(xs, opts.seed), kernel::median_theta(ys, opts.seed)),
+        WidthRule::Manual(w) => (1.0 / (w * w), 1.0 / (w * w)),
+    };
+    let mut kx = gaussian_kernel(xs, tx);
+    center_in_place(&mut kx);
+    let mut ky = gaussian_kernel(ys, ty);
+    center_in_place(&mut ky);
+    let (stat, _, _) = fused_pair_sums(&kx, &ky);
+    let pvalue = match opts.null {
+        NullDistribution::Gamma => {
+            let tr = |k: &Mat<f64>| (0..n).map(|t| k[(t, t)]).sum::<f64>();
+            let fro2 = |k: &Mat<f64>| (0..n).map(|j| k.col_as_slice(j).iter().map(|v| v * v).sum::<f64>()).sum::<f64>();
+            let nf = n as f64;
+            let mean = tr(&kx) * tr(&ky) / nf;
+            let var = 2.0 * fro2(&kx) * fro2(&ky) / (nf * nf);
+            gamma_pvalue(stat, mean, var)
+        }
+        NullDistribution::Spectral { samples } => {
+            let num_eig = if n > 1000 { n / 2 } else { n };
+            let (ex, _) = linalg::symmetric_eigen(kx.as_ref(), false, "centred kernel of x")?;
+            let (ey, _) = linalg::symmetric_eigen(ky.as_ref(), false, "centred kernel of y")?;
+            // Top num_eig of each (the reference), then products above 1e-6 of the largest product.
+            let mut ex = ex;
+            let mut ey = ey;
+            ex.sort_by(|a, b| b.partial_cmp(a).unwrap());
+            ey.sort_by(|a, b| b.partial_cmp(a).unwrap());
+            ex.truncate(num_eig);
+            ey.truncate(num_eig);
+            let max = ex.iter().flat_map(|a| ey.iter().map(move |b| a * b)).fold(f64::NEG_INFINITY, f64::max);
+            let prods: Vec<f64> =
+                ex.iter().flat_map(|a| ey.iter().map(move |b| a * b)).filter(|&p| p > max * 1e-6).collect();
+            spectral_pvalue(&prods, stat, 1.0 / n as f64, samples, opts.seed)
+        }
+    };
+    Ok(TestResult { statistic: stat, pvalue })
+}
+
+/// A centred kernel, either as the full matrix or as a factor Q with K~ ~= Q Q^T.
+pub(crate) enum CenteredKernel {
+    Full(Mat<f64>),
+    Factor(Mat<f64>),
+}
+
+/// Tolerance of the low-rank target factor: residual trace <= this * n (see the p-value check
+/// in the tests: p moves by far less than 1e-3).
+pub(crate) const TARGET_FACTOR_RTOL: f64 = 1e-10;
+/// Largest rank tried for a target factor before falling back to the full kernel.
+pub(crate) const TARGET_FACTOR_MAX_RANK: usize = 200;
+
+/// The centred Gaussian kernel of y (z-scored), low-rank when a tight factor exists.
+pub(crate) fn centered_target_kernel(ys: MatRef<'_, f64>, theta: f64, allow_factor: bool) -> CenteredKernel {
+    let n = ys.nrows();
+    if allow_factor {
+        let max_rank = TARGET_FACTOR_MAX_RANK.min(n / 4);
+        if let Some(mut g) = kernel::pivoted_cholesky_gaussian(ys, theta, TARGET_FACTOR_RTOL * n as f64, max_rank) {
+            kernel::center_columns_in_place(&mut g);
+            return CenteredKernel::Factor(g);
+        }
+    }
+    let mut k = gaussian_kernel(ys, theta);
+    center_in_place(&mut k);
+    CenteredKernel::Full(k)
+}
+
+/// The regression operator R = eps (Kz + eps I)^-1 (full symmetric), Kz given (centred or not).
+pub(crate) fn regression_operator(mut kz: Mat<f64>, eps: f64) -> Result<Mat<f64>> {
+    let n = kz.nrows();
+    for t in 0..n {
+        kz[(t, t)] += eps;
+    }
+    linalg::cholesky_in_place(&mut kz, "the regularised z kernel (Kz + epsilon I)")?;
+    Ok(linalg::scaled_inverse_from_cholesky(&kz, eps))
+}
+
+/// R K~ R, as the full matrix, or as the factor R Q when K~ = Q Q^T (never formed then).
+pub(crate) enum Regressed {
+    Full(Mat<f64>),
+    Factor(Mat<f64>),
+}
+
+impl Regressed {
+    pub(crate) fn full(&self) -> std::borrow::Cow<'_, Mat<f64>> {
+        match self {
+            Regressed::Full(m) => std::borrow::Cow::Borrowed(m),
+            Regressed::Factor(p) => std::borrow::Cow::Owned(linalg::outer_gram(p.as_ref())),
+        }
+    }
+}
+
+/// R K~ R for a centred kernel in either representation.
+pub(crate) fn regressed(r: &Mat<f64>, k: &CenteredKernel) -> Regressed {
+    match k {
+        CenteredKernel::Full(k) => Regressed::Full(linalg::sandwich(r.as_ref(), k.as_ref())),
+        CenteredKernel::Factor(q) => Regressed::Factor(linalg::matmul(r.as_ref(), q.as_ref())),
+    }
+}
+
+/// Statistic and p-value from A = R K~x R and B = R K~y R.
+pub(crate) fn conditional_from_ab(a: &Mat<f64>, b: &Regressed, opts: &KciOptions, seed: u64) -> Result<TestResult> {
+    let (stat, mean_fast, var_half) = match b {
+        Regressed::Full(b) => fused_pair_sums(a, b),
+        Regressed::Factor(p) => linalg::fused_factor_sums(a, p),
+    };
+    if !opts.exact_reference {
+        let pvalue = match opts.null {
+            NullDistribution::Gamma => gamma_pvalue(stat, mean_fast, 2.0 * var_half),
+            NullDistribution::Spectral { samples } => {
+                let ab = hadamard(a, &b.full());
+                let (eig, _) = linalg::symmetric_eigen(ab.as_ref(), false, "A o B")?;
+                let w = truncate_spectrum(eig, 1e-5, a.nrows());
+                spectral_pvalue(&w, stat, 1.0, samples, seed)
+            }
+        };
+        return Ok(TestResult { statistic: stat, pvalue });
+    }
+    // Reference path: truncated eigen-reconstructions A_k, B_k.
+    let b = b.full();
+    let ak = truncated_reconstruction(a, "A = R Kx R")?;
+    let bk = truncated_reconstruction(&b, "B = R Ky R")?;
+    let (_, mean, var_half) = fused_pair_sums(&ak, &bk);
+    let pvalue = match opts.null {
+        NullDistribution::Gamma => gamma_pvalue(stat, mean, 2.0 * var_half),
+        NullDistribution::Spectral { samples } => {
+            let ab = hadamard(&ak, &bk);
+            let (eig, _) = linalg::symmetric_eigen(ab.as_ref(), false, "A_k o B_k")?;
+            let w = truncate_spectrum(eig, 1e-5, a.nrows());
+            spectral_pvalue(&w, stat, 1.0, samples, seed)
+        }
+    };
+    Ok(TestResult { statistic: stat, pvalue })
+}
+
+fn hadamard(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
+    Mat::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)] * b[(i, j)])
+}
+
+/// V_k W_k V_k^T over the eigenpairs with eigenvalue > 1e-5 * the largest (reference truncation).
+fn truncated_reconstruction(m: &Mat<f64>, what: &str) -> Result<Mat<f64>> {
+    let (vals, vecs) = linalg::symmetric_eigen(m.as_ref(), true, what)?;
+    let v = vecs.expect("vectors requested");
+    let max = vals.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let keep: Vec<usize> = (0..vals.len()).filter(|&k| vals[k] > max * 1e-5).collect();
+    let scaled = Mat::from_fn(m.nrows(), keep.len(), |i, c| v[(i, keep[c])] * vals[keep[c]].sqrt());
+    Ok(linalg::outer_gram(scaled.as_ref()))
+}
+
+/// Kernel precisions (theta_x on x_aug, theta_y, theta_z) for the non-GP conditional rules.
+pub(crate) fn conditional_thetas(
+    xaug: MatRef<'_, f64>,
+    ys: MatRef<'_, f64>,
+    zs: MatRef<'_, f64>,
+    width: &WidthRule,
+    seed: u64,
+) -> (f64, f64, f64) {
+    let n = zs.nrows();
+    match width.resolved() {
+        WidthRule::Median => {
+            (kernel::median_theta(xaug, seed), kernel::median_theta(ys, seed), kernel::median_theta(zs, seed))
+        }
+        WidthRule::Manual(w) => (1.0 / (w * w), 1.0 / (w * w), 1.0 / (w * w)),
+        _ => {
+            let t = kernel::empirical_theta_kci(n, zs.ncols());
+            (t, t, t)
+        }
+    }
+}
+
+/// Conditional test on z-scored x, y and z (z without constant columns, >= 1 column).
+pub(crate) fn conditional_zscored(
+    xs: MatRef<'_, f64>,
+    ys: MatRef<'_, f64>,
+    zs: MatRef<'_, f64>,
+    opts: &KciOptions,
+) -> Result<TestResult> {
+    let xaug = kernel::hstack_scaled(xs, zs, 0.5);
+    let (tx, ty, tz) = conditional_thetas(xaug.as_ref(), ys, zs, &opts.width, opts.seed);
+    if let WidthRule::Gp(g) = opts.width.resolved() {
+        return gp_conditional(xaug.as_ref(), ys, zs, tx, ty, &g, opts);
+    }
+    let mut kz = gaussian_kernel(zs, tz);
+    center_in_place(&mut kz);
+    let r = regression_operator(kz, opts.epsilon)?;
+    let mut kx = gaussian_kernel(xaug.as_ref(), tx);
+    center_in_place(&mut kx);
+    let a = linalg::sandwich(r.as_ref(), kx.as_ref());
+    // The exact path keeps the full target kernel: parity with the reference to round-off.
+    let ky = centered_target_kernel(ys, ty, !opts.exact_reference);
+    let b = regressed(&r, &ky);
+    drop(r);
+    conditional_from_ab(&a, &b, opts, opts.seed)
+}
+
+/// Largest number of GP targets. The reference uses min(400, n/4); the fit's cost grows
+/// linearly with the number of target columns (measured with gp.rs at 400 fit rows, d_z = 6:
+/// 0.43 s for 1 column, 3.1 s for 50, 11 s for 300), and the leading eigenvectors carry the
+/// kernel: with 20 instead of up to 125 targets the p-value moved by about 0.01 on the
+/// measured cases (n = 500, |z| = 3).
+const GP_MAX_TARGETS: usize = 20;
+/// Rank cap of the pivoted-Cholesky factor whose eigenvectors give the GP targets.
+const GP_FACTOR_MAX_RANK: usize = 600;
+
+/// GP regression targets for a centred kernel as the reference: eigenvectors of K~ with
+/// eigenvalue > 1e-5 of the largest (top min(400, n/4)), scaled by sqrt(w) * 2 sqrt(n) / sqrt(w_0).
+/// Computed from a pivoted-Cholesky factor of the uncentred kernel instead of an n x n
+/// eigendecomposition (same leading eigenpairs up to the factor's residual).
+pub fn gp_targets(data: MatRef<'_, f64>, theta: f64) -> Result<Mat<f64>> {
+    let n = data.nrows();
+    let (mut g, _) = kernel::pivoted_cholesky_partial(data, theta, 1e-8 * n as f64, GP_FACTOR_MAX_RANK.min(n));
+    kernel::center_columns_in_place(&mut g);
+    let gram = linalg::matmul(g.transpose(), g.as_ref());
+    let (vals, vecs) = linalg::symmetric_eigen(gram.as_ref(), true, "the GP target factor Gram matrix")?;
+    let u = vecs.expect("vectors requested");
+    let r = vals.len();
+    let w0 = vals.last().copied().unwrap_or(0.0);
+    if !(w0 > 0.0) {
+        return Err(FocusError::Numerical("GP targets: the centred kernel is zero".into()));
+    }
+    let limit = GP_MAX_TARGETS.min(n / 4).max(1);
+    let order: Vec<usize> = (0..r).rev().take(limit).filter(|&k| vals[k] > w0 * 1e-5).collect();
+    // G u_k = v_k sqrt(w_k) (u_k unit eigenvector of G^T G).
+    let mut sel = Mat::<f64>::zeros(r, order.len());
+    for (c, &k) in order.iter().enumerate() {
+        for i in 0..r {
+            sel[(i, c)] = u[(i, k)];
+        }
+    }
+    let mut t = linalg::matmul(g.as_ref(), sel.as_ref());
+    let s = 2.0 * (n as f64).sqrt() / w0.sqrt();
+    for c in 0..t.ncols() {
+        t.col_as_slice_mut(c).iter_mut().for_each(|v| *v *= s);
+    }
+    Ok(t)
+}
+
+/// The GP-calibrated conditional test (causal-learn's `use_gp=True` semantics: the learned
+/// z-kernels are NOT centred; epsilon_x, epsilon_y are the learned noise variances).
+fn gp_conditional(
+    xaug: MatRef<'_, f64>,
+    ys: MatRef<'_, f64>,
+    zs: MatRef<'_, f64>,
+    tx: f64,
+    ty: f64,
+    gp_opts: &GpOptions,
+    opts: &KciOptions,
+) -> Result<TestResult> {
+    let a = gp_regressed(xaug, zs, tx, gp_opts, false)?.full().into_owned();
+    let b = gp_regressed(ys, zs, ty, gp_opts, !opts.exact_reference)?;
+    conditional_from_ab(&a, &b, opts, opts.seed)
+}
+
+/// R K~ R with R = eps (Kz + eps I)^-1 from GP hyperparameters fitted to the targets of `data`.
+pub(crate) fn gp_regressed(
+    data: MatRef<'_, f64>,
+    zs: MatRef<'_, f64>,
+    theta: f64,
+    gp_opts: &GpOptions,
+    allow_factor: bool,
+) -> Result<Regressed> {
+    let targets = gp_targets(data, theta)?;
+    let hyper = gp::fit_gp_hyper(zs, targets.as_ref(), gp_opts)?;
+    let eps = hyper.noise_variance;
+    if !(eps > 0.0 && eps.is_finite()) {
+        return Err(FocusError::Numerical(format!("GP fit returned a noise variance of {eps}")));
+    }
+    let mut kz = gp::ard_kernel(zs, &hyper);
+    for t in 0..kz.nrows() {
+        kz[(t, t)] += eps;
+    }
+    linalg::cholesky_in_place(&mut kz, "the regularised GP z kernel (Kz + epsilon I)")?;
+    match centered_target_kernel(data, theta, allow_factor) {
+        // R Q = eps (Kz + eps I)^-1 Q by two triangular solves: no n x n inverse.
+        CenteredKernel::Factor(mut q) => {
+            linalg::cholesky_solve_in_place(&kz, &mut q);
+            for c in 0..q.ncols() {
+                q.col_as_slice_mut(c).iter_mut().for_each(|v| *v *= eps);
+            }
+            Ok(Regressed::Factor(q))
+        }
+        k @ CenteredKernel::Full(_) => {
+            let r = linalg::scaled_inverse_from_cholesky(&kz, eps);
+            drop(kz);
+            Ok(regressed(&r, &k))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// The low-rank target factor moves the p-value by far less than the allowed 1e-3.
+    #[test]
+    fn target_factor_matches_full_kernel() {
+        let n = 400;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let z = Mat::from_fn(n, 3, |_, _| rng.random::<f64>() * 4.0 - 2.0);
+        let x = Mat::from_fn(n, 1, |r, _| (z[(r, 0)] + z[(r, 1)]).sin() + 0.3 * rng.random::<f64>());
+        let y = Mat::from_fn(n, 1, |r, _| z[(r, 2)].tanh() + 0.3 * rng.random::<f64>() + 0.1 * x[(r, 0)]);
+        let (xs, _) = kernel::zscore(x.as_ref());
+        let (ys, _) = kernel::zscore(y.as_ref());
+        let (zs, _) = kernel::zscore(z.as_ref());
+        let xaug = kernel::hstack_scaled(xs.as_ref(), zs.as_ref(), 0.5);
+        let t = kernel::empirical_theta_kci(n, 3);
+        let mut kz = gaussian_kernel(zs.as_ref(), t);
+        center_in_place(&mut kz);
+        let r = regression_operator(kz, 1e-3).unwrap();
+        let mut kx = gaussian_kernel(xaug.as_ref(), t);
+        center_in_place(&mut kx);
+        let a = linalg::sandwich(r.as_ref(), kx.as_ref());
+        let full = regressed(&r, &centered_target_kernel(ys.as_ref(), t, false));
+        let fact = regressed(&r, &centered_target_kernel(ys.as_ref(), t, true));
+        assert!(matches!(full, Regressed::Full(_)) && matches!(fact, Regressed::Factor(_)));
+        let o = KciOptions { width: WidthRule::Empirical, ..KciOptions::default() };
+        let pf = conditional_from_ab(&a, &full, &o, 0).unwrap();
+        let pl = conditional_from_ab(&a, &fact, &o, 0).unwrap();
+        assert!((pf.statistic - pl.statistic).abs() < 1e-8 * pf.statistic.abs(), "{pf:?} {pl:?}");
+        assert!((pf.pvalue - pl.pvalue).abs() < 1e-6, "{pf:?} {pl:?}");
+    }
+
+    #[test]
+    fn gp_calibrated_test_runs_and_detects_dependence() {
+        let n = 200;
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let z = Mat::from_fn(n, 2, |_, _| rng.random::<f64>() * 4.0 - 2.0);
+        let x = Mat::from_fn(n, 1, |r, _| (z[(r, 0)]).sin() + 0.3 * rng.random::<f64>());
+        let y_ind = Mat::from_fn(n, 1, |r, _| z[(r, 1)].tanh() + 0.3 * rng.random::<f64>());
+        let y_dep = Mat::from_fn(n, 1, |r, _| y_ind[(r, 0)] + 0.8 * x[(r, 0)]);
+        let o = KciOptions { width: WidthRule::Gp(GpOptions::default()), ..KciOptions::default() };
+        let dep = kci_test(x.as_ref(), y_dep.as_ref(), Some(z.as_ref()), &o).unwrap();
+        let ind = kci_test(x.as_ref(), y_ind.as_ref(), Some(z.as_ref()), &o).unwrap();
+        assert!(dep.pvalue < 1e-3, "{dep:?}");
+        assert!(ind.pvalue > 0.01, "{ind:?}");
+        assert_eq!(kci_test(x.as_ref(), y_ind.as_ref(), Some(z.as_ref()), &o).unwrap(), ind, "deterministic");
+    }
+}

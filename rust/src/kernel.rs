@@ -1,0 +1,259 @@
+//! Pre-processing and Gaussian kernels with the reference semantics (spec/kci.md):
+//! z-scoring with ddof = 1, k(a, b) = exp(-theta/2 ||a - b||^2), centring H K H, the width
+//! rules and a pivoted-Cholesky low-rank factor.
+use crate::error::{FocusError, Result};
+use faer::{Mat, MatRef};
+use rand::seq::index::sample;
+use rand_chacha::rand_core::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Columns z-scored with the sample standard deviation (ddof = 1). A constant column (all
+/// values equal) becomes all zeros (causal-learn's NaN -> 0); its index is returned in the
+/// second value. Needs at least 2 rows.
+pub fn zscore(x: MatRef<'_, f64>) -> (Mat<f64>, Vec<usize>) {
+    let (n, d) = (x.nrows(), x.ncols());
+    let mut out = Mat::<f64>::zeros(n, d);
+    let mut constant = Vec::new();
+    for c in 0..d {
+        let col = x.col(c);
+        let first = col[0];
+        if (0..n).all(|r| col[r] == first) {
+            constant.push(c);
+            continue;
+        }
+        let mean = (0..n).map(|r| col[r]).sum::<f64>() / n as f64;
+        let var = (0..n).map(|r| (col[r] - mean).powi(2)).sum::<f64>() / (n as f64 - 1.0);
+        let sd = var.sqrt();
+        for r in 0..n {
+            out[(r, c)] = (col[r] - mean) / sd;
+        }
+    }
+    (out, constant)
+}
+
+/// The columns of `x` listed in `cols`, as a new matrix.
+pub fn select_columns(x: MatRef<'_, f64>, cols: &[usize]) -> Mat<f64> {
+    Mat::from_fn(x.nrows(), cols.len(), |r, c| x[(r, cols[c])])
+}
+
+/// `[a, scale * b]` side by side.
+pub fn hstack_scaled(a: MatRef<'_, f64>, b: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
+    let da = a.ncols();
+    Mat::from_fn(a.nrows(), da + b.ncols(), |r, c| if c < da { a[(r, c)] } else { scale * b[(r, c - da)] })
+}
+
+/// Squared Euclidean distance between rows `a` and `b` of `x`, by explicit differences
+/// (as scipy's pdist: no cancellation from the norm expansion).
+#[inline]
+fn sq_dist(x: MatRef<'_, f64>, a: usize, b: usize) -> f64 {
+    (0..x.ncols()).map(|c| (x[(a, c)] - x[(b, c)]).powi(2)).sum()
+}
+
+/// Gaussian kernel matrix `exp(-theta/2 ||x_a - x_b||^2)` (n x n, symmetric, unit diagonal).
+pub fn gaussian_kernel(x: MatRef<'_, f64>, theta: f64) -> Mat<f64> {
+    let n = x.nrows();
+    let d = x.ncols();
+    // Row-major copy: the inner distance loop then reads contiguous memory.
+    let rows: Vec<f64> = (0..n).flat_map(|r| (0..d).map(move |c| (r, c))).map(|(r, c)| x[(r, c)]).collect();
+    let mut k = Mat::<f64>::zeros(n, n);
+    let half = -0.5 * theta;
+    for b in 0..n {
+        let rb = &rows[b * d..(b + 1) * d];
+        let col = k.col_as_slice_mut(b);
+        col[b] = 1.0;
+        for a in (b + 1)..n {
+            let ra = &rows[a * d..(a + 1) * d];
+            let s: f64 = ra.iter().zip(rb).map(|(u, v)| (u - v) * (u - v)).sum();
+            col[a] = (half * s).exp();
+        }
+    }
+    crate::linalg::mirror_lower(&mut k);
+    k
+}
+
+/// H K H in place (K symmetric): K - row means - column means + grand mean.
+pub fn center_in_place(k: &mut Mat<f64>) {
+    let n = k.nrows();
+    let means: Vec<f64> = (0..n).map(|j| k.col_as_slice(j).iter().sum::<f64>() / n as f64).collect();
+    let grand = means.iter().sum::<f64>() / n as f64;
+    for j in 0..n {
+        let mj = means[j];
+        let col = k.col_as_slice_mut(j);
+        for (i, v) in col.iter_mut().enumerate() {
+            *v += grand - means[i] - mj;
+        }
+    }
+}
+
+/// Centres the columns of a factor G in place, so that (H G)(H G)^T = H G G^T H.
+pub fn center_columns_in_place(g: &mut Mat<f64>) {
+    for c in 0..g.ncols() {
+        let col = g.col_as_slice_mut(c);
+        let m = col.iter().sum::<f64>() / col.len() as f64;
+        col.iter_mut().for_each(|v| *v -= m);
+    }
+}
+
+/// Reference `empirical` precision of the unconditional test for a d-column variable:
+/// w = 0.8 (n < 200), 0.5 (n < 1200), else 0.3; theta = d / w^2.
+pub fn empirical_theta_hsic(n: usize, d: usize) -> f64 {
+    let w: f64 = if n < 200 { 0.8 } else if n < 1200 { 0.5 } else { 0.3 };
+    d as f64 / (w * w)
+}
+
+/// Reference `empirical` precision of the conditional test (all three kernels):
+/// w = 1.2 (n < 200), 0.7 (n < 1200), else 0.4; theta = 1 / (w^2 d_z).
+pub fn empirical_theta_kci(n: usize, d_z: usize) -> f64 {
+    let w: f64 = if n < 200 { 1.2 } else if n < 1200 { 0.7 } else { 0.4 };
+    1.0 / (w * w * d_z as f64)
+}
+
+/// Reference `median` precision: md = median of the non-zero pairwise distances of the rows of
+/// `x` (a seeded subsample of 1000 rows when n > 1000), theta = 1 / (2 md^2). All rows equal
+/// (no non-zero distance): theta = 1 (the kernel is constant anyway).
+pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
+    let n = x.nrows();
+    let idx: Vec<usize> = if n > 1000 {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut v = sample(&mut rng, n, 1000).into_vec();
+        v.sort_unstable();
+        v
+    } else {
+        (0..n).collect()
+    };
+    let mut dists = Vec::with_capacity(idx.len() * idx.len() / 2);
+    for (p, &a) in idx.iter().enumerate() {
+        for &b in &idx[p + 1..] {
+            let d = sq_dist(x, a, b).sqrt();
+            if d > 0.0 {
+                dists.push(d);
+            }
+        }
+    }
+    if dists.is_empty() {
+        return 1.0;
+    }
+    // numpy's median over the full symmetric matrix counts every pair twice: same median.
+    dists.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let m = dists.len();
+    let md = if m % 2 == 1 { dists[m / 2] } else { 0.5 * (dists[m / 2 - 1] + dists[m / 2]) };
+    1.0 / (2.0 * md * md)
+}
+
+/// Pivoted Cholesky factor G (n x r) of the Gaussian kernel of `x` with precision `theta`,
+/// K ~= G G^T, stopping when the trace of the residual is <= `tol` (absolute) or at
+/// `max_rank` columns. Returns None when `max_rank` is reached before `tol`.
+pub fn pivoted_cholesky_gaussian(x: MatRef<'_, f64>, theta: f64, tol: f64, max_rank: usize) -> Option<Mat<f64>> {
+    let (g, converged) = pivoted_cholesky_partial(x, theta, tol, max_rank);
+    converged.then_some(g)
+}
+
+/// As [`pivoted_cholesky_gaussian`] but always returns the factor built so far, with a flag
+/// saying whether `tol` was reached.
+pub fn pivoted_cholesky_partial(x: MatRef<'_, f64>, theta: f64, tol: f64, max_rank: usize) -> (Mat<f64>, bool) {
+    let n = x.nrows();
+    let mut diag = vec![1.0f64; n];
+    let mut cols: Vec<Vec<f64>> = Vec::new();
+    let half = -0.5 * theta;
+    loop {
+        let residual: f64 = diag.iter().sum();
+        if residual <= tol {
+            break;
+        }
+        if cols.len() >= max_rank.min(n) {
+            return (Mat::from_fn(n, cols.len(), |r, c| cols[c][r]), false);
+        }
+        let (p, &dp) = diag
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.partial_cmp(b.1).unwrap())
+            .expect("n > 0");
+        if dp <= 0.0 {
+            break;
+        }
+        let mut g: Vec<f64> = (0..n).map(|a| (half * sq_dist(x, a, p)).exp()).collect();
+        for c in &cols {
+            let cp = c[p];
+            for (ga, ca) in g.iter_mut().zip(c) {
+                *ga -= ca * cp;
+            }
+        }
+        let s = dp.sqrt();
+        g.iter_mut().for_each(|v| *v /= s);
+        for (dv, gv) in diag.iter_mut().zip(&g) {
+            *dv = (*dv - gv * gv).max(0.0);
+        }
+        diag[p] = 0.0;
+        cols.push(g);
+    }
+    (Mat::from_fn(n, cols.len(), |r, c| cols[c][r]), true)
+}
+
+/// Checks that every entry of `x` is finite; the error names the array, row and column.
+pub fn check_finite(x: MatRef<'_, f64>, name: &str) -> Result<()> {
+    for c in 0..x.ncols() {
+        for r in 0..x.nrows() {
+            let v = x[(r, c)];
+            if !v.is_finite() {
+                return Err(FocusError::InvalidInput(format!(
+                    "{name} has a non-finite value ({v}) at row {r}, column {c}"
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zscore_and_constant_columns() {
+        let x = Mat::from_fn(4, 2, |r, c| if c == 0 { r as f64 } else { 3.0 });
+        let (z, constant) = zscore(x.as_ref());
+        assert_eq!(constant, vec![1]);
+        // 0,1,2,3: mean 1.5, sd (ddof=1) = sqrt(5/3).
+        let sd = (5.0f64 / 3.0).sqrt();
+        assert!((z[(0, 0)] + 1.5 / sd).abs() < 1e-15);
+        assert!((0..4).all(|r| z[(r, 1)] == 0.0));
+    }
+
+    #[test]
+    fn kernel_values_and_centring() {
+        let x = Mat::from_fn(3, 1, |r, _| r as f64);
+        let k = gaussian_kernel(x.as_ref(), 2.0);
+        assert!((k[(0, 1)] - (-1.0f64).exp()).abs() < 1e-15);
+        assert!((k[(2, 0)] - (-4.0f64).exp()).abs() < 1e-15);
+        let mut kc = k.clone();
+        center_in_place(&mut kc);
+        for j in 0..3 {
+            assert!(kc.col_as_slice(j).iter().sum::<f64>().abs() < 1e-14);
+        }
+    }
+
+    #[test]
+    fn width_rules_match_reference_values() {
+        assert!((empirical_theta_hsic(150, 2) - 2.0 / 0.64).abs() < 1e-12);
+        assert!((empirical_theta_hsic(500, 1) - 4.0).abs() < 1e-12);
+        assert!((empirical_theta_hsic(1500, 1) - 1.0 / 0.09).abs() < 1e-12);
+        assert!((empirical_theta_kci(150, 2) - 1.0 / (1.44 * 2.0)).abs() < 1e-15);
+        assert!((empirical_theta_kci(800, 3) - 1.0 / (0.49 * 3.0)).abs() < 1e-15);
+        assert!((empirical_theta_kci(2000, 6) - 1.0 / (0.16 * 6.0)).abs() < 1e-15);
+        // Distances among 0, 1, 3: 1, 2, 3 -> median 2 -> theta = 1/8.
+        let x = Mat::from_fn(3, 1, |r, _| [0.0, 1.0, 3.0][r]);
+        assert_eq!(median_theta(x.as_ref(), 0), 1.0 / 8.0);
+    }
+
+    #[test]
+    fn pivoted_cholesky_reconstructs_kernel() {
+        let x = Mat::from_fn(200, 1, |r, _| ((r * 37) % 101) as f64 / 25.0 - 2.0);
+        let g = pivoted_cholesky_gaussian(x.as_ref(), 1.0, 1e-10, 200).unwrap();
+        assert!(g.ncols() < 60, "rank {}", g.ncols());
+        let k = gaussian_kernel(x.as_ref(), 1.0);
+        let rec = crate::linalg::matmul(g.as_ref(), g.transpose());
+        let err = (0..200).flat_map(|i| (0..200).map(move |j| (i, j))).map(|(i, j)| (k[(i, j)] - rec[(i, j)]).abs()).fold(0.0, f64::max);
+        assert!(err < 1e-9, "max error {err}");
+        assert!(pivoted_cholesky_gaussian(x.as_ref(), 1.0, 1e-10, 3).is_none());
+    }
+}

@@ -1,0 +1,246 @@
+//! Dense linear-algebra helpers on faer, always sequential (`Par::Seq`): the batch engine
+//! parallelises across tests with rayon, and sequential kernels keep results bit-identical
+//! for any thread count.
+use crate::error::{FocusError, Result};
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::matmul::triangular::BlockStructure;
+use faer::{Accum, Mat, MatRef, Par};
+
+/// Lower Cholesky factor L of a symmetric positive definite `m` (only its lower triangle is
+/// read), in place. `what` names the matrix in the error.
+pub fn cholesky_in_place(m: &mut Mat<f64>, what: &str) -> Result<()> {
+    use faer::linalg::cholesky::llt::factor;
+    let n = m.nrows();
+    let par = Par::Seq;
+    let mut buf = MemBuffer::new(factor::cholesky_in_place_scratch::<f64>(n, par, Default::default()));
+    factor::cholesky_in_place(
+        m.as_mut(),
+        Default::default(),
+        par,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .map_err(|e| FocusError::Numerical(format!("Cholesky factorisation of {what} failed: {e:?}")))?;
+    Ok(())
+}
+
+/// `scale * M^-1` (full symmetric matrix) from the lower Cholesky factor L of M.
+pub fn scaled_inverse_from_cholesky(l: &Mat<f64>, scale: f64) -> Mat<f64> {
+    use faer::linalg::cholesky::llt::inverse;
+    let n = l.nrows();
+    let par = Par::Seq;
+    let mut out = Mat::<f64>::zeros(n, n);
+    let mut buf = MemBuffer::new(inverse::inverse_scratch::<f64>(n, par));
+    inverse::inverse(out.as_mut(), l.as_ref(), par, MemStack::new(&mut buf));
+    // `inverse` fills the lower triangle; mirror it and scale.
+    for j in 0..n {
+        for i in j..n {
+            let v = out[(i, j)] * scale;
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
+}
+
+/// Solves M X = B in place for X, given the lower Cholesky factor L of M.
+pub fn cholesky_solve_in_place(l: &Mat<f64>, b: &mut Mat<f64>) {
+    use faer::linalg::triangular_solve::{solve_lower_triangular_in_place, solve_upper_triangular_in_place};
+    solve_lower_triangular_in_place(l.as_ref(), b.as_mut(), Par::Seq);
+    solve_upper_triangular_in_place(l.as_ref().transpose(), b.as_mut(), Par::Seq);
+}
+
+/// `R K R` for symmetric R and K (full symmetric result). The second product computes only the
+/// lower triangle.
+pub fn sandwich(r: MatRef<'_, f64>, k: MatRef<'_, f64>) -> Mat<f64> {
+    let n = r.nrows();
+    let mut kr = Mat::<f64>::zeros(n, n);
+    faer::linalg::matmul::matmul(kr.as_mut(), Accum::Replace, k, r, 1.0, Par::Seq);
+    let mut out = Mat::<f64>::zeros(n, n);
+    faer::linalg::matmul::triangular::matmul(
+        out.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        r,
+        BlockStructure::Rectangular,
+        kr.as_ref(),
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
+    drop(kr);
+    mirror_lower(&mut out);
+    out
+}
+
+/// `P P^T` (full symmetric n x n) for a tall factor P (n x r); only the lower triangle is computed.
+pub fn outer_gram(p: MatRef<'_, f64>) -> Mat<f64> {
+    let n = p.nrows();
+    let mut out = Mat::<f64>::zeros(n, n);
+    faer::linalg::matmul::triangular::matmul(
+        out.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        p,
+        BlockStructure::Rectangular,
+        p.transpose(),
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
+    mirror_lower(&mut out);
+    out
+}
+
+/// Copies the strict lower triangle onto the upper one.
+pub fn mirror_lower(m: &mut Mat<f64>) {
+    let n = m.nrows();
+    for j in 0..n {
+        for i in (j + 1)..n {
+            m[(j, i)] = m[(i, j)];
+        }
+    }
+}
+
+/// General product A B (sequential).
+pub fn matmul(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    let mut out = Mat::<f64>::zeros(a.nrows(), b.ncols());
+    faer::linalg::matmul::matmul(out.as_mut(), Accum::Replace, a, b, 1.0, Par::Seq);
+    out
+}
+
+/// Eigen-decomposition of a symmetric matrix (lower triangle read): eigenvalues ascending and
+/// (optionally) eigenvectors as columns.
+pub fn symmetric_eigen(m: MatRef<'_, f64>, vectors: bool, what: &str) -> Result<(Vec<f64>, Option<Mat<f64>>)> {
+    use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
+    let n = m.nrows();
+    let par = Par::Seq;
+    let compute = if vectors { ComputeEigenvectors::Yes } else { ComputeEigenvectors::No };
+    let mut s = faer::diag::Diag::<f64>::zeros(n);
+    let mut u = if vectors { Some(Mat::<f64>::zeros(n, n)) } else { None };
+    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(n, compute, par, Default::default()));
+    self_adjoint_evd(
+        m,
+        s.as_mut(),
+        u.as_mut().map(|u| u.as_mut()),
+        par,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .map_err(|e| FocusError::Numerical(format!("eigendecomposition of {what} failed: {e:?}")))?;
+    let vals: Vec<f64> = (0..n).map(|k| s.column_vector()[k]).collect();
+    Ok((vals, u))
+}
+
+/// Sums over the symmetric pair (A, B) in one pass over the lower triangle:
+/// `(sum A o B, sum_t A_tt B_tt, sum (A o B)^2)`.
+pub fn fused_pair_sums(a: &Mat<f64>, b: &Mat<f64>) -> (f64, f64, f64) {
+    let n = a.nrows();
+    let (mut s_off, mut s_diag, mut q_off, mut q_diag) = (0.0, 0.0, 0.0, 0.0);
+    for j in 0..n {
+        let ca = &a.col_as_slice(j)[j..];
+        let cb = &b.col_as_slice(j)[j..];
+        let d = ca[0] * cb[0];
+        s_diag += d;
+        q_diag += d * d;
+        let (mut s, mut q) = (0.0, 0.0);
+        for (x, y) in ca[1..].iter().zip(&cb[1..]) {
+            let p = x * y;
+            s += p;
+            q += p * p;
+        }
+        s_off += s;
+        q_off += q;
+    }
+    (2.0 * s_off + s_diag, s_diag, 2.0 * q_off + q_diag)
+}
+
+/// As [`fused_pair_sums`] with B = P P^T given by its factor P (n x r), without forming B:
+/// column s of B's lower triangle is accumulated in a buffer (r axpys), then fused with A.
+pub fn fused_factor_sums(a: &Mat<f64>, p: &Mat<f64>) -> (f64, f64, f64) {
+    let n = a.nrows();
+    let r = p.ncols();
+    let cols: Vec<&[f64]> = (0..r).map(|k| p.col_as_slice(k)).collect();
+    let mut buf = vec![0.0f64; n];
+    let (mut s_off, mut s_diag, mut q_off, mut q_diag) = (0.0, 0.0, 0.0, 0.0);
+    for j in 0..n {
+        let b = &mut buf[j..];
+        b.iter_mut().for_each(|v| *v = 0.0);
+        for c in &cols {
+            let pj = c[j];
+            for (bv, cv) in b.iter_mut().zip(&c[j..]) {
+                *bv += pj * cv;
+            }
+        }
+        let ca = &a.col_as_slice(j)[j..];
+        let d = ca[0] * b[0];
+        s_diag += d;
+        q_diag += d * d;
+        let (mut s, mut q) = (0.0, 0.0);
+        for (x, y) in ca[1..].iter().zip(&b[1..]) {
+            let v = x * y;
+            s += v;
+            q += v * v;
+        }
+        s_off += s;
+        q_off += q;
+    }
+    (2.0 * s_off + s_diag, s_diag, 2.0 * q_off + q_diag)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spd(n: usize) -> Mat<f64> {
+        Mat::from_fn(n, n, |i, j| if i == j { 2.0 + i as f64 } else { 1.0 / (1.0 + (i + j) as f64) })
+    }
+
+    #[test]
+    fn inverse_solve_and_sandwich_agree() {
+        let n = 7;
+        let m = spd(n);
+        let mut l = m.clone();
+        cholesky_in_place(&mut l, "m").unwrap();
+        let r = scaled_inverse_from_cholesky(&l, 2.0);
+        let prod = matmul(m.as_ref(), r.as_ref());
+        for i in 0..n {
+            for j in 0..n {
+                let want = if i == j { 2.0 } else { 0.0 };
+                assert!((prod[(i, j)] - want).abs() < 1e-12);
+            }
+        }
+        let mut b = Mat::from_fn(n, 2, |i, j| (i + 3 * j) as f64);
+        let b0 = b.clone();
+        cholesky_solve_in_place(&l, &mut b);
+        let back = matmul(m.as_ref(), b.as_ref());
+        for i in 0..n {
+            for j in 0..2 {
+                assert!((back[(i, j)] - b0[(i, j)]).abs() < 1e-10);
+            }
+        }
+        let k = spd(n);
+        let s = sandwich(r.as_ref(), k.as_ref());
+        let full = matmul(matmul(r.as_ref(), k.as_ref()).as_ref(), r.as_ref());
+        for i in 0..n {
+            for j in 0..n {
+                assert!((s[(i, j)] - full[(i, j)]).abs() < 1e-12);
+            }
+        }
+        let p = Mat::from_fn(n, 3, |i, j| ((i * 5 + j * 3) % 7) as f64 - 3.0);
+        let bfull = outer_gram(p.as_ref());
+        let (s1, m1, q1) = fused_pair_sums(&s, &bfull);
+        let (s2, m2, q2) = fused_factor_sums(&s, &p);
+        assert!((s1 - s2).abs() < 1e-9 * s1.abs().max(1.0) && (m1 - m2).abs() < 1e-9 * m1.abs().max(1.0));
+        assert!((q1 - q2).abs() < 1e-9 * q1.abs().max(1.0));
+        let direct: f64 = (0..n).flat_map(|i| (0..n).map(move |j| (i, j))).map(|(i, j)| s[(i, j)] * bfull[(i, j)]).sum();
+        assert!((direct - s1).abs() < 1e-9 * direct.abs().max(1.0));
+        let (vals, vecs) = symmetric_eigen(m.as_ref(), true, "m").unwrap();
+        assert!(vals.windows(2).all(|w| w[0] <= w[1]));
+        let v = vecs.unwrap();
+        let mv = matmul(m.as_ref(), v.col(0).as_mat());
+        for i in 0..n {
+            assert!((mv[(i, 0)] - vals[0] * v[(i, 0)]).abs() < 1e-10);
+        }
+    }
+}

@@ -1,0 +1,157 @@
+"""`focus-rs dataset make | list | info | plot`: build, list, inspect and plot offline datasets."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class DatasetCommandConfig:
+    """Configuration of `focus-rs dataset` (one dataclass for all four actions).
+
+    action: "make", "list", "info" or "plot".
+    env: (make) "car", "pendulum" or a registered Gymnasium id.
+    kind: (make) "random", "medium", "medium-replay" or "mixed-X".
+    size: (make) transitions (medium-replay: the replay buffer's length instead).
+    seed: (make) root seed.
+    dataset_id: (make) Minari id to write; None: `focus_rs/<env>-<kind>-v0`.
+    npz, hdf5: (make) also write these D4RL-style files (None: skip).
+    overwrite: (make) replace an existing Minari dataset of the same id.
+    cache_dir: (make) where the medium SAC run is cached; None: `<datasets root>/.focus_rs_cache`.
+    sac_max_steps: (make) step budget of that SAC run.
+    target: (info, plot) Minari id, Minari dataset folder, or `.npz` / `.hdf5` file.
+    out: (plot) image path.
+    progress: show progress bars.
+    """
+
+    action: str = "list"
+    env: str = "car"
+    kind: str = "random"
+    size: int = 100_000
+    seed: int = 0
+    dataset_id: str | None = None
+    npz: str | None = None
+    hdf5: str | None = None
+    overwrite: bool = False
+    cache_dir: str | None = None
+    sac_max_steps: int = 100_000
+    target: str | None = None
+    out: str = "density.png"
+    progress: bool = True
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register `dataset` and its four actions."""
+    d = DatasetCommandConfig()
+    p = subparsers.add_parser("dataset", help="build, list, inspect and plot offline datasets")
+    actions = p.add_subparsers(dest="dataset_action", metavar="ACTION")
+
+    make = actions.add_parser("make", help="build a dataset and store it as a local Minari dataset")
+    make.add_argument("--env", default=d.env, help="car, pendulum or a Gymnasium id (default: %(default)s)")
+    make.add_argument("--kind", default=d.kind, help="random, medium, medium-replay or mixed-X (default: %(default)s)")
+    make.add_argument("--size", type=int, default=d.size, help="transitions (default: %(default)s)")
+    make.add_argument("--seed", type=int, default=d.seed, help="root seed (default: %(default)s)")
+    make.add_argument("--id", dest="dataset_id", default=None, help="Minari id (default: focus_rs/<env>-<kind>-v0)")
+    make.add_argument("--npz", default=None, help="also write this .npz file")
+    make.add_argument("--hdf5", default=None, help="also write this .hdf5 file")
+    make.add_argument("--overwrite", action="store_true", help="replace an existing dataset of the same id")
+    make.add_argument("--cache-dir", default=None, help="cache of the medium SAC run (default: <datasets root>/.focus_rs_cache)")
+    make.add_argument("--sac-max-steps", type=int, default=d.sac_max_steps, help="SAC step budget for medium kinds (default: %(default)s)")
+    make.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    make.set_defaults(func=run, dataset_action="make")
+
+    lst = actions.add_parser("list", help="list local Minari datasets")
+    lst.set_defaults(func=run, dataset_action="list")
+
+    info = actions.add_parser("info", help="metadata and statistics of a dataset")
+    info.add_argument("target", metavar="ID_OR_PATH")
+    info.set_defaults(func=run, dataset_action="info")
+
+    plot = actions.add_parser("plot", help="data-density heat map (car: positions; pendulum: cart vs pole angle)")
+    plot.add_argument("target", metavar="ID_OR_PATH")
+    plot.add_argument("--out", default=d.out, help="image path (default: %(default)s)")
+    plot.set_defaults(func=run, dataset_action="plot")
+    p.set_defaults(func=lambda _args: (p.print_help(), 2)[1])
+
+
+def _config_from_args(args: argparse.Namespace) -> DatasetCommandConfig:
+    return DatasetCommandConfig(
+        action=args.dataset_action,
+        env=getattr(args, "env", "car"),
+        kind=getattr(args, "kind", "random"),
+        size=getattr(args, "size", 100_000),
+        seed=getattr(args, "seed", 0),
+        dataset_id=getattr(args, "dataset_id", None),
+        npz=getattr(args, "npz", None),
+        hdf5=getattr(args, "hdf5", None),
+        overwrite=getattr(args, "overwrite", False),
+        cache_dir=getattr(args, "cache_dir", None),
+        sac_max_steps=getattr(args, "sac_max_steps", 100_000),
+        target=getattr(args, "target", None),
+        out=getattr(args, "out", "density.png"),
+        progress=not getattr(args, "no_progress", False),
+    )
+
+
+def short_env_name(env_id: str) -> str:
+    """"car" / "pendulum" for this project's envs, else the id with "/" replaced."""
+    from focus_rs.envs import ENV_IDS
+
+    for short, full in ENV_IDS.items():
+        if full == env_id:
+            return short
+    return env_id.replace("/", "-").lower()
+
+
+def execute(cfg: DatasetCommandConfig) -> int:
+    """Run one dataset action."""
+    from focus_rs import data
+
+    if cfg.action == "make":
+        from focus_rs.utils.gym_helpers import resolve_any_env_id
+
+        env_id = resolve_any_env_id(cfg.env)
+        if data.parse_kind(cfg.kind)[0] == "medium-replay":
+            print("note: medium-replay is the SAC replay buffer up to the medium moment; --size does not apply",
+                  file=sys.stderr)
+        dataset_id = cfg.dataset_id or data.dataset_id_for(short_env_name(env_id), cfg.kind)
+        cache = Path(cfg.cache_dir) if cfg.cache_dir else data.datasets_root() / ".focus_rs_cache"
+        ds = data.make_dataset(
+            env_id, cfg.kind, size=cfg.size, seed=cfg.seed,
+            source_config=data.MediumSourceConfig(max_steps=cfg.sac_max_steps),
+            cache_dir=cache, progress=cfg.progress,
+        )
+        written = [str(data.save_dataset(ds, dataset_id, overwrite=cfg.overwrite))]
+        for extra in (cfg.npz, cfg.hdf5):
+            if extra:
+                written.append(str(data.save_dataset(ds, extra)))
+        print(json.dumps({"id": dataset_id, "written": written, **ds.summary(), "metadata": ds.metadata}, indent=2))
+        return 0
+    if cfg.action == "list":
+        listing = data.list_datasets()
+        print(f"datasets root: {data.datasets_root()}")
+        if not listing:
+            print("(no local Minari datasets)")
+        for dataset_id, info in listing.items():
+            tag = f"{info['kind']} of {info['env_id']}" if info["focus_rs"] else "external"
+            print(f"{dataset_id:40s} {info['total_steps']:>9} steps {info['total_episodes']:>6} episodes  {tag}")
+        return 0
+    if cfg.action == "info":
+        ds = data.load_dataset(cfg.target)
+        print(json.dumps({"target": cfg.target, **ds.summary(), "metadata": ds.metadata}, indent=2))
+        return 0
+    if cfg.action == "plot":
+        ds = data.load_dataset(cfg.target)
+        path = data.plot_density(ds, cfg.out)
+        print(f"wrote {path}")
+        return 0
+    raise ValueError(f"unknown dataset action {cfg.action!r}; expected make, list, info or plot")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of `focus-rs dataset ...`."""
+    return execute(_config_from_args(args))

@@ -1,0 +1,100 @@
+"""Atomic checkpoint files.
+
+`atomic_save` writes to a temporary file in the destination folder, fsyncs it, then renames it
+over the destination (`os.replace` is atomic on POSIX and Windows when both paths are on one file
+system, which the same folder guarantees). A crash at any point leaves either the old file or the
+new one, never a truncated mix. Objects are serialised with `torch.save` (tensors, numpy arrays,
+dicts of plain Python values).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is missing, unreadable, corrupted or lacks expected keys."""
+
+
+def atomic_write_bytes(data: bytes, path: str | os.PathLike[str]) -> Path:
+    """Write `data` to `path` atomically (temporary file in the same folder, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        # mkstemp creates 0600 files; give the result the permissions a plain open() would.
+        os.chmod(tmp_name, 0o666 & ~_current_umask())
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        # Any failure (including KeyboardInterrupt) removes the partial temporary file.
+        try:
+            os.unlink(tmp_name)
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Persist the rename itself (POSIX); silently skipped where folders cannot be opened."""
+    try:
+        dir_fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
+
+
+def atomic_save(obj: Any, path: str | os.PathLike[str]) -> Path:
+    """Serialise `obj` with `torch.save` and write it atomically to `path`."""
+    import torch
+
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return atomic_write_bytes(buffer.getvalue(), path)
+
+
+def load_checkpoint(path: str | os.PathLike[str], expected_keys: Iterable[str] = ()) -> dict[str, Any]:
+    """Load a checkpoint written by `atomic_save`; raise `CheckpointError` naming what is wrong.
+
+    `expected_keys`: top-level keys the checkpoint must contain (a mismatch usually means a file from
+    another program or an older format).
+    """
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        # weights_only=False: checkpoints hold numpy arrays and RNG states, and are our own files.
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises several unrelated types on corruption
+        raise CheckpointError(f"checkpoint {str(path)!r} is corrupted or not a torch file: {exc}") from exc
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"checkpoint {str(path)!r} holds a {type(obj).__name__}, expected a dict")
+    missing = [key for key in expected_keys if key not in obj]
+    if missing:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} lacks keys {missing}; it has {sorted(obj)} (another format?)"
+        )
+    return obj

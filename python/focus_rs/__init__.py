@@ -1,9 +1,70 @@
 """focus-rs: causal structured world models for offline reinforcement learning (FOCUS).
 
-Structure learning (`discover_structure`, `kci_test`) needs only numpy; the offline-RL stack
-(world models, SAC, MOPO, environments, datasets) lives in sub-packages that need the `rl` extra.
+Structure learning (`discover_structure`, `kci_test`, `CausalStructure`) needs only numpy and the
+compiled core; the offline-RL stack (world models, SAC, MOPO, environments, datasets) lives in
+sub-packages that need the `rl` extra. `focus_rs.train` is imported on first use.
 """
 
-from focus_rs._core import __version__
+from __future__ import annotations
 
-__all__ = ["__version__"]
+import importlib
+import importlib.util
+import types
+from typing import Any
+
+from focus_rs._core import __version__
+from focus_rs.errors import FocusError, InvalidInputError, InvalidOptionError, NumericalError, TooLargeError
+from focus_rs.structure import (
+    CausalStructure,
+    KCIResult,
+    choose_threshold,
+    discover_structure,
+    fisher_z_test,
+    kci_test,
+)
+
+__all__ = [
+    "__version__",
+    "kci_test",
+    "fisher_z_test",
+    "discover_structure",
+    "choose_threshold",
+    "CausalStructure",
+    "KCIResult",
+    "FocusError",
+    "InvalidInputError",
+    "InvalidOptionError",
+    "TooLargeError",
+    "NumericalError",
+    "train",
+]
+
+# Attributes resolved on first access because they import torch: name -> (package, attribute).
+_LAZY_ATTRIBUTES = {"train": ("focus_rs.algos", "train")}
+
+
+def __getattr__(name: str) -> Any:
+    """`focus_rs.train` (the offline-RL pipeline, `focus_rs.algos.train`), imported on first use."""
+    if name in _LAZY_ATTRIBUTES:
+        package, attribute = _LAZY_ATTRIBUTES[name]
+        value = getattr(importlib.import_module(package), attribute)
+        if isinstance(value, types.ModuleType):  # a submodule of that name shadows the function
+            value = getattr(value, attribute)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'focus_rs' has no attribute {name!r}")
+
+
+def _register_environments() -> None:
+    """Register focus_rs/CarDriving-v0 with gymnasium when both are installed (rl extra)."""
+    if importlib.util.find_spec("gymnasium") is None:
+        return
+    # find_spec of a submodule imports its parent, so check the parent package exists first.
+    if importlib.util.find_spec("focus_rs.envs") is None:
+        return
+    if importlib.util.find_spec("focus_rs.envs.registration") is None:
+        return
+    importlib.import_module("focus_rs.envs.registration").register_envs()
+
+
+_register_environments()

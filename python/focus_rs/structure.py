@@ -1,0 +1,581 @@
+"""Causal structure discovery for FOCUS: `kci_test`, `discover_structure`, `CausalStructure`.
+
+The numerics run in the Rust core (`focus_rs._core`); this module checks inputs, names things and
+stores results. numpy only (matplotlib is imported by `CausalStructure.plot` when it is called).
+
+Constant columns (documented behaviour): a constant column carries no information. It is z-scored
+to zeros, so a constant x or y gives a kernel that is identically zero after centring, statistic
+0 and p-value 1 (no evidence of dependence, hence no edge); a constant conditioning column simply
+drops out of z. No NaN p-value is ever returned.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from focus_rs import _core
+from focus_rs import _validation as check
+from focus_rs._core import InvalidInputError, InvalidOptionError
+
+__all__ = [
+    "KCIResult",
+    "CausalStructure",
+    "kci_test",
+    "fisher_z_test",
+    "discover_structure",
+    "choose_threshold",
+    "auto_threshold_rule",
+    "auto_kernel_width_rule",
+]
+
+# Tag and version of the JSON written by `CausalStructure.save`; `load` refuses anything else.
+STRUCTURE_FORMAT = "focus-rs/causal-structure"
+STRUCTURE_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class KCIResult:
+    """Outcome of one independence test.
+
+    Attributes:
+        pvalue: probability under the null of a statistic at least as large (in [0, 1], never NaN).
+        statistic: the test statistic (KCI/HSIC V-statistic; |Fisher z| for the linear test).
+        null: the null distribution used ("gamma" or "spectral").
+        kernel_width: the width rule or number the test was run with.
+        n_samples: rows used.
+    """
+
+    pvalue: float
+    statistic: float
+    null: str
+    kernel_width: str | float
+    n_samples: int
+
+
+def kci_test(
+    x: Any,
+    y: Any,
+    z: Any = None,
+    *,
+    kernel_width: str | float = "auto",
+    null: str = "gamma",
+    epsilon: float = 1e-3,
+    null_samples: int = 5000,
+    seed: int = 0,
+    exact_reference: bool = False,
+) -> KCIResult:
+    """Kernel (conditional) independence test of x and y given z.
+
+    Args:
+        x, y: (n, d) arrays (a 1-D array is one variable).
+        z: (n, d_z) conditioning set, or None for the unconditional test (HSIC). A z with zero
+            columns is the unconditional test too.
+        kernel_width: "empirical" (causal-learn's fixed widths), "median" (median heuristic),
+            "gp" (z-kernel learned by Gaussian-process marginal likelihood), "auto" (the
+            calibrated default: "gp" when z is given, "empirical" otherwise) or a positive
+            number, the width sigma (theta = 1 / sigma^2) of every kernel.
+        null: "gamma" (Gamma approximation, survival function) or "spectral" (eigenvalue null
+            with `null_samples` seeded chi-square draws).
+        epsilon: ridge of the kernel regression on z (reference 1e-3; learned with "gp").
+        null_samples: draws of the spectral null.
+        seed: seed of the spectral draws and of any subsample (median rule).
+        exact_reference: reproduce causal-learn's eigen-truncated Gamma moments exactly instead
+            of the fast untruncated trace identities (which move p by about 1e-5).
+
+    With `kernel_width="empirical", null="gamma"` this reproduces causal-learn 0.1.4.8's
+    `KCI_CInd().compute_pvalue(x, y, z)` (`KCI_UInd` when z is None), except that p comes from
+    the survival function instead of `1 - cdf` and so does not underflow to 0.
+    """
+    x_matrix = check.as_data_matrix(x, "x")
+    y_matrix = check.as_data_matrix(y, "y")
+    arrays = {"x": x_matrix, "y": y_matrix}
+    z_matrix = None
+    if z is not None:
+        z_matrix = check.as_data_matrix(z, "z", allow_no_columns=True)
+        arrays["z"] = z_matrix
+        if z_matrix.shape[1] == 0:
+            z_matrix = None
+    n_rows = check.check_same_rows(arrays)
+    check.check_min_rows(n_rows, what="kci_test")
+    width = check.kernel_width(kernel_width)
+    null_name = check.choice("null", null, check.NULL_DISTRIBUTIONS)
+    epsilon_value = check.positive_float("epsilon", epsilon)
+    draws = check.integer("null_samples", null_samples, minimum=1)
+    seed_value = check.seed(seed)
+    if not isinstance(exact_reference, bool):
+        raise TypeError(f"exact_reference must be a bool, got {type(exact_reference).__name__}")
+    pvalue, statistic = _core.kci_test(
+        x_matrix, y_matrix, z_matrix, width, null_name, epsilon_value, draws, seed_value, exact_reference
+    )
+    return KCIResult(
+        pvalue=float(pvalue), statistic=float(statistic), null=null_name, kernel_width=width, n_samples=n_rows
+    )
+
+
+def fisher_z_test(x: Any, y: Any, z: Any = None) -> KCIResult:
+    """Fisher-z partial-correlation test of one column x against one column y given z (linear).
+
+    The statistic is sqrt(n - |z| - 3) |atanh r| with r the partial correlation; the p-value is
+    two-sided normal. causal-learn's `fisherz` semantics.
+    """
+    x_matrix = check.as_data_matrix(x, "x")
+    y_matrix = check.as_data_matrix(y, "y")
+    arrays = {"x": x_matrix, "y": y_matrix}
+    z_matrix = None
+    if z is not None:
+        z_matrix = check.as_data_matrix(z, "z", allow_no_columns=True)
+        arrays["z"] = z_matrix
+    n_rows = check.check_same_rows(arrays)
+    for name, matrix in (("x", x_matrix), ("y", y_matrix)):
+        if matrix.shape[1] != 1:
+            raise InvalidInputError(f"fisher_z_test needs one column in {name}, got {matrix.shape[1]}")
+    check.check_min_rows(n_rows, what="fisher_z_test")
+    pvalue, statistic = _core.fisher_z_test(x_matrix, y_matrix, z_matrix)
+    return KCIResult(pvalue=float(pvalue), statistic=float(statistic), null="normal", kernel_width="linear", n_samples=n_rows)
+
+
+def auto_threshold_rule() -> tuple[str, float | None]:
+    """What `threshold="auto"` currently stands for, as (rule, level), e.g. ("alpha", 0.01)."""
+    rule, level = _core.auto_threshold_rule()
+    return str(rule), (None if level is None else float(level))
+
+
+def auto_kernel_width_rule() -> str:
+    """What `kernel_width="auto"` currently stands for ("empirical", "gp", ...)."""
+    rule, _ = _core.auto_width_rule()
+    return str(rule)
+
+
+def choose_threshold(pvalues: Any, threshold: Any = "auto") -> float:
+    """p* of a threshold rule for a list (or matrix) of p-values: edge iff p <= p*.
+
+    `threshold` as in `discover_structure`. The rules (`gap` the paper's, `fdr` Benjamini-Hochberg,
+    `alpha` a fixed level, `auto` the project default) are documented in the Rust core
+    (`rust/src/threshold.rs`), ties and degenerate lists included.
+    """
+    if _is_non_numeric(pvalues):
+        raise TypeError(f"pvalues must be numeric, got {type(pvalues).__name__}")
+    rule, level = check.threshold(threshold)
+    flat = np.ascontiguousarray(np.asarray(pvalues, dtype=np.float64).ravel())
+    return float(_core.choose_threshold(flat, rule, level))
+
+
+def _is_non_numeric(values: Any) -> bool:
+    try:
+        return np.asarray(values).dtype.kind not in "biuf"
+    except (TypeError, ValueError):
+        return True
+
+
+def discover_structure(
+    states: Any,
+    actions: Any,
+    next_states: Any,
+    *,
+    test: str = "kci",
+    rule: str = "temporal",
+    threshold: Any = "auto",
+    target: str = "next",
+    kernel_width: str | float = "auto",
+    max_samples: int = 2000,
+    repeats: int = 1,
+    seed: int = 0,
+    n_jobs: int | None = None,
+    names: Sequence[str] | None = None,
+    progress: bool | Callable[[int, int], Any] = False,
+    subtract_own_state: bool = False,
+) -> CausalStructure:
+    """Learn the FOCUS causal mask: which time-t inputs (states, actions) cause which t+1 states.
+
+    Args:
+        states: (n, n_s) states s_t.
+        actions: (n, n_a) actions a_t; n_a may be 0 (autonomous systems), or None for no actions.
+        next_states: (n, n_s) states s_{t+1} (same width as `states`).
+        test: "kci" (kernel test) or "fisherz" (linear partial correlation: FOCUS(-KCI)).
+        rule: conditioning set of the test (input i, target j): "temporal" (FOCUS: all other
+            time-t inputs), "all" (also the other t+1 targets: FOCUS(-CONDITION)), "none".
+        threshold: "auto" (project default), "gap" (the paper's rule), "fdr" (Benjamini-Hochberg,
+            q = 0.05), "alpha" (0.01), a float alpha, or ("fdr", q) / ("alpha", a).
+        target: "next" (s_{t+1}) or "delta" (s_{t+1} - s_t).
+        kernel_width: as in `kci_test` ("auto" is the calibrated default).
+        max_samples: rows per sweep; with more rows, `repeats` seeded subsamples of this size
+            are swept and each edge gets the share of subsamples that kept it.
+        repeats: subsamples when n > max_samples (ignored otherwise: one sweep on all rows).
+        seed: seed of the subsamples and of any random draws.
+        n_jobs: worker threads (None or -1: all cores). Results do not depend on it.
+        names: n_s + n_a variable names (states then actions); targets get a prime.
+        progress: True draws a tqdm progress bar; a callable is called as progress(done, total).
+        subtract_own_state: for i != j test s'_j - s_j instead of s'_j (the same hypothesis when
+            s_j is conditioned on, an easier regression; spec/kci.md). Needs target "next" and
+            rule "temporal" or "all".
+
+    Returns:
+        A `CausalStructure` with p-values and mask of shape (n_s + n_a, n_s).
+    """
+    state_matrix = check.as_data_matrix(states, "states")
+    n_rows_states = state_matrix.shape[0]
+    if actions is None:
+        action_matrix = np.zeros((n_rows_states, 0))
+    else:
+        action_matrix = check.as_data_matrix(actions, "actions", allow_no_columns=True)
+    next_matrix = check.as_data_matrix(next_states, "next_states")
+    n_rows = check.check_same_rows({"states": state_matrix, "actions": action_matrix, "next_states": next_matrix})
+    n_states, n_actions = state_matrix.shape[1], action_matrix.shape[1]
+    if next_matrix.shape[1] != n_states:
+        raise InvalidInputError(
+            f"next_states must have one column per state dimension ({n_states}, the width of "
+            f"states), got {next_matrix.shape[1]}"
+        )
+    if not isinstance(subtract_own_state, bool):
+        raise TypeError(f"subtract_own_state must be a bool, got {type(subtract_own_state).__name__}")
+    width = check.kernel_width(kernel_width)
+    options = {
+        "test": check.choice("test", test, check.CI_TESTS),
+        "rule": check.choice("rule", rule, check.CONDITIONING_RULES),
+        "threshold": threshold,
+        "target": check.choice("target", target, check.TARGETS),
+        "kernel_width": width,
+        "max_samples": check.integer("max_samples", max_samples, minimum=check.MIN_SAMPLES),
+        "repeats": check.integer("repeats", repeats, minimum=1),
+        "seed": check.seed(seed),
+        "subtract_own_state": subtract_own_state,
+    }
+    threshold_rule, threshold_level = check.threshold(threshold)
+    options["threshold"] = check.threshold_label(threshold_rule, threshold_level)
+    # Record what the "auto" defaults stood for, so a saved structure says what was run.
+    if threshold_rule == "auto":
+        options["threshold"] = "auto=" + check.threshold_label(*auto_threshold_rule())
+    if options["kernel_width"] == "auto" and options["test"] == "kci":
+        options["kernel_width"] = "auto=" + auto_kernel_width_rule()
+    jobs = check.n_jobs(n_jobs)
+    input_names, target_names = check.variable_names(names, n_states, n_actions)
+    report = check.progress(progress)
+    check.check_min_rows(min(n_rows, options["max_samples"]), what="discover_structure")
+
+    bar = None
+    callback: Callable[[int, int], Any] | None = None
+    if report is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=None, desc="CI tests", unit="test", leave=False)
+
+        def callback(done: int, total: int) -> None:
+            if bar.total != total:
+                bar.total = total
+            bar.n = done
+            bar.refresh()
+
+    elif callable(report):
+        callback = report
+    try:
+        raw = _core.discover(
+            state_matrix,
+            action_matrix,
+            next_matrix,
+            options["test"],
+            options["rule"],
+            options["target"],
+            threshold_rule,
+            threshold_level,
+            width,
+            options["max_samples"],
+            options["repeats"],
+            options["seed"],
+            jobs,
+            callback,
+            subtract_own_state,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    return CausalStructure(
+        pvalues=raw["pvalues"],
+        mask=raw["mask"],
+        threshold=raw["threshold"],
+        edge_frequency=raw["edge_frequency"],
+        statistics=raw["statistics"],
+        repeat_pvalues=raw["repeat_pvalues"],
+        repeat_thresholds=raw["repeat_thresholds"],
+        input_names=input_names,
+        target_names=target_names,
+        n_states=n_states,
+        n_actions=n_actions,
+        n_samples=n_rows,
+        samples_per_sweep=int(raw["samples_per_sweep"]),
+        sweeps=int(raw["sweeps"]),
+        options=options,
+        version=_core.__version__,
+    )
+
+
+class CausalStructure:
+    """A learned (inputs at t) x (states at t+1) causal structure.
+
+    Attributes:
+        pvalues: (n_s + n_a, n_s) p-values; rows = inputs at t (states then actions), columns =
+            states at t+1. With several subsample sweeps: the median over sweeps.
+        mask: bool array of the same shape; edge (i, j) means input i causes state j at t+1.
+            One sweep: `pvalues <= threshold`. Several: the majority vote of the sweeps
+            (`edge_frequency > 0.5`).
+        threshold: p* of the threshold rule (median over sweeps when there are several).
+        edge_frequency: share of sweeps that kept each edge (0 or 1 with one sweep).
+        statistics: test statistics, same shape (median over sweeps).
+        repeat_pvalues: (sweeps, n_s + n_a, n_s) p-values of each sweep.
+        repeat_thresholds: p* of each sweep.
+        input_names, target_names: row and column names.
+        n_states, n_actions: n_s, n_a.
+        n_samples: rows given; samples_per_sweep: rows each sweep used; sweeps: how many sweeps.
+        options: the discover_structure options (test, rule, threshold, target, kernel_width,
+            max_samples, repeats, seed).
+        version: focus-rs version that produced it.
+    """
+
+    def __init__(
+        self,
+        *,
+        pvalues: Any,
+        mask: Any,
+        threshold: float,
+        edge_frequency: Any,
+        statistics: Any,
+        repeat_pvalues: Any,
+        repeat_thresholds: Sequence[float],
+        input_names: Sequence[str],
+        target_names: Sequence[str],
+        n_states: int,
+        n_actions: int,
+        n_samples: int,
+        samples_per_sweep: int,
+        sweeps: int,
+        options: dict[str, Any],
+        version: str,
+    ) -> None:
+        self.n_states = check.integer("n_states", n_states, minimum=1)
+        self.n_actions = check.integer("n_actions", n_actions, minimum=0)
+        shape = (self.n_states + self.n_actions, self.n_states)
+        self.pvalues = _matrix_of_shape(pvalues, "pvalues", shape, np.float64)
+        if np.any((self.pvalues < 0) | (self.pvalues > 1)) or not np.all(np.isfinite(self.pvalues)):
+            raise InvalidInputError("pvalues must all be probabilities in [0, 1]")
+        self.mask = _matrix_of_shape(mask, "mask", shape, bool)
+        self.edge_frequency = _matrix_of_shape(edge_frequency, "edge_frequency", shape, np.float64)
+        if np.any((self.edge_frequency < 0) | (self.edge_frequency > 1)):
+            raise InvalidInputError("edge_frequency must lie in [0, 1]")
+        self.statistics = _matrix_of_shape(statistics, "statistics", shape, np.float64)
+        self.sweeps = check.integer("sweeps", sweeps, minimum=1)
+        self.repeat_pvalues = _matrix_of_shape(repeat_pvalues, "repeat_pvalues", (self.sweeps, *shape), np.float64)
+        if np.any((self.repeat_pvalues < 0) | (self.repeat_pvalues > 1)):
+            raise InvalidInputError("repeat_pvalues must all be probabilities in [0, 1]")
+        self.repeat_thresholds = _matrix_of_shape(repeat_thresholds, "repeat_thresholds", (self.sweeps,), np.float64)
+        threshold_value = float(threshold)
+        if not (0.0 <= threshold_value <= 1.0):
+            raise InvalidInputError(f"threshold must be a p-value level in [0, 1], got {threshold!r}")
+        self.threshold = threshold_value
+        self.input_names = [str(name) for name in input_names]
+        self.target_names = [str(name) for name in target_names]
+        if len(self.input_names) != shape[0] or len(self.target_names) != shape[1]:
+            raise InvalidInputError(
+                f"expected {shape[0]} input names and {shape[1]} target names, got "
+                f"{len(self.input_names)} and {len(self.target_names)}"
+            )
+        self.n_samples = check.integer("n_samples", n_samples, minimum=1)
+        self.samples_per_sweep = check.integer("samples_per_sweep", samples_per_sweep, minimum=1)
+        self.options = dict(options)
+        self.version = str(version)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(n_s + n_a, n_s)."""
+        return self.pvalues.shape
+
+    @property
+    def n_edges(self) -> int:
+        """Number of edges in the mask."""
+        return int(self.mask.sum())
+
+    def accuracy(self, true_mask: Any) -> float:
+        """Share of the n_x * n_s cells where the mask equals `true_mask` (the paper's accuracy)."""
+        truth = np.asarray(true_mask)
+        if truth.dtype.kind not in "biu":
+            raise TypeError(f"true_mask must be a bool (or 0/1) array, got dtype {truth.dtype}")
+        if truth.shape != self.shape:
+            raise InvalidInputError(f"true_mask must have shape {self.shape}, got {truth.shape}")
+        if truth.dtype.kind != "b" and not np.isin(truth, (0, 1)).all():
+            raise InvalidInputError("true_mask must hold only 0/1 (or booleans)")
+        return float(np.mean(self.mask == truth.astype(bool)))
+
+    def format_matrix(self, *, values: str = "pvalues") -> str:
+        """The p-value (or edge-frequency) matrix as text, an asterisk marking each edge."""
+        matrix = {"pvalues": self.pvalues, "edge_frequency": self.edge_frequency}.get(values)
+        if matrix is None:
+            raise InvalidOptionError(f"values must be 'pvalues' or 'edge_frequency', got {values!r}")
+        row_width = max(len(name) for name in self.input_names)
+        cell = max(10, max(len(name) for name in self.target_names) + 1)
+        lines = [" " * row_width + "".join(name.rjust(cell) for name in self.target_names)]
+        for i, name in enumerate(self.input_names):
+            cells = []
+            for j in range(self.n_states):
+                text = f"{matrix[i, j]:.2e}" if values == "pvalues" else f"{matrix[i, j]:.2f}"
+                cells.append((text + ("*" if self.mask[i, j] else " ")).rjust(cell))
+            lines.append(name.rjust(row_width) + "".join(cells))
+        lines.append(
+            f"* = edge ({self.n_edges} of {self.mask.size}); threshold {self.options.get('threshold')} "
+            f"-> p* = {self.threshold:.3g}"
+        )
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return (
+            f"CausalStructure({self.shape[0]} inputs x {self.shape[1]} targets, {self.n_edges} edges, "
+            f"p* = {self.threshold:.3g}, n = {self.n_samples})"
+        )
+
+    def plot(self, path: str | os.PathLike[str], names: Sequence[str] | None = None) -> str:
+        """Save a figure: -log10 p-value heat map (left) and the mask with edge frequencies (right).
+
+        `names` overrides the input names (n_s + n_a of them, states then actions); the targets
+        are then named after the states with a prime. Returns the path written.
+        """
+        target = check.path(path, "path")
+        if names is None:
+            input_names, target_names = self.input_names, self.target_names
+        else:
+            input_names, target_names = check.variable_names(names, self.n_states, self.n_actions)
+        # The object-oriented API with an Agg canvas: no pyplot state, no GUI backend.
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        n_inputs, n_targets = self.shape
+        figure = Figure(figsize=(3.0 + 1.8 * n_targets, 1.5 + 0.45 * n_inputs), layout="constrained")
+        FigureCanvasAgg(figure)
+        heat_axes, mask_axes = figure.subplots(1, 2)
+        # -log10 p with p clipped at 1e-16 so p = 0 (underflow) stays finite.
+        strength = -np.log10(np.clip(self.pvalues, 1e-16, 1.0))
+        image = heat_axes.imshow(strength, cmap="viridis", aspect="auto", vmin=0.0)
+        figure.colorbar(image, ax=heat_axes, label="-log10 p (capped at 16)")
+        heat_axes.set_title("p-values")
+        # Dark text on the bright (strong) end of viridis, light text elsewhere.
+        bright = strength > 0.6 * max(float(strength.max()), 1e-12)
+        for i in range(n_inputs):
+            for j in range(n_targets):
+                heat_axes.text(
+                    j, i, f"{self.pvalues[i, j]:.1e}", ha="center", va="center", fontsize=7,
+                    color="k" if bright[i, j] else "w",
+                )
+        mask_axes.imshow(self.mask.astype(float), cmap="Greys", vmin=0.0, vmax=1.0, aspect="auto")
+        mask_axes.set_title(f"mask ({self.n_edges} edges, p* = {self.threshold:.2g})")
+        for i in range(n_inputs):
+            for j in range(n_targets):
+                mask_axes.text(
+                    j,
+                    i,
+                    f"{self.edge_frequency[i, j]:.2f}",
+                    ha="center",
+                    va="center",
+                    fontsize=7,
+                    color="w" if self.mask[i, j] else "k",
+                )
+        for axes in (heat_axes, mask_axes):
+            axes.set_xticks(range(n_targets), target_names, rotation=45, ha="right")
+            axes.set_yticks(range(n_inputs), input_names)
+            axes.set_xlabel("state at t+1")
+            axes.set_ylabel("input at t")
+        figure.savefig(target, dpi=110)
+        return target
+
+    def to_dict(self) -> dict[str, Any]:
+        """Everything as JSON-compatible Python objects (see `save`)."""
+        return {
+            "format": STRUCTURE_FORMAT,
+            "format_version": STRUCTURE_FORMAT_VERSION,
+            "version": self.version,
+            "n_states": self.n_states,
+            "n_actions": self.n_actions,
+            "input_names": self.input_names,
+            "target_names": self.target_names,
+            "pvalues": self.pvalues.tolist(),
+            "mask": self.mask.tolist(),
+            "threshold": self.threshold,
+            "edge_frequency": self.edge_frequency.tolist(),
+            "statistics": self.statistics.tolist(),
+            "repeat_pvalues": self.repeat_pvalues.tolist(),
+            "repeat_thresholds": self.repeat_thresholds.tolist(),
+            "n_samples": self.n_samples,
+            "samples_per_sweep": self.samples_per_sweep,
+            "sweeps": self.sweeps,
+            "options": self.options,
+        }
+
+    def save(self, path: str | os.PathLike[str]) -> str:
+        """Write the structure as JSON (all arrays, names, options and version). Returns the path."""
+        target = check.path(path, "path")
+        # Floats are written with repr precision, so load(save(s)) reproduces the arrays exactly.
+        text = json.dumps(self.to_dict(), indent=1, allow_nan=False)
+        temporary = f"{target}.tmp{os.getpid()}"
+        with open(temporary, "w", encoding="utf-8") as handle:
+            handle.write(text)
+        os.replace(temporary, target)
+        return target
+
+    @classmethod
+    def from_dict(cls, data: Any, *, source: str = "structure") -> CausalStructure:
+        """Rebuild from `to_dict` output, validating every field."""
+        if not isinstance(data, dict):
+            raise InvalidInputError(f"{source}: expected a JSON object, got {type(data).__name__}")
+        if data.get("format") != STRUCTURE_FORMAT:
+            raise InvalidInputError(f"{source}: not a focus-rs causal structure (format {data.get('format')!r})")
+        if data.get("format_version") != STRUCTURE_FORMAT_VERSION:
+            raise InvalidInputError(
+                f"{source}: format_version {data.get('format_version')!r} is not supported "
+                f"(this focus-rs reads {STRUCTURE_FORMAT_VERSION})"
+            )
+        required = (
+            "version n_states n_actions input_names target_names pvalues mask threshold edge_frequency "
+            "statistics repeat_pvalues repeat_thresholds n_samples samples_per_sweep sweeps options"
+        ).split()
+        missing = [key for key in required if key not in data]
+        if missing:
+            raise InvalidInputError(f"{source}: missing field(s) {', '.join(missing)}")
+        if not isinstance(data["options"], dict):
+            raise InvalidInputError(f"{source}: options must be an object")
+        try:
+            return cls(**{key: data[key] for key in required})
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"{source}: invalid content: {exc}") from exc
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> CausalStructure:
+        """Read a structure written by `save`; raises `InvalidInputError` on any inconsistency."""
+        source = check.path(path, "path")
+        with open(source, encoding="utf-8") as handle:
+            try:
+                data = json.load(handle)
+            except json.JSONDecodeError as exc:
+                raise InvalidInputError(f"{source}: not valid JSON ({exc})") from exc
+        return cls.from_dict(data, source=source)
+
+
+def _matrix_of_shape(values: Any, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """`values` as a fresh array of `dtype` and exactly `shape` (used when building/loading)."""
+    try:
+        array = np.array(values)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} is not a rectangular array: {exc}") from exc
+    if array.shape != shape:
+        raise InvalidInputError(f"{name} must have shape {shape}, got {array.shape}")
+    if dtype is bool:
+        if array.dtype.kind != "b":
+            raise InvalidInputError(f"{name} must hold booleans, got dtype {array.dtype}")
+        return array.astype(bool)
+    if array.dtype.kind not in "iuf":
+        raise InvalidInputError(f"{name} must hold numbers, got dtype {array.dtype}")
+    converted = array.astype(dtype)
+    if not np.all(np.isfinite(converted)):
+        raise InvalidInputError(f"{name} contains non-finite values")
+    return converted
+

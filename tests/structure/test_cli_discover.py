@@ -1,0 +1,87 @@
+"""`focus-rs discover DATA.npz` end to end on a small file."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from focus_rs import CausalStructure
+from focus_rs.cli import main
+from focus_rs.commands.discover import DiscoverConfig, discover, parse_threshold
+
+
+def write_npz(path, n=300, seed=0, with_actions=True):
+    rng = np.random.default_rng(seed)
+    observations = rng.normal(size=(n, 2))
+    actions = rng.uniform(-1, 1, size=(n, 1))
+    next_observations = np.column_stack(
+        [observations[:, 0] + 0.8 * np.tanh(2 * actions[:, 0]), 0.9 * observations[:, 1] + np.sin(observations[:, 0])]
+    ) + 0.1 * rng.normal(size=(n, 2))
+    arrays = {"observations": observations, "next_observations": next_observations}
+    if with_actions:
+        arrays["actions"] = actions
+    np.savez(path, **arrays)
+    return path
+
+
+def test_discover_prints_the_matrix_and_writes_json_and_plot(tmp_path, capsys):
+    data = write_npz(tmp_path / "data.npz")
+    out, plot = tmp_path / "structure.json", tmp_path / "structure.png"
+    code = main(
+        [
+            "discover", str(data), "--out", str(out), "--plot", str(plot), "--names", "x,v,throttle",
+            "--kernel-width", "empirical", "--threshold", "fdr:0.1", "--no-progress",
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    lines = printed.splitlines()
+    header = next(line for line in lines if "x'" in line)
+    assert header.split() == ["x'", "v'"]
+    rows = {line.split()[0]: line for line in lines if line.split() and line.split()[0] in {"x", "v", "throttle"}}
+    assert set(rows) == {"x", "v", "throttle"}
+    assert rows["throttle"].split()[1].endswith("*")  # throttle -> x' found
+    structure = CausalStructure.load(out)
+    assert structure.input_names == ["x", "v", "throttle"]
+    assert structure.options["threshold"] == "fdr(q=0.1)"
+    assert structure.mask[2, 0] and structure.mask[0, 1]
+    assert plot.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_discover_without_actions_and_with_repeats(tmp_path, capsys):
+    data = write_npz(tmp_path / "data.npz", n=400, with_actions=False)
+    config = DiscoverConfig(data=str(data), max_samples=150, repeats=3, kernel_width="empirical", progress=False)
+    structure = discover(config)
+    assert structure.shape == (2, 2) and structure.sweeps == 3
+
+
+def test_console_script_with_progress_bar(tmp_path):
+    data = write_npz(tmp_path / "data.npz", n=150)
+    completed = subprocess.run(
+        [sys.executable, "-m", "focus_rs.cli", "discover", str(data), "--kernel-width", "empirical"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert completed.returncode == 0, completed.stderr
+    assert "s0'" in completed.stdout and "a0" in completed.stdout
+    assert "6/6" in completed.stderr  # tqdm bar on stderr: 3 inputs x 2 targets
+
+
+def test_bad_files_exit_with_a_message(tmp_path, capsys):
+    np.savez(tmp_path / "partial.npz", observations=np.zeros((20, 2)))
+    assert main(["discover", str(tmp_path / "partial.npz"), "--no-progress"]) == 2
+    assert "missing array(s) next_observations" in capsys.readouterr().err
+    assert main(["discover", str(tmp_path / "absent.npz"), "--no-progress"]) == 2
+    assert "cannot read" in capsys.readouterr().err
+    bad = write_npz(tmp_path / "data.npz")
+    assert main(["discover", str(bad), "--threshold", "bonferroni", "--no-progress"]) == 2
+    assert "threshold must be one of" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "text, parsed", [("auto", "auto"), ("0.05", 0.05), ("fdr:0.2", ("fdr", 0.2)), ("alpha:0.001", ("alpha", 0.001))]
+)
+def test_parse_threshold(text, parsed):
+    assert parse_threshold(text) == parsed

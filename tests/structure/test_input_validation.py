@@ -1,0 +1,237 @@
+"""Bad input to kci_test / discover_structure: clear errors naming the array and the problem;
+accepted variants (non-contiguous, float32, int, 1-D, zero action columns) give the same answer."""
+
+import numpy as np
+import pytest
+
+import focus_rs
+from focus_rs import (
+    FocusError,
+    InvalidInputError,
+    InvalidOptionError,
+    NumericalError,
+    TooLargeError,
+    discover_structure,
+    kci_test,
+)
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(5)
+    n = 120
+    states = rng.normal(size=(n, 2))
+    actions = rng.normal(size=(n, 1))
+    next_states = np.column_stack([np.tanh(states[:, 0]) + 0.3 * actions[:, 0], states[:, 1]]) + 0.1 * rng.normal(
+        size=(n, 2)
+    )
+    return states, actions, next_states
+
+
+FAST = {"kernel_width": "empirical", "threshold": "alpha"}
+
+
+def test_exception_hierarchy():
+    assert issubclass(InvalidInputError, FocusError) and issubclass(InvalidInputError, ValueError)
+    assert issubclass(InvalidOptionError, FocusError) and issubclass(InvalidOptionError, ValueError)
+    assert issubclass(TooLargeError, FocusError) and issubclass(TooLargeError, MemoryError)
+    assert issubclass(NumericalError, FocusError) and issubclass(NumericalError, ArithmeticError)
+    assert issubclass(FocusError, Exception)
+    assert focus_rs.errors.FocusError is focus_rs._core.FocusError
+
+
+@pytest.mark.parametrize(
+    "variant, expected",
+    [
+        ("InvalidInput", InvalidInputError),
+        ("InvalidOption", InvalidOptionError),
+        ("TooLarge", TooLargeError),
+        ("Numerical", NumericalError),
+        ("Interrupted", KeyboardInterrupt),
+    ],
+)
+def test_each_core_error_maps_to_one_exception(variant, expected):
+    with pytest.raises(expected):
+        focus_rs._core._raise_for_tests(variant)
+
+
+def test_a_core_panic_becomes_focus_error():
+    with pytest.raises(FocusError, match="internal error"):
+        focus_rs._core._panic_for_tests()
+
+
+@pytest.mark.parametrize("array", ["states", "actions", "next_states"])
+@pytest.mark.parametrize("bad_value, word", [(np.nan, "NaN"), (np.inf, r"\+inf"), (-np.inf, "-inf")])
+def test_non_finite_values_name_array_row_and_column(data, array, bad_value, word):
+    arrays = dict(zip(["states", "actions", "next_states"], (a.copy() for a in data)))
+    column = arrays[array].shape[1] - 1
+    arrays[array][17, column] = bad_value
+    with pytest.raises(InvalidInputError, match=rf"{array} contains {word} at row 17, column {column}"):
+        discover_structure(**arrays, **FAST)
+
+
+def test_non_finite_in_kci_test_names_z():
+    rng = np.random.default_rng(0)
+    x, y, z = rng.normal(size=(3, 50, 2))
+    z[3, 1] = np.nan
+    with pytest.raises(InvalidInputError, match="z contains NaN at row 3, column 1"):
+        kci_test(x, y, z)
+
+
+def test_mismatched_row_counts(data):
+    states, actions, next_states = data
+    with pytest.raises(InvalidInputError, match="row counts differ.*actions has 119"):
+        discover_structure(states, actions[:-1], next_states, **FAST)
+    with pytest.raises(InvalidInputError, match="row counts differ.*y has 40"):
+        kci_test(states[:, 0], states[:40, 1])
+
+
+def test_next_states_width_must_match(data):
+    states, actions, next_states = data
+    with pytest.raises(InvalidInputError, match=r"next_states must have one column per state dimension \(2"):
+        discover_structure(states, actions, next_states[:, :1], **FAST)
+
+
+@pytest.mark.parametrize("array, shape", [("states", ()), ("next_states", (120, 2, 1)), ("actions", (120, 1, 1, 1))])
+def test_wrong_dimensionality(data, array, shape):
+    arrays = dict(zip(["states", "actions", "next_states"], data))
+    arrays[array] = np.zeros(shape) if shape else np.float64(1.0)
+    with pytest.raises(InvalidInputError, match=rf"{array} must be 2-D .* got a {len(shape)}-d array"):
+        discover_structure(**arrays, **FAST)
+
+
+@pytest.mark.parametrize("bad", [np.array([["a", "b"]] * 120), np.zeros((120, 2), dtype=complex), None, "abc"])
+def test_non_numeric_dtypes(data, bad):
+    states, actions, next_states = data
+    with pytest.raises(TypeError, match="states"):
+        discover_structure(bad, actions, next_states, **FAST)
+
+
+def test_object_arrays_are_rejected():
+    with pytest.raises(TypeError, match="x must hold numbers"):
+        kci_test(np.array([object()] * 20), np.zeros(20))
+
+
+def test_too_few_rows(data):
+    states, actions, next_states = data
+    with pytest.raises(InvalidInputError, match=r"at least \d+ rows.*got 3"):
+        discover_structure(states[:3], actions[:3], next_states[:3], **FAST)
+    with pytest.raises(InvalidInputError, match=r"at least \d+ rows.*got 2"):
+        kci_test([1.0, 2.0], [3.0, 1.0])
+
+
+def test_too_large_says_so_and_suggests_max_samples():
+    # 60000 rows with max_samples above them would need several 60000 x 60000 matrices (~29 GB each).
+    n = 60_000
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(n, 2))
+    with pytest.raises(TooLargeError, match="max_samples"):
+        discover_structure(states, None, states, max_samples=n, **FAST)
+    with pytest.raises(TooLargeError, match="memory"):
+        kci_test(states[:, 0], states[:, 1], kernel_width="empirical")
+
+
+@pytest.mark.parametrize(
+    "option, value, error",
+    [
+        ("test", "pearson", InvalidOptionError),
+        ("rule", "markov", InvalidOptionError),
+        ("target", "previous", InvalidOptionError),
+        ("kernel_width", "silverman", InvalidOptionError),
+        ("kernel_width", -1.0, InvalidOptionError),
+        ("kernel_width", float("nan"), InvalidOptionError),
+        ("kernel_width", [1.0], TypeError),
+        ("threshold", "bonferroni", InvalidOptionError),
+        ("max_samples", 0, InvalidOptionError),
+        ("max_samples", 100.5, TypeError),
+        ("repeats", 0, InvalidOptionError),
+        ("seed", -1, InvalidOptionError),
+        ("n_jobs", 0, InvalidOptionError),
+        ("n_jobs", "2", TypeError),
+        ("names", ["a", "b"], InvalidOptionError),
+        ("progress", "yes", TypeError),
+    ],
+)
+def test_invalid_discover_options_are_rejected_by_name(data, option, value, error):
+    kwargs = {**FAST, option: value}
+    with pytest.raises(error, match=option):
+        discover_structure(*data, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "option, value, error",
+    [
+        ("null", "bootstrap", InvalidOptionError),
+        ("epsilon", 0.0, InvalidOptionError),
+        ("null_samples", 0, InvalidOptionError),
+        ("seed", 2**64, InvalidOptionError),
+        ("kernel_width", True, TypeError),
+    ],
+)
+def test_invalid_kci_options_are_rejected_by_name(option, value, error):
+    rng = np.random.default_rng(1)
+    with pytest.raises(error, match=option):
+        kci_test(rng.normal(size=30), rng.normal(size=30), **{option: value})
+
+
+def test_non_contiguous_float32_and_int_arrays_are_accepted():
+    rng = np.random.default_rng(2)
+    wide = rng.normal(size=(80, 6))
+    x = wide[:, ::3]  # strided view, 2 columns
+    y = wide[:, 1] ** 2 + 0.1 * wide[:, 0]
+    z = np.asfortranarray(wide[:, 4:])
+    reference = kci_test(np.ascontiguousarray(x), y, np.ascontiguousarray(z), kernel_width="empirical")
+    strided = kci_test(x, y, z, kernel_width="empirical")
+    assert strided.pvalue == reference.pvalue and strided.statistic == reference.statistic
+    as_float32 = kci_test(x.astype(np.float32), y.astype(np.float32), z.astype(np.float32), kernel_width="empirical")
+    assert as_float32.pvalue == pytest.approx(reference.pvalue, abs=1e-4)
+    ints = rng.integers(0, 5, size=(80, 2))
+    from_int = kci_test(ints[:, 0], ints[:, 1], kernel_width="empirical")
+    from_float = kci_test(ints[:, 0].astype(float), ints[:, 1].astype(float), kernel_width="empirical")
+    assert from_int == from_float
+    # nested lists work too
+    assert kci_test(ints[:, 0].tolist(), ints[:, 1].tolist(), kernel_width="empirical") == from_float
+
+
+def test_the_binding_reads_any_strides():
+    base = np.arange(60, dtype=np.float64).reshape(6, 10)
+    for view in (base, base[:, ::2], base[::2, 1:7], base.T, np.asfortranarray(base)):
+        rows, cols, checksum = focus_rs._core._matrix_checksum(view)
+        expected = float(np.sum(view * (np.arange(view.size).reshape(view.shape) + 1.0)))
+        assert (rows, cols) == view.shape and checksum == expected
+
+
+def test_constant_columns_give_defined_results(data):
+    states, actions, next_states = data
+    constant = np.full(120, 3.0)
+    result = kci_test(constant, states[:, 0], kernel_width="empirical")
+    assert (result.pvalue, result.statistic) == (1.0, 0.0)
+    conditional = kci_test(states[:, 0], constant, states[:, 1:], kernel_width="empirical")
+    assert conditional.pvalue == 1.0
+    # A constant action (e.g. a logged default) and a constant next-state column: no NaN anywhere,
+    # no edge into the constant target, no edge out of the constant input.
+    frozen_next = next_states.copy()
+    frozen_next[:, 1] = 7.0
+    structure = discover_structure(states, np.full((120, 1), 0.5), frozen_next, **FAST)
+    assert np.all(np.isfinite(structure.pvalues))
+    np.testing.assert_array_equal(structure.pvalues[:, 1], 1.0)
+    np.testing.assert_array_equal(structure.pvalues[2, :], 1.0)
+    assert not structure.mask[:, 1].any() and not structure.mask[2, :].any()
+
+
+def test_zero_action_columns(data):
+    states, _, next_states = data
+    with_empty = discover_structure(states, np.zeros((120, 0)), next_states, **FAST)
+    with_none = discover_structure(states, None, next_states, **FAST)
+    assert with_empty.shape == (2, 2) and with_empty.n_actions == 0
+    np.testing.assert_array_equal(with_empty.pvalues, with_none.pvalues)
+
+
+def test_empty_z_is_the_unconditional_test_and_numpy_scalars_are_accepted():
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=(2, 60))
+    plain = kci_test(x, y, kernel_width="empirical")
+    assert kci_test(x, y, np.zeros((60, 0)), kernel_width="empirical") == plain
+    assert kci_test(x, y, kernel_width="empirical", seed=np.uint64(0), epsilon=np.float32(1e-3)) == plain
+    with pytest.raises(InvalidInputError, match="row counts differ.*z has 59"):
+        kci_test(x, y, np.zeros((59, 0)))

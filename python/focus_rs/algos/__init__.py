@@ -1,0 +1,37 @@
+"""Offline model-based RL: MOPO and FOCUS (MOPO with a causal world model).
+
+`train(algo="focus" | "mopo", dataset=..., seed=..., **config)` runs the whole pipeline; see
+`focus_rs.algos.pipeline` for the run directory it writes.
+"""
+
+from focus_rs.algos.mopo import MOPOConfig, MOPOTrainer, penalized_reward
+from focus_rs.algos.pipeline import (
+    DATASET_DEFAULTS,
+    StructureSettings,
+    TrainConfig,
+    TrainResult,
+    build_config,
+    config_from_dict,
+    mask_accuracy,
+    normalized,
+    preset_values,
+    run_pipeline,
+    train,
+)
+
+__all__ = [
+    "DATASET_DEFAULTS",
+    "MOPOConfig",
+    "MOPOTrainer",
+    "StructureSettings",
+    "TrainConfig",
+    "TrainResult",
+    "build_config",
+    "config_from_dict",
+    "mask_accuracy",
+    "normalized",
+    "penalized_reward",
+    "preset_values",
+    "run_pipeline",
+    "train",
+]

@@ -1,0 +1,9 @@
+"""World models: probabilistic ensembles over (delta state, reward), plain and causal (masked).
+
+`EnsembleDynamics(obs_dim, act_dim, config, mask=None)` is the plain MOPO ensemble; with a causal
+mask (n_s + n_a, n_s) it is the paper's causal structure network, batched.
+"""
+
+from focus_rs.world_models.ensemble import EnsembleDynamics, FitReport, Prediction, WorldModelConfig, ones_mask
+
+__all__ = ["EnsembleDynamics", "FitReport", "Prediction", "WorldModelConfig", "ones_mask"]

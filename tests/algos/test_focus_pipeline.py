@@ -1,0 +1,145 @@
+"""End to end: FOCUS beats the random policy on the car; run directory; resume after kill -9; configs."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import focus_rs
+from focus_rs.algos import build_config, config_from_dict, preset_values
+from focus_rs.commands.demo import random_policy_returns
+from focus_rs.data import make_dataset, save_dataset
+from focus_rs.utils.checkpoint import CheckpointError
+
+# Small but trained to convergence-ish: ~1500 Adam steps (fewer leave the variance near its bound).
+SMALL_MODEL = {"per_output_hidden_dim": 32, "max_epochs": 80}
+
+
+@pytest.fixture(scope="module")
+def car_random():
+    return make_dataset("car", "random", size=6000, seed=0)
+
+
+def test_focus_end_to_end_beats_random_policy(car_random, tmp_path):
+    result = focus_rs.train(
+        algo="focus",
+        dataset=car_random,
+        seed=0,
+        out=str(tmp_path / "run"),
+        progress=False,
+        structure={"max_samples": 800},
+        world_model=SMALL_MODEL,
+        mopo={"epochs": 3, "steps_per_epoch": 800, "rollout_batch_size": 1000, "eval_episodes": 10},
+    )
+    random_returns = random_policy_returns("car", 10, seed=0)
+    # Measured (seeds 0 and 1): the random policy scores about -230 to -280, FOCUS about -55 after
+    # 3 x 800 steps on this budget (and near the expert's +119 with a longer one).
+    assert result.final_return_mean > random_returns.mean() + 100, (result.final_return_mean, random_returns.mean())
+    assert result.mask_accuracy is not None and result.mask_accuracy > 0.75
+    run = Path(result.run_dir)
+    for name in ("config.json", "mask.json", "structure.json", "structure.png", "metrics.csv", "policy.pt",
+                 "learning_curve.png", "result.json", "world_model/model.json", "checkpoints/last.pt"):
+        assert (run / name).is_file(), name
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
+    assert {"eval_return_mean", "eval_normalized_mean", "rollout_penalty_mean"} <= set(rows[0])
+    # The saved policy evaluates the same through `focus-rs eval`.
+    out = subprocess.run([sys.executable, "-m", "focus_rs.cli", "eval", str(run), "--episodes", "3", "--json"],
+                         capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout)["episodes"] == 3
+
+
+def _write_small_toml(path: Path, dataset: Path) -> None:
+    path.write_text(
+        f'dataset = "{dataset}"\nalgo = "mopo"\nprogress = false\n'
+        "[world_model]\nper_output_hidden_dim = 8\nhidden_dims = [16, 16, 16, 16]\nmax_epochs = 2\n"
+        "[mopo]\nepochs = 4\nsteps_per_epoch = 150\nrollout_freq = 100\nrollout_batch_size = 300\neval_episodes = 2\n"
+        "[sac]\nhidden_sizes = [32, 32]\n"
+    )
+
+
+def test_resume_after_sigkill(car_random, tmp_path):
+    data_path = tmp_path / "car.npz"
+    save_dataset(car_random.select(np.arange(3000)), data_path)
+    toml = tmp_path / "small.toml"
+    _write_small_toml(toml, data_path)
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "focus_rs.cli", "train", "--config", str(toml), "--seed", "1", "--out", str(run)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ckpt = run / "checkpoints" / "last.pt"
+    deadline = time.time() + 240
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert ckpt.exists(), proc.stderr.read().decode() if proc.poll() is not None else "no checkpoint in time"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    before = list(csv.DictReader((run / "metrics.csv").open()))
+    assert 1 <= len(before) < 4 and not (run / "result.json").exists()
+
+    # Starting again without --resume refuses to overwrite the run.
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert again.returncode != 0 and "--resume" in again.stderr
+
+    done = subprocess.run(cmd + ["--resume"], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    after = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in after] == [1, 2, 3, 4]
+    # Epochs finished before the kill are kept as they were.
+    assert after[: len(before)] == before
+    assert json.loads((run / "result.json").read_text())["algo"] == "mopo"
+
+    # A resume with another option is refused, naming the option.
+    other = subprocess.run(cmd + ["--resume", "--algo", "focus"], env=env, capture_output=True, text=True)
+    assert other.returncode != 0 and "algo" in other.stderr
+
+    # A corrupted checkpoint gives a clear error.
+    ckpt.write_bytes(ckpt.read_bytes()[:100])
+    broken = subprocess.run(cmd + ["--resume"], env=env, capture_output=True, text=True)
+    assert broken.returncode != 0 and "corrupted" in broken.stderr
+
+
+def test_corrupted_checkpoint_error_in_process(car_random, tmp_path):
+    from focus_rs.algos.pipeline import run_pipeline
+
+    config = build_config("cpu", {"algo": "mopo", "out": str(tmp_path / "r"), "progress": False,
+                                  "world_model": {"per_output_hidden_dim": 8, "max_epochs": 1},
+                                  "mopo": {"epochs": 1, "steps_per_epoch": 5, "rollout_batch_size": 50, "eval_episodes": 1}})
+    run_pipeline(config, dataset_obj=car_random.select(np.arange(500)))
+    (tmp_path / "r" / "checkpoints" / "last.pt").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="corrupted"):
+        run_pipeline(config, dataset_obj=car_random.select(np.arange(500)), resume=True)
+
+
+def test_config_presets_and_errors(tmp_path):
+    cpu = build_config("cpu")
+    paper = build_config("paper")
+    assert cpu.mopo.epochs < paper.mopo.epochs and paper.world_model.per_output_hidden_dim == 200
+    assert preset_values("cpu")["preset"] == "cpu"
+    custom = build_config("cpu", {"mopo": {"epochs": 2}, "sac": {"hidden_sizes": [8]}})
+    assert custom.mopo.epochs == 2 and custom.mopo.rollout_batch_size == cpu.mopo.rollout_batch_size
+    with pytest.raises(ValueError, match="unknown mopo option"):
+        build_config("cpu", {"mopo": {"epoch": 2}})
+    with pytest.raises(ValueError, match="unknown train option"):
+        config_from_dict({"algorithm": "focus"})
+    with pytest.raises(ValueError, match="unknown sac option"):
+        build_config("cpu", {"sac": {"lr": 1.0}})
+    with pytest.raises(ValueError, match="algo must be one of"):
+        build_config("cpu", {"algo": "cql"})
+    with pytest.raises(ValueError, match="preset must be one of"):
+        build_config("gpu")
+    with pytest.raises(ValueError, match="needs world_model_architecture 'per_output'"):
+        build_config("cpu", {"algo": "focus", "world_model_architecture": "shared"})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mopo\nepochs = 1")
+    out = subprocess.run([sys.executable, "-m", "focus_rs.cli", "train", "--config", str(bad), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True)
+    assert out.returncode != 0 and "not valid TOML" in out.stderr

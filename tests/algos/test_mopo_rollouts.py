@@ -1,0 +1,108 @@
+"""MOPO rollouts: the uncertainty penalty, the env's termination rule, the mixed batches."""
+
+import numpy as np
+import pytest
+
+from focus_rs.algos import MOPOConfig, MOPOTrainer, penalized_reward
+from focus_rs.envs import termination_fn
+from focus_rs.policies import ReplayBuffer, SACAgent, SACConfig
+from focus_rs.world_models import Prediction
+
+OBS_DIM, ACT_DIM = 6, 1
+
+
+def test_penalized_reward_is_reward_minus_lambda_times_max_member_std_norm():
+    reward = np.array([1.0, 2.0])
+    std = np.array(
+        [
+            [[3.0, 4.0], [0.0, 1.0]],  # member 0: norms 5, 1
+            [[0.0, 0.0], [6.0, 8.0]],  # member 1: norms 0, 10
+        ]
+    )
+    np.testing.assert_allclose(penalized_reward(reward, std, 0.5), [1.0 - 2.5, 2.0 - 5.0])
+    np.testing.assert_allclose(penalized_reward(reward, std, 0.0), reward)
+    with pytest.raises(ValueError, match="member_std must be"):
+        penalized_reward(reward, std[:, :1], 1.0)
+
+
+class ScriptedModel:
+    """A stand-in world model: moves p by +1 per step, so starts near the goal arrive; fixed std."""
+
+    def __init__(self, std=0.1):
+        self.std = std
+        import torch
+
+        self.sample_generator = torch.Generator().manual_seed(0)
+
+    def predict(self, obs, act):
+        nxt = obs.copy()
+        nxt[:, 4:6] += 1.0
+        reward = np.full(len(obs), 2.0, dtype=np.float32)
+        member_std = np.full((3, len(obs), OBS_DIM + 1), self.std, dtype=np.float32)
+        penalty = np.linalg.norm(member_std, axis=2).max(axis=0)
+        return Prediction(nxt, reward, nxt, reward, member_std, penalty)
+
+
+def make_trainer(starts, horizon=3, penalty=2.0):
+    agent = SACAgent(OBS_DIM, ACT_DIM, -1.0, 1.0, SACConfig(hidden_sizes=(16, 16)), seed=0)
+    real = ReplayBuffer(OBS_DIM, ACT_DIM, len(starts), seed=0)
+    n = len(starts)
+    real.add_batch(starts, np.zeros((n, 1)), np.zeros(n), starts, np.zeros(n))
+    config = MOPOConfig(rollout_batch_size=1000, rollout_horizon=horizon, penalty_coef=penalty, batch_size=32, real_ratio=0.25)
+    return MOPOTrainer(agent, ScriptedModel(), real, termination_fn("car"), config, seed=0)
+
+
+def test_rollout_stops_terminated_branches_and_penalises_reward():
+    starts = np.zeros((2, OBS_DIM), dtype=np.float32)
+    starts[0, 4:6] = (4.0, 4.0)  # one step: (5, 5), dist 1.41; two steps: (6, 6) -> arrival
+    starts[1, 4:6] = (-10.0, -10.0)  # never arrives within 3 steps
+    trainer = make_trainer(starts)
+    trainer.rollout_batch = 2
+
+    class InOrder:  # draw the two start states in a known order
+        def integers(self, low, high, size):
+            return np.arange(size)
+
+    trainer.rng = InOrder()
+    stats = trainer.rollout()
+    data = trainer.model_buffer.ordered_arrays()
+    # Start 0 runs 2 steps (terminates on arrival), start 1 runs all 3: 5 transitions.
+    assert stats["rollout_transitions"] == 5 and len(trainer.model_buffer) == 5
+    assert stats["rollout_terminated"] == 1
+    assert data["terminals"].sum() == 1
+    arrived = data["next_observations"][data["terminals"] == 1][0]
+    np.testing.assert_allclose(arrived[4:6], (6.0, 6.0))
+    assert np.all(termination_fn("car")(None, None, data["next_observations"]) == (data["terminals"] == 1))
+    # Reward 2 minus lambda (2) times the std norm sqrt(7) * 0.1.
+    np.testing.assert_allclose(data["rewards"], 2.0 - 2.0 * np.sqrt(7) * 0.1, rtol=1e-5)
+
+
+def test_training_steps_mix_real_and_model_data_and_roll_out_on_schedule():
+    rng = np.random.default_rng(0)
+    starts = rng.normal(size=(64, OBS_DIM)).astype(np.float32)
+    trainer = make_trainer(starts, horizon=2, penalty=0.0)
+    trainer.config.rollout_freq = 5
+    rounds = []
+    original = trainer.rollout
+    trainer.rollout = lambda: rounds.append(trainer.num_steps) or original()
+    batch = None
+    for _ in range(12):
+        trainer.train_steps(1)
+    assert rounds == [0, 5, 10]
+    batch = trainer._mixed_batch()
+    assert batch["observations"].shape == (32, OBS_DIM)
+    assert trainer.agent.num_updates == 12
+    # 8 of 32 rows are real (ratio 0.25): their rewards are the dataset's zeros; model rows carry 2.
+    rewards = batch["rewards"].numpy()
+    assert np.sum(rewards == 0.0) == 8 and np.sum(rewards == 2.0) == 24
+
+
+def test_mopo_config_validation():
+    with pytest.raises(ValueError, match="mopo.real_ratio"):
+        MOPOConfig(real_ratio=1.5)
+    with pytest.raises(ValueError, match="mopo.rollout_horizon"):
+        MOPOConfig(rollout_horizon=0)
+    with pytest.raises(ValueError, match="unknown mopo option"):
+        MOPOConfig.from_dict({"horizon": 3})
+    with pytest.raises(ValueError, match="resolved"):
+        make_trainer(np.zeros((4, OBS_DIM), np.float32), horizon=None)

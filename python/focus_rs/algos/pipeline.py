@@ -131,7 +131,8 @@ def preset_values(preset: str) -> dict[str, Any]:
         return {
             "preset": "cpu",
             "structure": {"max_samples": 1000},
-            "world_model": {"per_output_hidden_dim": 48, "max_epochs": 60, "max_train_seconds": 420.0},
+            # Epoch-bounded, never time-bounded: a wall-clock cap would make the model depend on machine load.
+            "world_model": {"per_output_hidden_dim": 48, "max_epochs": 30},
             "mopo": {"epochs": 30, "steps_per_epoch": 1000, "rollout_batch_size": 5000},
         }
     raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")

@@ -30,7 +30,8 @@ class DemoConfig:
         structure_samples: transitions the KCI sweep runs on.
         per_output_hidden_dim: hidden width of each per-output network of the world models.
         model_max_epochs: cap on world-model training epochs.
-        model_max_seconds: cap on world-model training time (each of the two models).
+        model_max_seconds: optional cap on world-model training time (None: epochs only, so the
+            result does not depend on machine load).
         epochs: MOPO epochs (one evaluation each).
         steps_per_epoch: SAC gradient steps per epoch.
         rollout_batch_size: model rollout starts per round.
@@ -45,7 +46,7 @@ class DemoConfig:
     structure_samples: int = 1000
     per_output_hidden_dim: int = 48
     model_max_epochs: int = 30
-    model_max_seconds: float = 90.0
+    model_max_seconds: float | None = None
     epochs: int = 5
     steps_per_epoch: int = 1000
     rollout_batch_size: int = 2000

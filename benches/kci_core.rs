@@ -5,7 +5,10 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use faer::Mat;
 use focus_rs::kernel::{center_in_place, gaussian_kernel};
-use focus_rs::{discover, kci_test, CiTest, DiscoverOptions, KciOptions, NullDistribution, ThresholdRule, WidthRule};
+use focus_rs::{
+    discover, kci_test, CiTest, DiscoverOptions, KciOptions, NullDistribution, ThresholdRule,
+    WidthRule,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
@@ -18,14 +21,22 @@ fn uniform(n: usize, d: usize, seed: u64) -> Mat<f64> {
 }
 
 fn reference() -> KciOptions {
-    KciOptions { width: WidthRule::Empirical, null: NullDistribution::Gamma, epsilon: 1e-3, seed: 0, exact_reference: false }
+    KciOptions {
+        width: WidthRule::Empirical,
+        null: NullDistribution::Gamma,
+        epsilon: 1e-3,
+        seed: 0,
+        exact_reference: false,
+    }
 }
 
 /// A 6-state, 1-action nonlinear chain: s'_c <- s_c and s_{c-1} (a for c = 0); 7 inputs x 6 outputs.
 pub fn toy_system(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let s = Mat::from_fn(n, 6, |_, _| rng.random::<f64>() * 2.0 - 1.0);
-    let a = Mat::from_fn(n, 1, |r, _| (s[(r, 0)] + 0.5 * (rng.random::<f64>() - 0.5)).tanh());
+    let a = Mat::from_fn(n, 1, |r, _| {
+        (s[(r, 0)] + 0.5 * (rng.random::<f64>() - 0.5)).tanh()
+    });
     let next = Mat::from_fn(n, 6, |r, c| {
         let noise = 0.1 * (rng.random::<f64>() - 0.5);
         let prev = if c == 0 { a[(r, 0)] } else { s[(r, c - 1)] };
@@ -36,7 +47,9 @@ pub fn toy_system(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
 
 fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("kernels");
-    g.sample_size(10).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500));
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_millis(500));
     for &n in &[1000usize, 2000] {
         let x = uniform(n, 7, 1);
         g.bench_with_input(BenchmarkId::new("gaussian_centred_d7", n), &n, |b, _| {
@@ -50,19 +63,25 @@ fn benches(c: &mut Criterion) {
     g.finish();
 
     let mut g = c.benchmark_group("conditional_test_dz6");
-    g.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_millis(500));
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(5))
+        .warm_up_time(Duration::from_millis(500));
     for &n in &[500usize, 1000, 2000] {
         let z = uniform(n, 6, 2);
         let x = Mat::from_fn(n, 1, |r, _| (z[(r, 0)] + z[(r, 1)]).sin());
         let y = Mat::from_fn(n, 1, |r, _| (z[(r, 2)] - z[(r, 0)]).cos());
         g.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
-            b.iter(|| black_box(kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &reference()).unwrap()))
+            b.iter(|| {
+                black_box(kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &reference()).unwrap())
+            })
         });
     }
     g.finish();
 
     let mut g = c.benchmark_group("temporal_sweep_7x6");
-    g.sample_size(10).measurement_time(Duration::from_secs(20)).warm_up_time(Duration::from_millis(500));
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(20))
+        .warm_up_time(Duration::from_millis(500));
     let mut sizes = vec![2000usize];
     if std::env::var("FOCUS_BENCH_N5000").is_ok() {
         sizes.push(5000);
@@ -78,7 +97,19 @@ fn benches(c: &mut Criterion) {
         };
         let cancel = AtomicBool::new(false);
         g.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
-            b.iter(|| black_box(discover(s.as_ref(), a.as_ref(), next.as_ref(), &opts, &cancel, &|_, _| {}).unwrap()))
+            b.iter(|| {
+                black_box(
+                    discover(
+                        s.as_ref(),
+                        a.as_ref(),
+                        next.as_ref(),
+                        &opts,
+                        &cancel,
+                        &|_, _| {},
+                    )
+                    .unwrap(),
+                )
+            })
         });
     }
     g.finish();

@@ -155,7 +155,9 @@ pub(crate) fn check_memory_with(n: usize, matrices: usize, available: u64) -> Re
 pub(crate) fn derive_seed(seed: u64, a: u64, b: u64, c: u64) -> u64 {
     let mut x = seed;
     for v in [a, b, c] {
-        x = x.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_add(v.wrapping_mul(0xD1B5_4A32_D192_ED03));
+        x = x
+            .wrapping_add(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(v.wrapping_mul(0xD1B5_4A32_D192_ED03));
         x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         x ^= x >> 31;
@@ -178,10 +180,15 @@ pub fn discover(
     let n_s = states.ncols();
     let n_a = actions.ncols();
     if n_s == 0 {
-        return Err(FocusError::InvalidInput("states must have at least one column".into()));
+        return Err(FocusError::InvalidInput(
+            "states must have at least one column".into(),
+        ));
     }
     if n_a > 0 && actions.nrows() != n {
-        return Err(FocusError::InvalidInput(format!("states has {n} rows but actions has {} rows", actions.nrows())));
+        return Err(FocusError::InvalidInput(format!(
+            "states has {n} rows but actions has {} rows",
+            actions.nrows()
+        )));
     }
     if next_states.nrows() != n {
         return Err(FocusError::InvalidInput(format!(
@@ -200,27 +207,49 @@ pub fn discover(
     kernel::check_finite(next_states, "next_states")?;
     validate(opts)?;
     if n < kci::MIN_ROWS {
-        return Err(FocusError::InvalidInput(format!("states has {n} rows; the sweep needs at least {}", kci::MIN_ROWS)));
+        return Err(FocusError::InvalidInput(format!(
+            "states has {n} rows; the sweep needs at least {}",
+            kci::MIN_ROWS
+        )));
     }
     let n_x = n_s + n_a;
     // X = [states, actions]; Y = next (or delta) targets.
-    let x_all = Mat::from_fn(n, n_x, |r, c| if c < n_s { states[(r, c)] } else { actions[(r, c - n_s)] });
+    let x_all = Mat::from_fn(n, n_x, |r, c| {
+        if c < n_s {
+            states[(r, c)]
+        } else {
+            actions[(r, c - n_s)]
+        }
+    });
     let y_all = Mat::from_fn(n, n_s, |r, c| match opts.target {
         Target::Next => next_states[(r, c)],
         Target::Delta => next_states[(r, c)] - states[(r, c)],
     });
-    let workers = opts.n_jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|v| v.get()).unwrap_or(1));
-    let (runs, m) = if n > opts.max_samples { (opts.repeats, opts.max_samples) } else { (1, n) };
+    let workers = opts.n_jobs.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|v| v.get())
+            .unwrap_or(1)
+    });
+    let (runs, m) = if n > opts.max_samples {
+        (opts.repeats, opts.max_samples)
+    } else {
+        (1, n)
+    };
     // The exact-reference temporal path also caches the n_s full target kernels.
     let cached = match &opts.test {
         CiTest::Kci(k) if k.exact_reference && opts.rule == ConditioningRule::Temporal => n_s,
         _ => 0,
     };
-    check_memory(m, matrices_per_worker(&opts.test) * workers.min(n_x * n_s) + cached)?;
+    check_memory(
+        m,
+        matrices_per_worker(&opts.test) * workers.min(n_x * n_s) + cached,
+    )?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(workers)
         .build()
-        .map_err(|e| FocusError::Numerical(format!("could not start {workers} worker threads: {e}")))?;
+        .map_err(|e| {
+            FocusError::Numerical(format!("could not start {workers} worker threads: {e}"))
+        })?;
     let total = n_x * n_s * runs;
     let done = AtomicUsize::new(0);
     let mut repeat_p = Vec::with_capacity(runs);
@@ -242,7 +271,14 @@ pub fn discover(
             (x_all.clone(), y_all.clone(), ())
         };
         let _ = xraw_for_delta;
-        let ctx = SweepContext { opts, run_seed, cancel, progress, done: &done, total };
+        let ctx = SweepContext {
+            opts,
+            run_seed,
+            cancel,
+            progress,
+            done: &done,
+            total,
+        };
         let results = pool.install(|| sweep(xr.as_ref(), yr.as_ref(), &ctx))?;
         let pv: Vec<f64> = results.iter().map(|r| r.pvalue).collect();
         let st: Vec<f64> = results.iter().map(|r| r.statistic).collect();
@@ -254,8 +290,9 @@ pub fn discover(
     }
     let cells = n_x * n_s;
     let median_of = |rows: &Vec<Vec<f64>>, k: usize| median(rows.iter().map(|r| r[k]).collect());
-    let edge_frequency: Vec<f64> =
-        (0..cells).map(|k| repeat_m.iter().filter(|m| m[k]).count() as f64 / runs as f64).collect();
+    let edge_frequency: Vec<f64> = (0..cells)
+        .map(|k| repeat_m.iter().filter(|m| m[k]).count() as f64 / runs as f64)
+        .collect();
     Ok(Structure {
         n_inputs: n_x,
         n_outputs: n_s,
@@ -296,9 +333,13 @@ fn validate(opts: &DiscoverOptions) -> Result<()> {
         return Err(FocusError::InvalidOption("repeats must be >= 1".into()));
     }
     if opts.n_jobs == Some(0) {
-        return Err(FocusError::InvalidOption("n_jobs must be >= 1 (or None for all cores)".into()));
+        return Err(FocusError::InvalidOption(
+            "n_jobs must be >= 1 (or None for all cores)".into(),
+        ));
     }
-    if opts.subtract_own_state && (opts.rule == ConditioningRule::None || opts.target == Target::Delta) {
+    if opts.subtract_own_state
+        && (opts.rule == ConditioningRule::None || opts.target == Target::Delta)
+    {
         return Err(FocusError::InvalidOption(
             "subtract_own_state needs target 'next' and rule 'temporal' or 'all' (s_j must be conditioned on)".into(),
         ));
@@ -356,7 +397,11 @@ impl Prepared {
 }
 
 /// All n_x * n_s tests on one data matrix (row-major results).
-fn sweep(x: MatRef<'_, f64>, y: MatRef<'_, f64>, ctx: &SweepContext<'_>) -> Result<Vec<TestResult>> {
+fn sweep(
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    ctx: &SweepContext<'_>,
+) -> Result<Vec<TestResult>> {
     let (n_x, n_s) = (x.ncols(), y.ncols());
     let (xs, x_const) = kernel::zscore(x);
     let (ys, y_const) = kernel::zscore(y);
@@ -364,11 +409,19 @@ fn sweep(x: MatRef<'_, f64>, y: MatRef<'_, f64>, ctx: &SweepContext<'_>) -> Resu
         let d = Mat::from_fn(x.nrows(), n_s, |r, c| y[(r, c)] - x[(r, c)]);
         kernel::zscore(d.as_ref())
     });
-    let prep = Prepared { xs, x_const, ys, y_const, ds };
+    let prep = Prepared {
+        xs,
+        x_const,
+        ys,
+        y_const,
+        ds,
+    };
     match (&ctx.opts.test, ctx.opts.rule) {
         (CiTest::Kci(k), ConditioningRule::Temporal) => temporal_kci(&prep, n_x, n_s, k, ctx),
         _ => {
-            let cells: Vec<(usize, usize)> = (0..n_x).flat_map(|i| (0..n_s).map(move |j| (i, j))).collect();
+            let cells: Vec<(usize, usize)> = (0..n_x)
+                .flat_map(|i| (0..n_s).map(move |j| (i, j)))
+                .collect();
             cells
                 .par_iter()
                 .map(|&(i, j)| {
@@ -383,17 +436,43 @@ fn sweep(x: MatRef<'_, f64>, y: MatRef<'_, f64>, ctx: &SweepContext<'_>) -> Resu
 }
 
 /// z-scored conditioning matrix for (i, j) without constant columns.
-fn conditioning_matrix(prep: &Prepared, i: usize, j: usize, n_x: usize, n_s: usize, rule: ConditioningRule) -> Mat<f64> {
+fn conditioning_matrix(
+    prep: &Prepared,
+    i: usize,
+    j: usize,
+    n_x: usize,
+    n_s: usize,
+    rule: ConditioningRule,
+) -> Mat<f64> {
     let (xc, yc) = conditioning_columns(rule, i, j, n_x, n_s);
-    let xc: Vec<usize> = xc.into_iter().filter(|c| !prep.x_const.contains(c)).collect();
+    let xc: Vec<usize> = xc
+        .into_iter()
+        .filter(|c| !prep.x_const.contains(c))
+        .collect();
     // t+1 variables in Z are the plain (or delta) targets of the run.
-    let yc: Vec<usize> = yc.into_iter().filter(|c| !prep.y_const.contains(c)).collect();
+    let yc: Vec<usize> = yc
+        .into_iter()
+        .filter(|c| !prep.y_const.contains(c))
+        .collect();
     let n = prep.xs.nrows();
-    Mat::from_fn(n, xc.len() + yc.len(), |r, c| if c < xc.len() { prep.xs[(r, xc[c])] } else { prep.ys[(r, yc[c - xc.len()])] })
+    Mat::from_fn(n, xc.len() + yc.len(), |r, c| {
+        if c < xc.len() {
+            prep.xs[(r, xc[c])]
+        } else {
+            prep.ys[(r, yc[c - xc.len()])]
+        }
+    })
 }
 
 /// One test of the generic path (rules `all` / `none`, and Fisher-z under any rule).
-fn single_cell(prep: &Prepared, i: usize, j: usize, n_x: usize, n_s: usize, ctx: &SweepContext<'_>) -> Result<TestResult> {
+fn single_cell(
+    prep: &Prepared,
+    i: usize,
+    j: usize,
+    n_x: usize,
+    n_s: usize,
+    ctx: &SweepContext<'_>,
+) -> Result<TestResult> {
     if prep.x_const.contains(&i) {
         return Ok(TestResult::INDEPENDENT);
     }
@@ -418,7 +497,13 @@ fn single_cell(prep: &Prepared, i: usize, j: usize, n_x: usize, n_s: usize, ctx:
 }
 
 /// The shared temporal KCI sweep: R_i, A_i once per i; target kernels once per j.
-fn temporal_kci(prep: &Prepared, n_x: usize, n_s: usize, k: &KciOptions, ctx: &SweepContext<'_>) -> Result<Vec<TestResult>> {
+fn temporal_kci(
+    prep: &Prepared,
+    n_x: usize,
+    n_s: usize,
+    k: &KciOptions,
+    ctx: &SweepContext<'_>,
+) -> Result<Vec<TestResult>> {
     let n = prep.xs.nrows();
     let width = k.width.resolved();
     // Target kernels under the typical d_z (no constant input column), once per target
@@ -453,7 +538,19 @@ fn temporal_kci(prep: &Prepared, n_x: usize, n_s: usize, k: &KciOptions, ctx: &S
         .collect();
     let per_i: Vec<Result<Vec<TestResult>>> = (0..n_x)
         .into_par_iter()
-        .map(|i| temporal_row(prep, i, n_x, n_s, k, &width, &shared_targets, theta_y_shared, ctx))
+        .map(|i| {
+            temporal_row(
+                prep,
+                i,
+                n_x,
+                n_s,
+                k,
+                &width,
+                &shared_targets,
+                theta_y_shared,
+                ctx,
+            )
+        })
         .collect();
     let mut out = Vec::with_capacity(n_x * n_s);
     for row in per_i {
@@ -507,7 +604,9 @@ fn temporal_row(
     let n = zs.nrows();
     if let WidthRule::Gp(g) = width {
         let theta = kernel::empirical_theta_kci(n, zs.ncols());
-        let a = kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false)?.full().into_owned();
+        let a = kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false)?
+            .full()
+            .into_owned();
         for j in 0..n_s {
             ctx.check_cancel()?;
             let (yj, yc) = prep.target(i, j);
@@ -522,7 +621,13 @@ fn temporal_row(
         }
         return Ok(row);
     }
-    let (tx, _, tz) = kci::conditional_thetas(xaug.as_ref(), prep.ys.col(0).as_mat(), zs.as_ref(), width, ctx.run_seed);
+    let (tx, _, tz) = kci::conditional_thetas(
+        xaug.as_ref(),
+        prep.ys.col(0).as_mat(),
+        zs.as_ref(),
+        width,
+        ctx.run_seed,
+    );
     let mut kz = kernel::gaussian_kernel(zs.as_ref(), tz);
     kernel::center_in_place(&mut kz);
     let r = kci::regression_operator(kz, k.epsilon)?;
@@ -539,7 +644,13 @@ fn temporal_row(
             ctx.tick();
             continue;
         }
-        let cached = shared[j].as_ref().and_then(|(plain, delta)| if prep.uses_delta(i, j) { delta.as_ref() } else { Some(plain) });
+        let cached = shared[j].as_ref().and_then(|(plain, delta)| {
+            if prep.uses_delta(i, j) {
+                delta.as_ref()
+            } else {
+                Some(plain)
+            }
+        });
         let b = match (cached, theta_y_shared) {
             // The shared kernel used the typical theta; recompute if this z has another d_z.
             (Some(ky), Some(t)) if t == theta_here => kci::regressed(&r, ky),

@@ -11,7 +11,11 @@ use faer::{Mat, MatRef};
 
 /// Partial-correlation test of the single columns x and y given the columns of z (may be
 /// None or have zero columns).
-pub fn fisher_z_test(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64>>) -> Result<TestResult> {
+pub fn fisher_z_test(
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    z: Option<MatRef<'_, f64>>,
+) -> Result<TestResult> {
     let n = x.nrows();
     if x.ncols() != 1 || y.ncols() != 1 {
         return Err(FocusError::InvalidInput(format!(
@@ -21,7 +25,9 @@ pub fn fisher_z_test(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_
         )));
     }
     if y.nrows() != n || z.is_some_and(|z| z.nrows() != n) {
-        return Err(FocusError::InvalidInput("x, y and z must have the same number of rows".into()));
+        return Err(FocusError::InvalidInput(
+            "x, y and z must have the same number of rows".into(),
+        ));
     }
     kernel::check_finite(x, "x")?;
     kernel::check_finite(y, "y")?;
@@ -45,7 +51,11 @@ pub fn fisher_z_test(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_
 }
 
 /// Fisher-z on z-scored, non-constant columns (z may have zero columns).
-pub(crate) fn fisher_z_zscored(xs: MatRef<'_, f64>, ys: MatRef<'_, f64>, zs: MatRef<'_, f64>) -> Result<TestResult> {
+pub(crate) fn fisher_z_zscored(
+    xs: MatRef<'_, f64>,
+    ys: MatRef<'_, f64>,
+    zs: MatRef<'_, f64>,
+) -> Result<TestResult> {
     let n = xs.nrows();
     let dz = zs.ncols();
     let dof = n as f64 - dz as f64 - 3.0;
@@ -64,22 +74,33 @@ pub(crate) fn fisher_z_zscored(xs: MatRef<'_, f64>, ys: MatRef<'_, f64>, zs: Mat
         }
     };
     // Correlation matrix of z-scored columns: X^T X / (n - 1).
-    let corr = Mat::from_fn(d, d, |a, b| (0..n).map(|r| col(a, r) * col(b, r)).sum::<f64>() / (n as f64 - 1.0));
+    let corr = Mat::from_fn(d, d, |a, b| {
+        (0..n).map(|r| col(a, r) * col(b, r)).sum::<f64>() / (n as f64 - 1.0)
+    });
     // Pseudo-inverse by eigendecomposition (cut-off as numpy's pinv: 1e-15 of the largest).
     let (vals, vecs) = linalg::symmetric_eigen(corr.as_ref(), true, "the correlation matrix")?;
     let v = vecs.expect("vectors requested");
     let max = vals.iter().cloned().fold(0.0, f64::max);
     let inv = |a: usize, b: usize| -> f64 {
-        (0..d).filter(|&k| vals[k] > 1e-15 * max).map(|k| v[(a, k)] * v[(b, k)] / vals[k]).sum()
+        (0..d)
+            .filter(|&k| vals[k] > 1e-15 * max)
+            .map(|k| v[(a, k)] * v[(b, k)] / vals[k])
+            .sum()
     };
     let (i00, i11, i01) = (inv(0, 0), inv(1, 1), inv(0, 1));
     let r = (-i01 / (i00 * i11).sqrt()).clamp(-1.0, 1.0);
     if r.abs() >= 1.0 - 1e-15 {
-        return Ok(TestResult { statistic: f64::INFINITY, pvalue: 0.0 });
+        return Ok(TestResult {
+            statistic: f64::INFINITY,
+            pvalue: 0.0,
+        });
     }
     let stat = dof.sqrt() * r.atanh().abs();
     let pvalue = statrs::function::erf::erfc(stat / std::f64::consts::SQRT_2);
-    Ok(TestResult { statistic: stat, pvalue })
+    Ok(TestResult {
+        statistic: stat,
+        pvalue,
+    })
 }
 
 #[cfg(test)]
@@ -90,7 +111,9 @@ mod tests {
     fn matches_closed_form_without_z() {
         let n = 50;
         let x = Mat::from_fn(n, 1, |r, _| ((r * 7) % 13) as f64);
-        let y = Mat::from_fn(n, 1, |r, _| ((r * 7) % 13) as f64 * 0.3 + ((r * 5) % 11) as f64);
+        let y = Mat::from_fn(n, 1, |r, _| {
+            ((r * 7) % 13) as f64 * 0.3 + ((r * 5) % 11) as f64
+        });
         let res = fisher_z_test(x.as_ref(), y.as_ref(), None).unwrap();
         let (mx, my) = (
             (0..n).map(|r| x[(r, 0)]).sum::<f64>() / n as f64,
@@ -120,6 +143,9 @@ mod tests {
         let given = fisher_z_test(x.as_ref(), y.as_ref(), Some(z.as_ref())).unwrap();
         assert!(given.pvalue > 0.01, "{given:?}");
         let c = Mat::from_fn(n, 1, |_, _| 2.0);
-        assert_eq!(fisher_z_test(c.as_ref(), y.as_ref(), None).unwrap(), TestResult::INDEPENDENT);
+        assert_eq!(
+            fisher_z_test(c.as_ref(), y.as_ref(), None).unwrap(),
+            TestResult::INDEPENDENT
+        );
     }
 }

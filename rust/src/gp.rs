@@ -35,7 +35,11 @@ pub struct GpOptions {
 
 impl Default for GpOptions {
     fn default() -> Self {
-        Self { max_fit_samples: 400, max_iter: 100, seed: 0 }
+        Self {
+            max_fit_samples: 400,
+            max_iter: 100,
+            seed: 0,
+        }
     }
 }
 
@@ -62,13 +66,19 @@ impl GpHyper {
         }
         let ok = |v: f64| v.is_finite() && v > 0.0;
         if !self.lengthscales.iter().all(|&l| ok(l)) {
-            return Err(FocusError::InvalidInput("GpHyper.lengthscales must be finite and > 0".into()));
+            return Err(FocusError::InvalidInput(
+                "GpHyper.lengthscales must be finite and > 0".into(),
+            ));
         }
         if !ok(self.signal_variance) {
-            return Err(FocusError::InvalidInput("GpHyper.signal_variance must be finite and > 0".into()));
+            return Err(FocusError::InvalidInput(
+                "GpHyper.signal_variance must be finite and > 0".into(),
+            ));
         }
         if !(self.noise_variance.is_finite() && self.noise_variance >= 0.0) {
-            return Err(FocusError::InvalidInput("GpHyper.noise_variance must be finite and >= 0".into()));
+            return Err(FocusError::InvalidInput(
+                "GpHyper.noise_variance must be finite and >= 0".into(),
+            ));
         }
         Ok(())
     }
@@ -90,10 +100,16 @@ const LBFGS_MEMORY: usize = 8;
 /// fit (the bounds apply to that scale); the returned signal and noise variances are scaled
 /// back to the units of `targets`. Rows used: a ChaCha8 subsample of `max_fit_samples` rows
 /// (seeded by `opts.seed`, sorted) when n is larger, else all rows.
-pub fn fit_gp_hyper(z: MatRef<'_, f64>, targets: MatRef<'_, f64>, opts: &GpOptions) -> Result<GpHyper> {
+pub fn fit_gp_hyper(
+    z: MatRef<'_, f64>,
+    targets: MatRef<'_, f64>,
+    opts: &GpOptions,
+) -> Result<GpHyper> {
     let (n, d_z) = (z.nrows(), z.ncols());
     if d_z == 0 {
-        return Err(FocusError::InvalidInput("z must have at least one column for the GP fit".into()));
+        return Err(FocusError::InvalidInput(
+            "z must have at least one column for the GP fit".into(),
+        ));
     }
     if targets.nrows() != n {
         return Err(FocusError::InvalidInput(format!(
@@ -102,10 +118,14 @@ pub fn fit_gp_hyper(z: MatRef<'_, f64>, targets: MatRef<'_, f64>, opts: &GpOptio
         )));
     }
     if targets.ncols() == 0 {
-        return Err(FocusError::InvalidInput("targets must have at least one column for the GP fit".into()));
+        return Err(FocusError::InvalidInput(
+            "targets must have at least one column for the GP fit".into(),
+        ));
     }
     if n < 3 {
-        return Err(FocusError::InvalidInput(format!("the GP fit needs at least 3 rows, got {n}")));
+        return Err(FocusError::InvalidInput(format!(
+            "the GP fit needs at least 3 rows, got {n}"
+        )));
     }
     if opts.max_fit_samples < 3 {
         return Err(FocusError::InvalidOption(format!(
@@ -177,7 +197,11 @@ pub fn fit_gp_hyper(z: MatRef<'_, f64>, targets: MatRef<'_, f64>, opts: &GpOptio
 /// hyperparameters that did not come from [`fit_gp_hyper`] on the same z.
 pub fn ard_kernel(z: MatRef<'_, f64>, hyper: &GpHyper) -> Mat<f64> {
     let (n, d_z) = (z.nrows(), z.ncols());
-    assert_eq!(hyper.lengthscales.len(), d_z, "one length scale per column of z");
+    assert_eq!(
+        hyper.lengthscales.len(),
+        d_z,
+        "one length scale per column of z"
+    );
     // Scale the columns once, then a plain squared-distance kernel.
     let inv: Vec<f64> = hyper.lengthscales.iter().map(|l| 1.0 / l).collect();
     let zs = Mat::from_fn(n, d_z, |i, k| z[(i, k)] * inv[k]);
@@ -202,7 +226,11 @@ pub fn ard_kernel(z: MatRef<'_, f64>, hyper: &GpHyper) -> Mat<f64> {
 /// under `hyper` on inputs `z`, and its gradient with respect to
 /// (log l_1 .. log l_dz, log signal_variance, log noise_variance). Exposed for tests and
 /// diagnostics; `fit_gp_hyper` minimises the same function.
-pub fn gp_nll_and_grad(z: MatRef<'_, f64>, targets: MatRef<'_, f64>, hyper: &GpHyper) -> Result<(f64, Vec<f64>)> {
+pub fn gp_nll_and_grad(
+    z: MatRef<'_, f64>,
+    targets: MatRef<'_, f64>,
+    hyper: &GpHyper,
+) -> Result<(f64, Vec<f64>)> {
     hyper.validate(z.ncols())?;
     if targets.nrows() != z.nrows() {
         return Err(FocusError::InvalidInput(format!(
@@ -325,7 +353,11 @@ fn nll_and_grad(sq: &SqDiffs, y: MatRef<'_, f64>, theta: &[f64]) -> Option<(f64,
             l[(i, j)] = signal * e[packed(i, j)];
         }
     }
-    let mut mem = MemBuffer::new(llt::factor::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default()));
+    let mut mem = MemBuffer::new(llt::factor::cholesky_in_place_scratch::<f64>(
+        n,
+        Par::Seq,
+        Default::default(),
+    ));
     llt::factor::cholesky_in_place(
         l.as_mut(),
         Default::default(),
@@ -348,9 +380,14 @@ fn nll_and_grad(sq: &SqDiffs, y: MatRef<'_, f64>, theta: &[f64]) -> Option<(f64,
         logdet += 2.0 * v.ln();
     }
     let mut alpha = y.to_owned();
-    llt::solve::solve_in_place(l.as_ref(), alpha.as_mut(), Par::Seq, MemStack::new(&mut MemBuffer::new(
-        llt::solve::solve_in_place_scratch::<f64>(n, d, Par::Seq),
-    )));
+    llt::solve::solve_in_place(
+        l.as_ref(),
+        alpha.as_mut(),
+        Par::Seq,
+        MemStack::new(&mut MemBuffer::new(
+            llt::solve::solve_in_place_scratch::<f64>(n, d, Par::Seq),
+        )),
+    );
     let mut fit = 0.0;
     for c in 0..d {
         for i in 0..n {
@@ -358,7 +395,10 @@ fn nll_and_grad(sq: &SqDiffs, y: MatRef<'_, f64>, theta: &[f64]) -> Option<(f64,
         }
     }
     let norm = 1.0 / (n * d) as f64;
-    let f = norm * (0.5 * d as f64 * logdet + 0.5 * fit + 0.5 * (n * d) as f64 * (2.0 * std::f64::consts::PI).ln());
+    let f = norm
+        * (0.5 * d as f64 * logdet
+            + 0.5 * fit
+            + 0.5 * (n * d) as f64 * (2.0 * std::f64::consts::PI).ln());
     if !f.is_finite() {
         return None;
     }
@@ -374,7 +414,14 @@ fn nll_and_grad(sq: &SqDiffs, y: MatRef<'_, f64>, theta: &[f64]) -> Option<(f64,
             w[(i, j)] *= d as f64;
         }
     }
-    faer::linalg::matmul::matmul(w.as_mut(), faer::Accum::Add, alpha.as_ref(), alpha.transpose(), -1.0, Par::Seq);
+    faer::linalg::matmul::matmul(
+        w.as_mut(),
+        faer::Accum::Add,
+        alpha.as_ref(),
+        alpha.transpose(),
+        -1.0,
+        Par::Seq,
+    );
     let w = |i: usize, j: usize| -> f64 { w[(i, j)] };
     let mut grad = vec![0.0; d_z + 2];
     let mut trace_w = 0.0;
@@ -404,7 +451,12 @@ fn nll_and_grad(sq: &SqDiffs, y: MatRef<'_, f64>, theta: &[f64]) -> Option<(f64,
 
 /// Projected L-BFGS in the log-parameter box. Returns the best point and its (scaled) NLL
 /// (+inf if the start itself could not be evaluated).
-fn lbfgs_minimise(sq: &SqDiffs, y: MatRef<'_, f64>, mut x: Vec<f64>, max_iter: usize) -> (Vec<f64>, f64) {
+fn lbfgs_minimise(
+    sq: &SqDiffs,
+    y: MatRef<'_, f64>,
+    mut x: Vec<f64>,
+    max_iter: usize,
+) -> (Vec<f64>, f64) {
     let d_z = sq.d_z;
     let dim = x.len();
     let Some((mut f, mut g)) = nll_and_grad(sq, y, &x) else {
@@ -439,7 +491,9 @@ fn lbfgs_minimise(sq: &SqDiffs, y: MatRef<'_, f64>, mut x: Vec<f64>, max_iter: u
             }
         }
         let gamma = match s_hist.last() {
-            Some(s) => dot(s, y_hist.last().unwrap()) / dot(y_hist.last().unwrap(), y_hist.last().unwrap()),
+            Some(s) => {
+                dot(s, y_hist.last().unwrap()) / dot(y_hist.last().unwrap(), y_hist.last().unwrap())
+            }
             None => 1.0 / gnorm.max(1.0),
         };
         for v in q.iter_mut() {
@@ -464,7 +518,9 @@ fn lbfgs_minimise(sq: &SqDiffs, y: MatRef<'_, f64>, mut x: Vec<f64>, max_iter: u
         let mut t = if max_move > 3.0 { 3.0 / max_move } else { 1.0 };
         let mut accepted = None;
         for _ in 0..30 {
-            let xn: Vec<f64> = (0..dim).map(|i| clamp(x[i] + t * dir[i], bounds(d_z, i))).collect();
+            let xn: Vec<f64> = (0..dim)
+                .map(|i| clamp(x[i] + t * dir[i], bounds(d_z, i)))
+                .collect();
             let step: Vec<f64> = (0..dim).map(|i| xn[i] - x[i]).collect();
             if let Some((fnew, gnew)) = nll_and_grad(sq, y, &xn) {
                 if fnew <= f + 1e-4 * dot(&g, &step) {
@@ -515,8 +571,14 @@ mod tests {
     fn gradient_matches_finite_differences() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let z = normal_mat(&mut rng, 40, 3);
-        let y = Mat::from_fn(40, 2, |i, c| (z[(i, 0)] * (c + 1) as f64).sin() + 0.3 * rng.random::<f64>());
-        let hyper = GpHyper { lengthscales: vec![0.7, 1.5, 3.0], signal_variance: 0.8, noise_variance: 0.05 };
+        let y = Mat::from_fn(40, 2, |i, c| {
+            (z[(i, 0)] * (c + 1) as f64).sin() + 0.3 * rng.random::<f64>()
+        });
+        let hyper = GpHyper {
+            lengthscales: vec![0.7, 1.5, 3.0],
+            signal_variance: 0.8,
+            noise_variance: 0.05,
+        };
         let (f0, g) = gp_nll_and_grad(z.as_ref(), y.as_ref(), &hyper).unwrap();
         assert!(f0.is_finite());
         let sq = pairwise_sq_diffs(z.as_ref());
@@ -532,7 +594,11 @@ mod tests {
             let fp = nll_and_grad(&sq, y.as_ref(), &tp).unwrap().0;
             let fm = nll_and_grad(&sq, y.as_ref(), &tm).unwrap().0;
             let fd = (fp - fm) / (2.0 * h);
-            assert!((fd - g[k]).abs() < 1e-6 * (1.0 + fd.abs()), "param {k}: fd {fd} vs analytic {}", g[k]);
+            assert!(
+                (fd - g[k]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "param {k}: fd {fd} vs analytic {}",
+                g[k]
+            );
         }
     }
 
@@ -547,10 +613,23 @@ mod tests {
             (1.5 * z[(i, 0)]).sin() + noise_sd * e
         });
         let h = fit_gp_hyper(z.as_ref(), y.as_ref(), &GpOptions::default()).unwrap();
-        assert!(h.lengthscales[0] < 1.5, "relevant input length scale {:?}", h.lengthscales);
-        assert!(h.lengthscales[1] > 5.0, "irrelevant input length scale {:?}", h.lengthscales);
+        assert!(
+            h.lengthscales[0] < 1.5,
+            "relevant input length scale {:?}",
+            h.lengthscales
+        );
+        assert!(
+            h.lengthscales[1] > 5.0,
+            "irrelevant input length scale {:?}",
+            h.lengthscales
+        );
         let ratio = h.noise_variance / (noise_sd * noise_sd);
-        assert!((0.6..1.6).contains(&ratio), "noise variance {} vs true {}", h.noise_variance, noise_sd * noise_sd);
+        assert!(
+            (0.6..1.6).contains(&ratio),
+            "noise variance {} vs true {}",
+            h.noise_variance,
+            noise_sd * noise_sd
+        );
     }
 
     #[test]
@@ -573,7 +652,11 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let z = normal_mat(&mut rng, 500, 3);
         let y = Mat::from_fn(500, 1, |i, _| z[(i, 1)].powi(2) + 0.5 * z[(i, 2)]);
-        let opts = GpOptions { max_fit_samples: 150, max_iter: 50, seed: 4 };
+        let opts = GpOptions {
+            max_fit_samples: 150,
+            max_iter: 50,
+            seed: 4,
+        };
         let a = fit_gp_hyper(z.as_ref(), y.as_ref(), &opts).unwrap();
         let b = fit_gp_hyper(z.as_ref(), y.as_ref(), &opts).unwrap();
         assert_eq!(a, b);
@@ -600,7 +683,11 @@ mod tests {
         };
         let f_fit = gp_nll_and_grad(z.as_ref(), ys.as_ref(), &scaled).unwrap().0;
         for ls in [0.5, 1.0, 2.0] {
-            let start = GpHyper { lengthscales: vec![ls; 2], signal_variance: 1.0, noise_variance: 0.1 };
+            let start = GpHyper {
+                lengthscales: vec![ls; 2],
+                signal_variance: 1.0,
+                noise_variance: 0.1,
+            };
             let f0 = gp_nll_and_grad(z.as_ref(), ys.as_ref(), &start).unwrap().0;
             assert!(f_fit < f0, "fit {f_fit} not below start ls={ls}: {f0}");
         }
@@ -611,19 +698,37 @@ mod tests {
         let z = Mat::<f64>::zeros(10, 2);
         let y = Mat::<f64>::zeros(9, 1);
         let opts = GpOptions::default();
-        assert!(matches!(fit_gp_hyper(z.as_ref(), y.as_ref(), &opts), Err(FocusError::InvalidInput(_))));
+        assert!(matches!(
+            fit_gp_hyper(z.as_ref(), y.as_ref(), &opts),
+            Err(FocusError::InvalidInput(_))
+        ));
         let z0 = Mat::<f64>::zeros(10, 0);
         let y10 = Mat::<f64>::zeros(10, 1);
-        assert!(matches!(fit_gp_hyper(z0.as_ref(), y10.as_ref(), &opts), Err(FocusError::InvalidInput(_))));
+        assert!(matches!(
+            fit_gp_hyper(z0.as_ref(), y10.as_ref(), &opts),
+            Err(FocusError::InvalidInput(_))
+        ));
         let mut zn = Mat::<f64>::zeros(10, 2);
         zn[(3, 1)] = f64::NAN;
         match fit_gp_hyper(zn.as_ref(), y10.as_ref(), &opts) {
-            Err(FocusError::InvalidInput(msg)) => assert!(msg.contains("row 3") && msg.contains("column 1"), "{msg}"),
+            Err(FocusError::InvalidInput(msg)) => {
+                assert!(msg.contains("row 3") && msg.contains("column 1"), "{msg}")
+            }
             other => panic!("expected InvalidInput, got {other:?}"),
         }
-        let bad = GpOptions { max_fit_samples: 2, ..GpOptions::default() };
-        assert!(matches!(fit_gp_hyper(z.as_ref(), y10.as_ref(), &bad), Err(FocusError::InvalidOption(_))));
-        let hyper = GpHyper { lengthscales: vec![1.0], signal_variance: 1.0, noise_variance: 0.1 };
+        let bad = GpOptions {
+            max_fit_samples: 2,
+            ..GpOptions::default()
+        };
+        assert!(matches!(
+            fit_gp_hyper(z.as_ref(), y10.as_ref(), &bad),
+            Err(FocusError::InvalidOption(_))
+        ));
+        let hyper = GpHyper {
+            lengthscales: vec![1.0],
+            signal_variance: 1.0,
+            noise_variance: 0.1,
+        };
         assert!(hyper.validate(2).is_err());
         assert!(gp_nll_and_grad(z.as_ref(), y10.as_ref(), &hyper).is_err());
     }
@@ -641,11 +746,16 @@ mod tests {
     fn ard_kernel_matches_definition() {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let z = normal_mat(&mut rng, 6, 2);
-        let h = GpHyper { lengthscales: vec![0.5, 2.0], signal_variance: 1.7, noise_variance: 0.0 };
+        let h = GpHyper {
+            lengthscales: vec![0.5, 2.0],
+            signal_variance: 1.7,
+            noise_variance: 0.0,
+        };
         let k = ard_kernel(z.as_ref(), &h);
         for i in 0..6 {
             for j in 0..6 {
-                let d2 = ((z[(i, 0)] - z[(j, 0)]) / 0.5).powi(2) + ((z[(i, 1)] - z[(j, 1)]) / 2.0).powi(2);
+                let d2 = ((z[(i, 0)] - z[(j, 0)]) / 0.5).powi(2)
+                    + ((z[(i, 1)] - z[(j, 1)]) / 2.0).powi(2);
                 assert!((k[(i, j)] - 1.7 * (-0.5 * d2).exp()).abs() < 1e-12);
             }
         }

@@ -85,7 +85,13 @@ pub struct KciOptions {
 
 impl Default for KciOptions {
     fn default() -> Self {
-        Self { width: WidthRule::Auto, null: NullDistribution::Gamma, epsilon: 1e-3, seed: 0, exact_reference: false }
+        Self {
+            width: WidthRule::Auto,
+            null: NullDistribution::Gamma,
+            epsilon: 1e-3,
+            seed: 0,
+            exact_reference: false,
+        }
     }
 }
 
@@ -93,11 +99,16 @@ impl KciOptions {
     /// Rejects out-of-domain option values, naming the option.
     pub fn validate(&self) -> Result<()> {
         if !(self.epsilon > 0.0 && self.epsilon.is_finite()) {
-            return Err(FocusError::InvalidOption(format!("epsilon must be a positive finite number, got {}", self.epsilon)));
+            return Err(FocusError::InvalidOption(format!(
+                "epsilon must be a positive finite number, got {}",
+                self.epsilon
+            )));
         }
         if let WidthRule::Manual(w) = self.width {
             if !(w > 0.0 && w.is_finite()) {
-                return Err(FocusError::InvalidOption(format!("kernel_width must be a positive finite number, got {w}")));
+                return Err(FocusError::InvalidOption(format!(
+                    "kernel_width must be a positive finite number, got {w}"
+                )));
             }
         }
         if let WidthRule::Gp(g) = &self.width {
@@ -110,7 +121,9 @@ impl KciOptions {
         }
         if let NullDistribution::Spectral { samples } = self.null {
             if samples == 0 {
-                return Err(FocusError::InvalidOption("null_samples must be >= 1".into()));
+                return Err(FocusError::InvalidOption(
+                    "null_samples must be >= 1".into(),
+                ));
             }
         }
         Ok(())
@@ -126,7 +139,10 @@ pub struct TestResult {
 
 impl TestResult {
     /// The defined result of a trivially true independence (constant x or y).
-    pub const INDEPENDENT: TestResult = TestResult { statistic: 0.0, pvalue: 1.0 };
+    pub const INDEPENDENT: TestResult = TestResult {
+        statistic: 0.0,
+        pvalue: 1.0,
+    };
 }
 
 /// Fewest rows a test accepts.
@@ -136,7 +152,12 @@ pub const MIN_ROWS: usize = 5;
 /// x: n x d_x, y: n x d_y, z: n x d_z; rows are samples. Errors: mismatched rows, zero columns
 /// in x or y, fewer than [`MIN_ROWS`] rows, non-finite values (naming array, row, column),
 /// invalid options, and [`FocusError::TooLarge`] when the n x n matrices would not fit in memory.
-pub fn kci_test(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64>>, opts: &KciOptions) -> Result<TestResult> {
+pub fn kci_test(
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    z: Option<MatRef<'_, f64>>,
+    opts: &KciOptions,
+) -> Result<TestResult> {
     opts.validate()?;
     let n = x.nrows();
     check_shapes(x, y, z)?;
@@ -158,7 +179,9 @@ pub fn kci_test(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64
         kernel::select_columns(zs.as_ref(), &keep)
     });
     match zs {
-        Some(zs) if zs.ncols() > 0 => conditional_zscored(xs.as_ref(), ys.as_ref(), zs.as_ref(), opts),
+        Some(zs) if zs.ncols() > 0 => {
+            conditional_zscored(xs.as_ref(), ys.as_ref(), zs.as_ref(), opts)
+        }
         _ => unconditional_zscored(xs.as_ref(), ys.as_ref(), opts),
     }
 }
@@ -166,11 +189,17 @@ pub fn kci_test(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64
 fn check_shapes(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64>>) -> Result<()> {
     let n = x.nrows();
     if y.nrows() != n {
-        return Err(FocusError::InvalidInput(format!("x has {n} rows but y has {} rows", y.nrows())));
+        return Err(FocusError::InvalidInput(format!(
+            "x has {n} rows but y has {} rows",
+            y.nrows()
+        )));
     }
     if let Some(z) = z {
         if z.nrows() != n {
-            return Err(FocusError::InvalidInput(format!("x has {n} rows but z has {} rows", z.nrows())));
+            return Err(FocusError::InvalidInput(format!(
+                "x has {n} rows but z has {} rows",
+                z.nrows()
+            )));
         }
     }
     if x.ncols() == 0 || y.ncols() == 0 {
@@ -181,19 +210,29 @@ fn check_shapes(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64
         )));
     }
     if n < MIN_ROWS {
-        return Err(FocusError::InvalidInput(format!("x has {n} rows; the test needs at least {MIN_ROWS}")));
+        return Err(FocusError::InvalidInput(format!(
+            "x has {n} rows; the test needs at least {MIN_ROWS}"
+        )));
     }
     Ok(())
 }
 
 /// Unconditional test (HSIC) on z-scored x, y.
-pub(crate) fn unconditional_zscored(xs: MatRef<'_, f64>, ys: MatRef<'_, f64>, opts: &KciOptions) -> Result<TestResult> {
+pub(crate) fn unconditional_zscored(
+    xs: MatRef<'_, f64>,
+    ys: MatRef<'_, f64>,
+    opts: &KciOptions,
+) -> Result<TestResult> {
     let n = xs.nrows();
     let (tx, ty) = match opts.width.resolved() {
-        WidthRule::Empirical | WidthRule::Gp(_) | WidthRule::Auto => {
-            (kernel::empirical_theta_hsic(n, xs.ncols()), kernel::empirical_theta_hsic(n, ys.ncols()))
-        }
-        WidthRule::Median => (kernel::median_theta(xs, opts.seed), kernel::median_theta(ys, opts.seed)),
+        WidthRule::Empirical | WidthRule::Gp(_) | WidthRule::Auto => (
+            kernel::empirical_theta_hsic(n, xs.ncols()),
+            kernel::empirical_theta_hsic(n, ys.ncols()),
+        ),
+        WidthRule::Median => (
+            kernel::median_theta(xs, opts.seed),
+            kernel::median_theta(ys, opts.seed),
+        ),
         WidthRule::Manual(w) => (1.0 / (w * w), 1.0 / (w * w)),
     };
     let mut kx = gaussian_kernel(xs, tx);
@@ -204,7 +243,11 @@ pub(crate) fn unconditional_zscored(xs: MatRef<'_, f64>, ys: MatRef<'_, f64>, op
     let pvalue = match opts.null {
         NullDistribution::Gamma => {
             let tr = |k: &Mat<f64>| (0..n).map(|t| k[(t, t)]).sum::<f64>();
-            let fro2 = |k: &Mat<f64>| (0..n).map(|j| k.col_as_slice(j).iter().map(|v| v * v).sum::<f64>()).sum::<f64>();
+            let fro2 = |k: &Mat<f64>| {
+                (0..n)
+                    .map(|j| k.col_as_slice(j).iter().map(|v| v * v).sum::<f64>())
+                    .sum::<f64>()
+            };
             let nf = n as f64;
             let mean = tr(&kx) * tr(&ky) / nf;
             let var = 2.0 * fro2(&kx) * fro2(&ky) / (nf * nf);
@@ -221,13 +264,22 @@ pub(crate) fn unconditional_zscored(xs: MatRef<'_, f64>, ys: MatRef<'_, f64>, op
             ey.sort_by(|a, b| b.partial_cmp(a).unwrap());
             ex.truncate(num_eig);
             ey.truncate(num_eig);
-            let max = ex.iter().flat_map(|a| ey.iter().map(move |b| a * b)).fold(f64::NEG_INFINITY, f64::max);
-            let prods: Vec<f64> =
-                ex.iter().flat_map(|a| ey.iter().map(move |b| a * b)).filter(|&p| p > max * 1e-6).collect();
+            let max = ex
+                .iter()
+                .flat_map(|a| ey.iter().map(move |b| a * b))
+                .fold(f64::NEG_INFINITY, f64::max);
+            let prods: Vec<f64> = ex
+                .iter()
+                .flat_map(|a| ey.iter().map(move |b| a * b))
+                .filter(|&p| p > max * 1e-6)
+                .collect();
             spectral_pvalue(&prods, stat, 1.0 / n as f64, samples, opts.seed)
         }
     };
-    Ok(TestResult { statistic: stat, pvalue })
+    Ok(TestResult {
+        statistic: stat,
+        pvalue,
+    })
 }
 
 /// A centred kernel, either as the full matrix or as a factor Q with K~ ~= Q Q^T.
@@ -243,11 +295,17 @@ pub(crate) const TARGET_FACTOR_RTOL: f64 = 1e-10;
 pub(crate) const TARGET_FACTOR_MAX_RANK: usize = 200;
 
 /// The centred Gaussian kernel of y (z-scored), low-rank when a tight factor exists.
-pub(crate) fn centered_target_kernel(ys: MatRef<'_, f64>, theta: f64, allow_factor: bool) -> CenteredKernel {
+pub(crate) fn centered_target_kernel(
+    ys: MatRef<'_, f64>,
+    theta: f64,
+    allow_factor: bool,
+) -> CenteredKernel {
     let n = ys.nrows();
     if allow_factor {
         let max_rank = TARGET_FACTOR_MAX_RANK.min(n / 4);
-        if let Some(mut g) = kernel::pivoted_cholesky_gaussian(ys, theta, TARGET_FACTOR_RTOL * n as f64, max_rank) {
+        if let Some(mut g) =
+            kernel::pivoted_cholesky_gaussian(ys, theta, TARGET_FACTOR_RTOL * n as f64, max_rank)
+        {
             kernel::center_columns_in_place(&mut g);
             return CenteredKernel::Factor(g);
         }
@@ -291,7 +349,12 @@ pub(crate) fn regressed(r: &Mat<f64>, k: &CenteredKernel) -> Regressed {
 }
 
 /// Statistic and p-value from A = R K~x R and B = R K~y R.
-pub(crate) fn conditional_from_ab(a: &Mat<f64>, b: &Regressed, opts: &KciOptions, seed: u64) -> Result<TestResult> {
+pub(crate) fn conditional_from_ab(
+    a: &Mat<f64>,
+    b: &Regressed,
+    opts: &KciOptions,
+    seed: u64,
+) -> Result<TestResult> {
     let (stat, mean_fast, var_half) = match b {
         Regressed::Full(b) => fused_pair_sums(a, b),
         Regressed::Factor(p) => linalg::fused_factor_sums(a, p),
@@ -306,7 +369,10 @@ pub(crate) fn conditional_from_ab(a: &Mat<f64>, b: &Regressed, opts: &KciOptions
                 spectral_pvalue(&w, stat, 1.0, samples, seed)
             }
         };
-        return Ok(TestResult { statistic: stat, pvalue });
+        return Ok(TestResult {
+            statistic: stat,
+            pvalue,
+        });
     }
     // Reference path: truncated eigen-reconstructions A_k, B_k.
     let b = b.full();
@@ -322,7 +388,10 @@ pub(crate) fn conditional_from_ab(a: &Mat<f64>, b: &Regressed, opts: &KciOptions
             spectral_pvalue(&w, stat, 1.0, samples, seed)
         }
     };
-    Ok(TestResult { statistic: stat, pvalue })
+    Ok(TestResult {
+        statistic: stat,
+        pvalue,
+    })
 }
 
 fn hadamard(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
@@ -335,7 +404,9 @@ fn truncated_reconstruction(m: &Mat<f64>, what: &str) -> Result<Mat<f64>> {
     let v = vecs.expect("vectors requested");
     let max = vals.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     let keep: Vec<usize> = (0..vals.len()).filter(|&k| vals[k] > max * 1e-5).collect();
-    let scaled = Mat::from_fn(m.nrows(), keep.len(), |i, c| v[(i, keep[c])] * vals[keep[c]].sqrt());
+    let scaled = Mat::from_fn(m.nrows(), keep.len(), |i, c| {
+        v[(i, keep[c])] * vals[keep[c]].sqrt()
+    });
     Ok(linalg::outer_gram(scaled.as_ref()))
 }
 
@@ -349,9 +420,11 @@ pub(crate) fn conditional_thetas(
 ) -> (f64, f64, f64) {
     let n = zs.nrows();
     match width.resolved() {
-        WidthRule::Median => {
-            (kernel::median_theta(xaug, seed), kernel::median_theta(ys, seed), kernel::median_theta(zs, seed))
-        }
+        WidthRule::Median => (
+            kernel::median_theta(xaug, seed),
+            kernel::median_theta(ys, seed),
+            kernel::median_theta(zs, seed),
+        ),
         WidthRule::Manual(w) => (1.0 / (w * w), 1.0 / (w * w), 1.0 / (w * w)),
         _ => {
             let t = kernel::empirical_theta_kci(n, zs.ncols());
@@ -400,18 +473,26 @@ const GP_FACTOR_MAX_RANK: usize = 600;
 /// eigendecomposition (same leading eigenpairs up to the factor's residual).
 pub fn gp_targets(data: MatRef<'_, f64>, theta: f64) -> Result<Mat<f64>> {
     let n = data.nrows();
-    let (mut g, _) = kernel::pivoted_cholesky_partial(data, theta, 1e-8 * n as f64, GP_FACTOR_MAX_RANK.min(n));
+    let (mut g, _) =
+        kernel::pivoted_cholesky_partial(data, theta, 1e-8 * n as f64, GP_FACTOR_MAX_RANK.min(n));
     kernel::center_columns_in_place(&mut g);
     let gram = linalg::matmul(g.transpose(), g.as_ref());
-    let (vals, vecs) = linalg::symmetric_eigen(gram.as_ref(), true, "the GP target factor Gram matrix")?;
+    let (vals, vecs) =
+        linalg::symmetric_eigen(gram.as_ref(), true, "the GP target factor Gram matrix")?;
     let u = vecs.expect("vectors requested");
     let r = vals.len();
     let w0 = vals.last().copied().unwrap_or(0.0);
     if !(w0 > 0.0) {
-        return Err(FocusError::Numerical("GP targets: the centred kernel is zero".into()));
+        return Err(FocusError::Numerical(
+            "GP targets: the centred kernel is zero".into(),
+        ));
     }
     let limit = GP_MAX_TARGETS.min(n / 4).max(1);
-    let order: Vec<usize> = (0..r).rev().take(limit).filter(|&k| vals[k] > w0 * 1e-5).collect();
+    let order: Vec<usize> = (0..r)
+        .rev()
+        .take(limit)
+        .filter(|&k| vals[k] > w0 * 1e-5)
+        .collect();
     // G u_k = v_k sqrt(w_k) (u_k unit eigenvector of G^T G).
     let mut sel = Mat::<f64>::zeros(r, order.len());
     for (c, &k) in order.iter().enumerate() {
@@ -438,7 +519,9 @@ fn gp_conditional(
     gp_opts: &GpOptions,
     opts: &KciOptions,
 ) -> Result<TestResult> {
-    let a = gp_regressed(xaug, zs, tx, gp_opts, false)?.full().into_owned();
+    let a = gp_regressed(xaug, zs, tx, gp_opts, false)?
+        .full()
+        .into_owned();
     let b = gp_regressed(ys, zs, ty, gp_opts, !opts.exact_reference)?;
     conditional_from_ab(&a, &b, opts, opts.seed)
 }
@@ -455,7 +538,9 @@ pub(crate) fn gp_regressed(
     let hyper = gp::fit_gp_hyper(zs, targets.as_ref(), gp_opts)?;
     let eps = hyper.noise_variance;
     if !(eps > 0.0 && eps.is_finite()) {
-        return Err(FocusError::Numerical(format!("GP fit returned a noise variance of {eps}")));
+        return Err(FocusError::Numerical(format!(
+            "GP fit returned a noise variance of {eps}"
+        )));
     }
     let mut kz = gp::ard_kernel(zs, &hyper);
     for t in 0..kz.nrows() {
@@ -491,8 +576,12 @@ mod tests {
         let n = 400;
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let z = Mat::from_fn(n, 3, |_, _| rng.random::<f64>() * 4.0 - 2.0);
-        let x = Mat::from_fn(n, 1, |r, _| (z[(r, 0)] + z[(r, 1)]).sin() + 0.3 * rng.random::<f64>());
-        let y = Mat::from_fn(n, 1, |r, _| z[(r, 2)].tanh() + 0.3 * rng.random::<f64>() + 0.1 * x[(r, 0)]);
+        let x = Mat::from_fn(n, 1, |r, _| {
+            (z[(r, 0)] + z[(r, 1)]).sin() + 0.3 * rng.random::<f64>()
+        });
+        let y = Mat::from_fn(n, 1, |r, _| {
+            z[(r, 2)].tanh() + 0.3 * rng.random::<f64>() + 0.1 * x[(r, 0)]
+        });
         let (xs, _) = kernel::zscore(x.as_ref());
         let (ys, _) = kernel::zscore(y.as_ref());
         let (zs, _) = kernel::zscore(z.as_ref());
@@ -507,10 +596,16 @@ mod tests {
         let full = regressed(&r, &centered_target_kernel(ys.as_ref(), t, false));
         let fact = regressed(&r, &centered_target_kernel(ys.as_ref(), t, true));
         assert!(matches!(full, Regressed::Full(_)) && matches!(fact, Regressed::Factor(_)));
-        let o = KciOptions { width: WidthRule::Empirical, ..KciOptions::default() };
+        let o = KciOptions {
+            width: WidthRule::Empirical,
+            ..KciOptions::default()
+        };
         let pf = conditional_from_ab(&a, &full, &o, 0).unwrap();
         let pl = conditional_from_ab(&a, &fact, &o, 0).unwrap();
-        assert!((pf.statistic - pl.statistic).abs() < 1e-8 * pf.statistic.abs(), "{pf:?} {pl:?}");
+        assert!(
+            (pf.statistic - pl.statistic).abs() < 1e-8 * pf.statistic.abs(),
+            "{pf:?} {pl:?}"
+        );
         assert!((pf.pvalue - pl.pvalue).abs() < 1e-6, "{pf:?} {pl:?}");
     }
 
@@ -522,11 +617,18 @@ mod tests {
         let x = Mat::from_fn(n, 1, |r, _| (z[(r, 0)]).sin() + 0.3 * rng.random::<f64>());
         let y_ind = Mat::from_fn(n, 1, |r, _| z[(r, 1)].tanh() + 0.3 * rng.random::<f64>());
         let y_dep = Mat::from_fn(n, 1, |r, _| y_ind[(r, 0)] + 0.8 * x[(r, 0)]);
-        let o = KciOptions { width: WidthRule::Gp(GpOptions::default()), ..KciOptions::default() };
+        let o = KciOptions {
+            width: WidthRule::Gp(GpOptions::default()),
+            ..KciOptions::default()
+        };
         let dep = kci_test(x.as_ref(), y_dep.as_ref(), Some(z.as_ref()), &o).unwrap();
         let ind = kci_test(x.as_ref(), y_ind.as_ref(), Some(z.as_ref()), &o).unwrap();
         assert!(dep.pvalue < 1e-3, "{dep:?}");
         assert!(ind.pvalue > 0.01, "{ind:?}");
-        assert_eq!(kci_test(x.as_ref(), y_ind.as_ref(), Some(z.as_ref()), &o).unwrap(), ind, "deterministic");
+        assert_eq!(
+            kci_test(x.as_ref(), y_ind.as_ref(), Some(z.as_ref()), &o).unwrap(),
+            ind,
+            "deterministic"
+        );
     }
 }

@@ -39,14 +39,22 @@ pub fn select_columns(x: MatRef<'_, f64>, cols: &[usize]) -> Mat<f64> {
 /// `[a, scale * b]` side by side.
 pub fn hstack_scaled(a: MatRef<'_, f64>, b: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
     let da = a.ncols();
-    Mat::from_fn(a.nrows(), da + b.ncols(), |r, c| if c < da { a[(r, c)] } else { scale * b[(r, c - da)] })
+    Mat::from_fn(a.nrows(), da + b.ncols(), |r, c| {
+        if c < da {
+            a[(r, c)]
+        } else {
+            scale * b[(r, c - da)]
+        }
+    })
 }
 
 /// Squared Euclidean distance between rows `a` and `b` of `x`, by explicit differences
 /// (as scipy's pdist: no cancellation from the norm expansion).
 #[inline]
 fn sq_dist(x: MatRef<'_, f64>, a: usize, b: usize) -> f64 {
-    (0..x.ncols()).map(|c| (x[(a, c)] - x[(b, c)]).powi(2)).sum()
+    (0..x.ncols())
+        .map(|c| (x[(a, c)] - x[(b, c)]).powi(2))
+        .sum()
 }
 
 /// Gaussian kernel matrix `exp(-theta/2 ||x_a - x_b||^2)` (n x n, symmetric, unit diagonal).
@@ -54,7 +62,10 @@ pub fn gaussian_kernel(x: MatRef<'_, f64>, theta: f64) -> Mat<f64> {
     let n = x.nrows();
     let d = x.ncols();
     // Row-major copy: the inner distance loop then reads contiguous memory.
-    let rows: Vec<f64> = (0..n).flat_map(|r| (0..d).map(move |c| (r, c))).map(|(r, c)| x[(r, c)]).collect();
+    let rows: Vec<f64> = (0..n)
+        .flat_map(|r| (0..d).map(move |c| (r, c)))
+        .map(|(r, c)| x[(r, c)])
+        .collect();
     let mut k = Mat::<f64>::zeros(n, n);
     let half = -0.5 * theta;
     for b in 0..n {
@@ -74,7 +85,9 @@ pub fn gaussian_kernel(x: MatRef<'_, f64>, theta: f64) -> Mat<f64> {
 /// H K H in place (K symmetric): K - row means - column means + grand mean.
 pub fn center_in_place(k: &mut Mat<f64>) {
     let n = k.nrows();
-    let means: Vec<f64> = (0..n).map(|j| k.col_as_slice(j).iter().sum::<f64>() / n as f64).collect();
+    let means: Vec<f64> = (0..n)
+        .map(|j| k.col_as_slice(j).iter().sum::<f64>() / n as f64)
+        .collect();
     let grand = means.iter().sum::<f64>() / n as f64;
     for j in 0..n {
         let mj = means[j];
@@ -97,14 +110,26 @@ pub fn center_columns_in_place(g: &mut Mat<f64>) {
 /// Reference `empirical` precision of the unconditional test for a d-column variable:
 /// w = 0.8 (n < 200), 0.5 (n < 1200), else 0.3; theta = d / w^2.
 pub fn empirical_theta_hsic(n: usize, d: usize) -> f64 {
-    let w: f64 = if n < 200 { 0.8 } else if n < 1200 { 0.5 } else { 0.3 };
+    let w: f64 = if n < 200 {
+        0.8
+    } else if n < 1200 {
+        0.5
+    } else {
+        0.3
+    };
     d as f64 / (w * w)
 }
 
 /// Reference `empirical` precision of the conditional test (all three kernels):
 /// w = 1.2 (n < 200), 0.7 (n < 1200), else 0.4; theta = 1 / (w^2 d_z).
 pub fn empirical_theta_kci(n: usize, d_z: usize) -> f64 {
-    let w: f64 = if n < 200 { 1.2 } else if n < 1200 { 0.7 } else { 0.4 };
+    let w: f64 = if n < 200 {
+        1.2
+    } else if n < 1200 {
+        0.7
+    } else {
+        0.4
+    };
     1.0 / (w * w * d_z as f64)
 }
 
@@ -136,21 +161,35 @@ pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
     // numpy's median over the full symmetric matrix counts every pair twice: same median.
     dists.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let m = dists.len();
-    let md = if m % 2 == 1 { dists[m / 2] } else { 0.5 * (dists[m / 2 - 1] + dists[m / 2]) };
+    let md = if m % 2 == 1 {
+        dists[m / 2]
+    } else {
+        0.5 * (dists[m / 2 - 1] + dists[m / 2])
+    };
     1.0 / (2.0 * md * md)
 }
 
 /// Pivoted Cholesky factor G (n x r) of the Gaussian kernel of `x` with precision `theta`,
 /// K ~= G G^T, stopping when the trace of the residual is <= `tol` (absolute) or at
 /// `max_rank` columns. Returns None when `max_rank` is reached before `tol`.
-pub fn pivoted_cholesky_gaussian(x: MatRef<'_, f64>, theta: f64, tol: f64, max_rank: usize) -> Option<Mat<f64>> {
+pub fn pivoted_cholesky_gaussian(
+    x: MatRef<'_, f64>,
+    theta: f64,
+    tol: f64,
+    max_rank: usize,
+) -> Option<Mat<f64>> {
     let (g, converged) = pivoted_cholesky_partial(x, theta, tol, max_rank);
     converged.then_some(g)
 }
 
 /// As [`pivoted_cholesky_gaussian`] but always returns the factor built so far, with a flag
 /// saying whether `tol` was reached.
-pub fn pivoted_cholesky_partial(x: MatRef<'_, f64>, theta: f64, tol: f64, max_rank: usize) -> (Mat<f64>, bool) {
+pub fn pivoted_cholesky_partial(
+    x: MatRef<'_, f64>,
+    theta: f64,
+    tol: f64,
+    max_rank: usize,
+) -> (Mat<f64>, bool) {
     let n = x.nrows();
     let mut diag = vec![1.0f64; n];
     let mut cols: Vec<Vec<f64>> = Vec::new();
@@ -252,7 +291,10 @@ mod tests {
         assert!(g.ncols() < 60, "rank {}", g.ncols());
         let k = gaussian_kernel(x.as_ref(), 1.0);
         let rec = crate::linalg::matmul(g.as_ref(), g.transpose());
-        let err = (0..200).flat_map(|i| (0..200).map(move |j| (i, j))).map(|(i, j)| (k[(i, j)] - rec[(i, j)]).abs()).fold(0.0, f64::max);
+        let err = (0..200)
+            .flat_map(|i| (0..200).map(move |j| (i, j)))
+            .map(|(i, j)| (k[(i, j)] - rec[(i, j)]).abs())
+            .fold(0.0, f64::max);
         assert!(err < 1e-9, "max error {err}");
         assert!(pivoted_cholesky_gaussian(x.as_ref(), 1.0, 1e-10, 3).is_none());
     }

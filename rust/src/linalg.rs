@@ -12,7 +12,11 @@ pub fn cholesky_in_place(m: &mut Mat<f64>, what: &str) -> Result<()> {
     use faer::linalg::cholesky::llt::factor;
     let n = m.nrows();
     let par = Par::Seq;
-    let mut buf = MemBuffer::new(factor::cholesky_in_place_scratch::<f64>(n, par, Default::default()));
+    let mut buf = MemBuffer::new(factor::cholesky_in_place_scratch::<f64>(
+        n,
+        par,
+        Default::default(),
+    ));
     factor::cholesky_in_place(
         m.as_mut(),
         Default::default(),
@@ -20,7 +24,9 @@ pub fn cholesky_in_place(m: &mut Mat<f64>, what: &str) -> Result<()> {
         MemStack::new(&mut buf),
         Default::default(),
     )
-    .map_err(|e| FocusError::Numerical(format!("Cholesky factorisation of {what} failed: {e:?}")))?;
+    .map_err(|e| {
+        FocusError::Numerical(format!("Cholesky factorisation of {what} failed: {e:?}"))
+    })?;
     Ok(())
 }
 
@@ -45,7 +51,9 @@ pub fn scaled_inverse_from_cholesky(l: &Mat<f64>, scale: f64) -> Mat<f64> {
 
 /// Solves M X = B in place for X, given the lower Cholesky factor L of M.
 pub fn cholesky_solve_in_place(l: &Mat<f64>, b: &mut Mat<f64>) {
-    use faer::linalg::triangular_solve::{solve_lower_triangular_in_place, solve_upper_triangular_in_place};
+    use faer::linalg::triangular_solve::{
+        solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+    };
     solve_lower_triangular_in_place(l.as_ref(), b.as_mut(), Par::Seq);
     solve_upper_triangular_in_place(l.as_ref().transpose(), b.as_mut(), Par::Seq);
 }
@@ -111,14 +119,31 @@ pub fn matmul(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
 
 /// Eigen-decomposition of a symmetric matrix (lower triangle read): eigenvalues ascending and
 /// (optionally) eigenvectors as columns.
-pub fn symmetric_eigen(m: MatRef<'_, f64>, vectors: bool, what: &str) -> Result<(Vec<f64>, Option<Mat<f64>>)> {
+pub fn symmetric_eigen(
+    m: MatRef<'_, f64>,
+    vectors: bool,
+    what: &str,
+) -> Result<(Vec<f64>, Option<Mat<f64>>)> {
     use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
     let n = m.nrows();
     let par = Par::Seq;
-    let compute = if vectors { ComputeEigenvectors::Yes } else { ComputeEigenvectors::No };
+    let compute = if vectors {
+        ComputeEigenvectors::Yes
+    } else {
+        ComputeEigenvectors::No
+    };
     let mut s = faer::diag::Diag::<f64>::zeros(n);
-    let mut u = if vectors { Some(Mat::<f64>::zeros(n, n)) } else { None };
-    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(n, compute, par, Default::default()));
+    let mut u = if vectors {
+        Some(Mat::<f64>::zeros(n, n))
+    } else {
+        None
+    };
+    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
+        n,
+        compute,
+        par,
+        Default::default(),
+    ));
     self_adjoint_evd(
         m,
         s.as_mut(),
@@ -193,7 +218,13 @@ mod tests {
     use super::*;
 
     fn spd(n: usize) -> Mat<f64> {
-        Mat::from_fn(n, n, |i, j| if i == j { 2.0 + i as f64 } else { 1.0 / (1.0 + (i + j) as f64) })
+        Mat::from_fn(n, n, |i, j| {
+            if i == j {
+                2.0 + i as f64
+            } else {
+                1.0 / (1.0 + (i + j) as f64)
+            }
+        })
     }
 
     #[test]
@@ -231,9 +262,15 @@ mod tests {
         let bfull = outer_gram(p.as_ref());
         let (s1, m1, q1) = fused_pair_sums(&s, &bfull);
         let (s2, m2, q2) = fused_factor_sums(&s, &p);
-        assert!((s1 - s2).abs() < 1e-9 * s1.abs().max(1.0) && (m1 - m2).abs() < 1e-9 * m1.abs().max(1.0));
+        assert!(
+            (s1 - s2).abs() < 1e-9 * s1.abs().max(1.0)
+                && (m1 - m2).abs() < 1e-9 * m1.abs().max(1.0)
+        );
         assert!((q1 - q2).abs() < 1e-9 * q1.abs().max(1.0));
-        let direct: f64 = (0..n).flat_map(|i| (0..n).map(move |j| (i, j))).map(|(i, j)| s[(i, j)] * bfull[(i, j)]).sum();
+        let direct: f64 = (0..n)
+            .flat_map(|i| (0..n).map(move |j| (i, j)))
+            .map(|(i, j)| s[(i, j)] * bfull[(i, j)])
+            .sum();
         assert!((direct - s1).abs() < 1e-9 * direct.abs().max(1.0));
         let (vals, vecs) = symmetric_eigen(m.as_ref(), true, "m").unwrap();
         assert!(vals.windows(2).all(|w| w[0] <= w[1]));

@@ -18,7 +18,9 @@ pub fn gamma_pvalue(stat: f64, mean: f64, var: f64) -> f64 {
     }
     let shape = mean * mean / var;
     let scale = var / mean;
-    statrs::function::gamma::checked_gamma_ur(shape, stat / scale).unwrap_or(1.0).clamp(0.0, 1.0)
+    statrs::function::gamma::checked_gamma_ur(shape, stat / scale)
+        .unwrap_or(1.0)
+        .clamp(0.0, 1.0)
 }
 
 /// p = share of `samples` draws of `scale * sum_k weights[k] chi^2_1` that are > stat
@@ -78,12 +80,21 @@ mod tests {
         assert_eq!(a, b);
         // P(chi2_1 > 3.8415) = 0.05; Monte Carlo sd ~ 0.0015.
         assert!((a - 0.05).abs() < 0.006, "{a}");
-        assert_ne!(spectral_pvalue(&w, 1.0, 1.0, 2000, 1), spectral_pvalue(&w, 1.0, 1.0, 2000, 2));
+        assert_ne!(
+            spectral_pvalue(&w, 1.0, 1.0, 2000, 1),
+            spectral_pvalue(&w, 1.0, 1.0, 2000, 2)
+        );
     }
 
     #[test]
     fn truncation_keeps_top_values() {
-        assert_eq!(truncate_spectrum(vec![1e-9, 2.0, 1.0, 0.5], 0.3, 10), vec![2.0, 1.0]);
-        assert_eq!(truncate_spectrum(vec![3.0, 2.0, 1.0], 0.0, 2), vec![3.0, 2.0]);
+        assert_eq!(
+            truncate_spectrum(vec![1e-9, 2.0, 1.0, 0.5], 0.3, 10),
+            vec![2.0, 1.0]
+        );
+        assert_eq!(
+            truncate_spectrum(vec![3.0, 2.0, 1.0], 0.0, 2),
+            vec![3.0, 2.0]
+        );
     }
 }

@@ -22,7 +22,8 @@ use pyo3::types::{PyDict, PyTuple, PyType};
 use crate::error::FocusError as CoreError;
 use crate::gp::GpOptions;
 use crate::{
-    CiTest, ConditioningRule, DiscoverOptions, KciOptions, NullDistribution, Target, ThresholdRule, WidthRule,
+    CiTest, ConditioningRule, DiscoverOptions, KciOptions, NullDistribution, Target, ThresholdRule,
+    WidthRule,
 };
 
 create_exception!(
@@ -110,7 +111,9 @@ fn to_pyerr(py: Python<'_>, err: CoreError) -> PyErr {
         CoreError::TooLarge(_) => too_large_type(py),
         CoreError::Numerical(_) => numerical_type(py),
         CoreError::Interrupted => {
-            return pyo3::exceptions::PyKeyboardInterrupt::new_err("focus-rs computation interrupted")
+            return pyo3::exceptions::PyKeyboardInterrupt::new_err(
+                "focus-rs computation interrupted",
+            )
         }
     };
     match ty {
@@ -128,7 +131,11 @@ pub(crate) struct Control {
 
 impl Control {
     fn new(total: usize) -> Self {
-        Self { cancel: AtomicBool::new(false), done: AtomicUsize::new(0), total: AtomicUsize::new(total) }
+        Self {
+            cancel: AtomicBool::new(false),
+            done: AtomicUsize::new(0),
+            total: AtomicUsize::new(total),
+        }
     }
 
     /// The core's progress callback: workers report out of order, so keep the maximum.
@@ -151,7 +158,12 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
 /// Runs `job` on a worker thread without the GIL; see the module documentation.
 /// `progress`, when given, is called as `progress(done, total)` on the calling thread whenever
 /// the finished-test counter moved.
-fn run_guarded<T, F>(py: Python<'_>, total: usize, progress: Option<&Bound<'_, PyAny>>, job: F) -> PyResult<T>
+fn run_guarded<T, F>(
+    py: Python<'_>,
+    total: usize,
+    progress: Option<&Bound<'_, PyAny>>,
+    job: F,
+) -> PyResult<T>
 where
     T: Send,
     F: FnOnce(&Control) -> Result<T, CoreError> + Send,
@@ -160,13 +172,17 @@ where
     let (sender, receiver) = mpsc::sync_channel::<std::thread::Result<Result<T, CoreError>>>(1);
     std::thread::scope(|scope| -> PyResult<T> {
         let control_ref = &control;
-        let spawned = std::thread::Builder::new().name("focus-rs-worker".into()).spawn_scoped(scope, move || {
-            let outcome = catch_unwind(AssertUnwindSafe(|| job(control_ref)));
-            // The calling thread holds the receiver until this result arrives: the send cannot fail.
-            let _ = sender.send(outcome);
-        });
+        let spawned = std::thread::Builder::new()
+            .name("focus-rs-worker".into())
+            .spawn_scoped(scope, move || {
+                let outcome = catch_unwind(AssertUnwindSafe(|| job(control_ref)));
+                // The calling thread holds the receiver until this result arrives: the send cannot fail.
+                let _ = sender.send(outcome);
+            });
         if let Err(spawn_error) = spawned {
-            return Err(FocusError::new_err(format!("could not start a worker thread: {spawn_error}")));
+            return Err(FocusError::new_err(format!(
+                "could not start a worker thread: {spawn_error}"
+            )));
         }
         let mut receiver = receiver;
         let mut interrupt: Option<PyErr> = None;
@@ -199,7 +215,9 @@ where
                     }
                 }
                 Err(mpsc::RecvTimeoutError::Disconnected) => {
-                    break Ok(Err(CoreError::Numerical("the worker thread stopped without a result".into())))
+                    break Ok(Err(CoreError::Numerical(
+                        "the worker thread stopped without a result".into(),
+                    )))
                 }
             }
         };
@@ -266,13 +284,21 @@ fn parse_null(py: Python<'_>, name: &str, samples: usize) -> PyResult<NullDistri
     match name {
         "gamma" => Ok(NullDistribution::Gamma),
         "spectral" => Ok(NullDistribution::Spectral { samples }),
-        other => Err(invalid_option(py, format!("null must be 'gamma' or 'spectral', got {other:?}"))),
+        other => Err(invalid_option(
+            py,
+            format!("null must be 'gamma' or 'spectral', got {other:?}"),
+        )),
     }
 }
 
 fn parse_threshold(py: Python<'_>, rule: &str, level: Option<f64>) -> PyResult<ThresholdRule> {
     let level_of = |rule: &str| {
-        level.ok_or_else(|| invalid_option(py, format!("threshold rule {rule:?} needs a level in (0, 1)")))
+        level.ok_or_else(|| {
+            invalid_option(
+                py,
+                format!("threshold rule {rule:?} needs a level in (0, 1)"),
+            )
+        })
     };
     match rule {
         "auto" => Ok(ThresholdRule::Auto),
@@ -286,7 +312,10 @@ fn parse_threshold(py: Python<'_>, rule: &str, level: Option<f64>) -> PyResult<T
     }
 }
 
-fn parse_core_option<T: std::str::FromStr<Err = CoreError>>(py: Python<'_>, text: &str) -> PyResult<T> {
+fn parse_core_option<T: std::str::FromStr<Err = CoreError>>(
+    py: Python<'_>,
+    text: &str,
+) -> PyResult<T> {
     text.parse::<T>().map_err(|err| to_pyerr(py, err))
 }
 
@@ -315,7 +344,12 @@ fn kci_test(
     };
     let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
     let result = run_guarded(py, 1, None, move |control| {
-        let result = crate::kci_test(x.as_ref(), y.as_ref(), z.as_ref().map(|z| z.as_ref()), &options)?;
+        let result = crate::kci_test(
+            x.as_ref(),
+            y.as_ref(),
+            z.as_ref().map(|z| z.as_ref()),
+            &options,
+        )?;
         control.report(1, 1);
         Ok(result)
     })?;
@@ -332,14 +366,21 @@ fn fisher_z_test(
     z: Option<PyReadonlyArray2<'_, f64>>,
 ) -> PyResult<(f64, f64)> {
     let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
-    let result = guarded_inline(py, || crate::fisher_z_test(x.as_ref(), y.as_ref(), z.as_ref().map(|z| z.as_ref())))?;
+    let result = guarded_inline(py, || {
+        crate::fisher_z_test(x.as_ref(), y.as_ref(), z.as_ref().map(|z| z.as_ref()))
+    })?;
     Ok((result.pvalue, result.statistic))
 }
 
 /// p* of a threshold rule for a flat list of p-values.
 #[pyfunction]
 #[pyo3(signature = (pvalues, rule, level))]
-fn choose_threshold(py: Python<'_>, pvalues: PyReadonlyArray1<'_, f64>, rule: &str, level: Option<f64>) -> PyResult<f64> {
+fn choose_threshold(
+    py: Python<'_>,
+    pvalues: PyReadonlyArray1<'_, f64>,
+    rule: &str,
+    level: Option<f64>,
+) -> PyResult<f64> {
     let rule = parse_threshold(py, rule, level)?;
     let values: Vec<f64> = pvalues.as_array().iter().copied().collect();
     guarded_inline(py, || crate::choose_threshold(&values, &rule))
@@ -407,7 +448,12 @@ fn discover<'py>(
             exact_reference,
         }),
         "fisherz" => CiTest::FisherZ,
-        other => return Err(invalid_option(py, format!("test must be 'kci' or 'fisherz', got {other:?}"))),
+        other => {
+            return Err(invalid_option(
+                py,
+                format!("test must be 'kci' or 'fisherz', got {other:?}"),
+            ))
+        }
     };
     let options = DiscoverOptions {
         test: ci_test,
@@ -422,30 +468,51 @@ fn discover<'py>(
     };
     let (states, actions, next_states) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
     let n_cells = (states.ncols() + actions.ncols()) * states.ncols();
-    let runs = if states.nrows() > max_samples { repeats } else { 1 };
-    let structure = run_guarded(py, n_cells.saturating_mul(runs), progress.as_ref(), move |control| {
-        crate::discover(
-            states.as_ref(),
-            actions.as_ref(),
-            next_states.as_ref(),
-            &options,
-            &control.cancel,
-            &|done, total| control.report(done, total),
-        )
-    })?;
+    let runs = if states.nrows() > max_samples {
+        repeats
+    } else {
+        1
+    };
+    let structure = run_guarded(
+        py,
+        n_cells.saturating_mul(runs),
+        progress.as_ref(),
+        move |control| {
+            crate::discover(
+                states.as_ref(),
+                actions.as_ref(),
+                next_states.as_ref(),
+                &options,
+                &control.cancel,
+                &|done, total| control.report(done, total),
+            )
+        },
+    )?;
     let (rows, cols) = (structure.n_inputs, structure.n_outputs);
-    let shape_error = |what: &str| FocusError::new_err(format!("internal error: {what} has the wrong length"));
+    let shape_error =
+        |what: &str| FocusError::new_err(format!("internal error: {what} has the wrong length"));
     let matrix = |values: Vec<f64>, what: &str| {
         Array2::from_shape_vec((rows, cols), values).map_err(|_| shape_error(what))
     };
     let sweeps = structure.repeat_pvalues.len();
     let repeat_flat: Vec<f64> = structure.repeat_pvalues.into_iter().flatten().collect();
-    let repeat = Array3::from_shape_vec((sweeps, rows, cols), repeat_flat).map_err(|_| shape_error("repeat_pvalues"))?;
-    let mask = Array2::from_shape_vec((rows, cols), structure.mask).map_err(|_| shape_error("mask"))?;
+    let repeat = Array3::from_shape_vec((sweeps, rows, cols), repeat_flat)
+        .map_err(|_| shape_error("repeat_pvalues"))?;
+    let mask =
+        Array2::from_shape_vec((rows, cols), structure.mask).map_err(|_| shape_error("mask"))?;
     let out = PyDict::new(py);
-    out.set_item("pvalues", matrix(structure.pvalues, "pvalues")?.into_pyarray(py))?;
-    out.set_item("statistics", matrix(structure.statistics, "statistics")?.into_pyarray(py))?;
-    out.set_item("edge_frequency", matrix(structure.edge_frequency, "edge_frequency")?.into_pyarray(py))?;
+    out.set_item(
+        "pvalues",
+        matrix(structure.pvalues, "pvalues")?.into_pyarray(py),
+    )?;
+    out.set_item(
+        "statistics",
+        matrix(structure.statistics, "statistics")?.into_pyarray(py),
+    )?;
+    out.set_item(
+        "edge_frequency",
+        matrix(structure.edge_frequency, "edge_frequency")?.into_pyarray(py),
+    )?;
     out.set_item("mask", mask.into_pyarray(py))?;
     out.set_item("threshold", structure.threshold)?;
     out.set_item("repeat_pvalues", repeat.into_pyarray(py))?;
@@ -459,14 +526,20 @@ fn discover<'py>(
 /// `FocusError` instead of aborting the interpreter.
 #[pyfunction]
 fn _panic_for_tests(py: Python<'_>) -> PyResult<()> {
-    run_guarded(py, 0, None, |_control| -> Result<(), CoreError> { panic!("deliberate test panic") })
+    run_guarded(py, 0, None, |_control| -> Result<(), CoreError> {
+        panic!("deliberate test panic")
+    })
 }
 
 /// Test hook: a job that spins until cancelled (or `seconds` pass), reporting one tick per
 /// 10 ms to `progress`, so tests can check Ctrl-C handling and progress forwarding.
 #[pyfunction]
 #[pyo3(signature = (seconds, progress=None))]
-fn _spin_for_tests(py: Python<'_>, seconds: f64, progress: Option<Bound<'_, PyAny>>) -> PyResult<usize> {
+fn _spin_for_tests(
+    py: Python<'_>,
+    seconds: f64,
+    progress: Option<Bound<'_, PyAny>>,
+) -> PyResult<usize> {
     let ticks = (seconds.max(0.0) * 100.0) as usize;
     run_guarded(py, ticks, progress.as_ref(), move |control| {
         for tick in 0..ticks {

@@ -41,7 +41,9 @@ impl std::str::FromStr for Target {
         match s {
             "next" => Ok(Self::Next),
             "delta" => Ok(Self::Delta),
-            _ => Err(FocusError::InvalidOption(format!("target must be 'next' or 'delta', got {s:?}"))),
+            _ => Err(FocusError::InvalidOption(format!(
+                "target must be 'next' or 'delta', got {s:?}"
+            ))),
         }
     }
 }
@@ -57,7 +59,10 @@ pub fn conditioning_columns(
 ) -> (Vec<usize>, Vec<usize>) {
     match rule {
         ConditioningRule::Temporal => ((0..n_x).filter(|&k| k != i).collect(), Vec::new()),
-        ConditioningRule::All => ((0..n_x).filter(|&k| k != i).collect(), (0..n_s).filter(|&k| k != j).collect()),
+        ConditioningRule::All => (
+            (0..n_x).filter(|&k| k != i).collect(),
+            (0..n_s).filter(|&k| k != j).collect(),
+        ),
         ConditioningRule::None => (Vec::new(), Vec::new()),
     }
 }
@@ -68,9 +73,18 @@ mod tests {
 
     #[test]
     fn rules_pick_the_right_columns() {
-        assert_eq!(conditioning_columns(ConditioningRule::Temporal, 1, 0, 4, 3), (vec![0, 2, 3], vec![]));
-        assert_eq!(conditioning_columns(ConditioningRule::All, 1, 2, 4, 3), (vec![0, 2, 3], vec![0, 1]));
-        assert_eq!(conditioning_columns(ConditioningRule::None, 1, 2, 4, 3), (vec![], vec![]));
+        assert_eq!(
+            conditioning_columns(ConditioningRule::Temporal, 1, 0, 4, 3),
+            (vec![0, 2, 3], vec![])
+        );
+        assert_eq!(
+            conditioning_columns(ConditioningRule::All, 1, 2, 4, 3),
+            (vec![0, 2, 3], vec![0, 1])
+        );
+        assert_eq!(
+            conditioning_columns(ConditioningRule::None, 1, 2, 4, 3),
+            (vec![], vec![])
+        );
         assert!("bogus".parse::<ConditioningRule>().is_err());
         assert_eq!("delta".parse::<Target>().unwrap(), Target::Delta);
     }

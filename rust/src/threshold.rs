@@ -35,12 +35,12 @@ impl ThresholdRule {
     /// Validates the level of `Alpha` / `Fdr`.
     pub fn validate(&self) -> Result<()> {
         match self.resolved() {
-            ThresholdRule::Alpha(a) if !(a > 0.0 && a < 1.0) => Err(FocusError::InvalidOption(format!(
-                "threshold alpha must be in (0, 1), got {a}"
-            ))),
-            ThresholdRule::Fdr(q) if !(q > 0.0 && q < 1.0) => Err(FocusError::InvalidOption(format!(
-                "threshold fdr level must be in (0, 1), got {q}"
-            ))),
+            ThresholdRule::Alpha(a) if !(a > 0.0 && a < 1.0) => Err(FocusError::InvalidOption(
+                format!("threshold alpha must be in (0, 1), got {a}"),
+            )),
+            ThresholdRule::Fdr(q) if !(q > 0.0 && q < 1.0) => Err(FocusError::InvalidOption(
+                format!("threshold fdr level must be in (0, 1), got {q}"),
+            )),
             _ => Ok(()),
         }
     }
@@ -51,9 +51,15 @@ impl ThresholdRule {
 pub fn choose_threshold(pvalues: &[f64], rule: &ThresholdRule) -> Result<f64> {
     rule.validate()?;
     if pvalues.is_empty() {
-        return Err(FocusError::InvalidInput("pvalues: empty list, cannot choose a threshold".into()));
+        return Err(FocusError::InvalidInput(
+            "pvalues: empty list, cannot choose a threshold".into(),
+        ));
     }
-    if let Some((k, p)) = pvalues.iter().enumerate().find(|(_, p)| !(**p >= 0.0 && **p <= 1.0)) {
+    if let Some((k, p)) = pvalues
+        .iter()
+        .enumerate()
+        .find(|(_, p)| !(**p >= 0.0 && **p <= 1.0))
+    {
         return Err(FocusError::InvalidInput(format!(
             "pvalues[{k}] = {p} is not a probability in [0, 1]"
         )));
@@ -114,9 +120,18 @@ mod tests {
 
     #[test]
     fn gap_rule_degenerate_lists() {
-        assert_eq!(choose_threshold(&[0.4; 5], &ThresholdRule::Gap).unwrap(), 0.4);
-        assert_eq!(choose_threshold(&[0.25], &ThresholdRule::Gap).unwrap(), 0.25);
-        assert!(matches!(choose_threshold(&[], &ThresholdRule::Gap), Err(FocusError::InvalidInput(_))));
+        assert_eq!(
+            choose_threshold(&[0.4; 5], &ThresholdRule::Gap).unwrap(),
+            0.4
+        );
+        assert_eq!(
+            choose_threshold(&[0.25], &ThresholdRule::Gap).unwrap(),
+            0.25
+        );
+        assert!(matches!(
+            choose_threshold(&[], &ThresholdRule::Gap),
+            Err(FocusError::InvalidInput(_))
+        ));
         assert!(matches!(
             choose_threshold(&[0.1, f64::NAN], &ThresholdRule::Gap),
             Err(FocusError::InvalidInput(_))
@@ -125,17 +140,31 @@ mod tests {
 
     #[test]
     fn alpha_and_fdr_rules() {
-        let p = [0.001, 0.008, 0.039, 0.041, 0.042, 0.06, 0.074, 0.205, 0.212, 0.216];
-        assert_eq!(choose_threshold(&p, &ThresholdRule::Alpha(0.05)).unwrap(), 0.05);
+        let p = [
+            0.001, 0.008, 0.039, 0.041, 0.042, 0.06, 0.074, 0.205, 0.212, 0.216,
+        ];
+        assert_eq!(
+            choose_threshold(&p, &ThresholdRule::Alpha(0.05)).unwrap(),
+            0.05
+        );
         // BH at q=0.05, n=10: k q / n = 0.005 k; p_(1)=0.001<=0.005, p_(2)=0.008<=0.01, p_(3)=0.039>0.015.
-        assert_eq!(choose_threshold(&p, &ThresholdRule::Fdr(0.05)).unwrap(), 0.008);
+        assert_eq!(
+            choose_threshold(&p, &ThresholdRule::Fdr(0.05)).unwrap(),
+            0.008
+        );
         // Nothing passes: p* = 0 keeps no edge.
-        assert_eq!(choose_threshold(&[0.5, 0.9], &ThresholdRule::Fdr(0.05)).unwrap(), 0.0);
+        assert_eq!(
+            choose_threshold(&[0.5, 0.9], &ThresholdRule::Fdr(0.05)).unwrap(),
+            0.0
+        );
         assert!(matches!(
             choose_threshold(&p, &ThresholdRule::Alpha(1.5)),
             Err(FocusError::InvalidOption(_))
         ));
-        assert!(matches!(choose_threshold(&p, &ThresholdRule::Fdr(0.0)), Err(FocusError::InvalidOption(_))));
+        assert!(matches!(
+            choose_threshold(&p, &ThresholdRule::Fdr(0.0)),
+            Err(FocusError::InvalidOption(_))
+        ));
         assert_eq!(choose_threshold(&p, &ThresholdRule::Auto).unwrap(), 0.01);
     }
 }

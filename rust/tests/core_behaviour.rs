@@ -2,15 +2,21 @@
 //! seeded spectral nulls, the shared sweep against single tests, subsample votes, errors.
 use faer::Mat;
 use focus_rs::{
-    check_memory, discover, kci_test, CiTest, ConditioningRule, DiscoverOptions, FocusError, KciOptions,
-    NullDistribution, ThresholdRule, WidthRule,
+    check_memory, discover, kci_test, CiTest, ConditioningRule, DiscoverOptions, FocusError,
+    KciOptions, NullDistribution, ThresholdRule, WidthRule,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::sync::atomic::AtomicBool;
 
 fn reference(null: NullDistribution) -> KciOptions {
-    KciOptions { width: WidthRule::Empirical, null, epsilon: 1e-3, seed: 0, exact_reference: false }
+    KciOptions {
+        width: WidthRule::Empirical,
+        null,
+        epsilon: 1e-3,
+        seed: 0,
+        exact_reference: false,
+    }
 }
 
 fn gauss(rng: &mut ChaCha8Rng) -> f64 {
@@ -23,7 +29,14 @@ fn col(v: &[f64]) -> Mat<f64> {
 }
 
 fn p(x: &Mat<f64>, y: &Mat<f64>, z: Option<&Mat<f64>>) -> f64 {
-    kci_test(x.as_ref(), y.as_ref(), z.map(|z| z.as_ref()), &reference(NullDistribution::Gamma)).unwrap().pvalue
+    kci_test(
+        x.as_ref(),
+        y.as_ref(),
+        z.map(|z| z.as_ref()),
+        &reference(NullDistribution::Gamma),
+    )
+    .unwrap()
+    .pvalue
 }
 
 #[test]
@@ -32,25 +45,50 @@ fn chain_fork_and_collider() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     // chain x -> m -> y
     let x: Vec<f64> = (0..n).map(|_| gauss(&mut rng)).collect();
-    let m: Vec<f64> = x.iter().map(|v| (1.2 * v).sin() * 2.0 + 0.3 * gauss(&mut rng)).collect();
-    let y: Vec<f64> = m.iter().map(|v| v * v * 0.5 + 0.3 * gauss(&mut rng)).collect();
+    let m: Vec<f64> = x
+        .iter()
+        .map(|v| (1.2 * v).sin() * 2.0 + 0.3 * gauss(&mut rng))
+        .collect();
+    let y: Vec<f64> = m
+        .iter()
+        .map(|v| v * v * 0.5 + 0.3 * gauss(&mut rng))
+        .collect();
     let (x, m, y) = (col(&x), col(&m), col(&y));
     assert!(p(&x, &y, None) < 1e-3, "chain ends are dependent");
-    assert!(p(&x, &y, Some(&m)) > 0.01, "chain ends are independent given the middle");
+    assert!(
+        p(&x, &y, Some(&m)) > 0.01,
+        "chain ends are independent given the middle"
+    );
     // fork x <- c -> y
     let c: Vec<f64> = (0..n).map(|_| gauss(&mut rng)).collect();
-    let x: Vec<f64> = c.iter().map(|v| v.tanh() * 2.0 + 0.3 * gauss(&mut rng)).collect();
-    let y: Vec<f64> = c.iter().map(|v| (0.8 * v).cos() * 2.0 + 0.5 * v + 0.3 * gauss(&mut rng)).collect();
+    let x: Vec<f64> = c
+        .iter()
+        .map(|v| v.tanh() * 2.0 + 0.3 * gauss(&mut rng))
+        .collect();
+    let y: Vec<f64> = c
+        .iter()
+        .map(|v| (0.8 * v).cos() * 2.0 + 0.5 * v + 0.3 * gauss(&mut rng))
+        .collect();
     let (x, c, y) = (col(&x), col(&c), col(&y));
     assert!(p(&x, &y, None) < 1e-3, "fork children are dependent");
-    assert!(p(&x, &y, Some(&c)) > 0.01, "fork children are independent given the parent");
+    assert!(
+        p(&x, &y, Some(&c)) > 0.01,
+        "fork children are independent given the parent"
+    );
     // collider x -> c <- y
     let x: Vec<f64> = (0..n).map(|_| gauss(&mut rng)).collect();
     let y: Vec<f64> = (0..n).map(|_| gauss(&mut rng)).collect();
-    let c: Vec<f64> = x.iter().zip(&y).map(|(a, b)| a + b + 0.2 * gauss(&mut rng)).collect();
+    let c: Vec<f64> = x
+        .iter()
+        .zip(&y)
+        .map(|(a, b)| a + b + 0.2 * gauss(&mut rng))
+        .collect();
     let (x, y, c) = (col(&x), col(&y), col(&c));
     assert!(p(&x, &y, None) > 0.01, "collider parents are independent");
-    assert!(p(&x, &y, Some(&c)) < 1e-3, "collider parents are dependent given the child");
+    assert!(
+        p(&x, &y, Some(&c)) < 1e-3,
+        "collider parents are dependent given the child"
+    );
 }
 
 #[test]
@@ -58,8 +96,12 @@ fn invariant_to_row_permutation_and_column_scaling() {
     let n = 250;
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let z = Mat::from_fn(n, 2, |_, _| gauss(&mut rng));
-    let x = Mat::from_fn(n, 1, |r, _| (z[(r, 0)] + z[(r, 1)]).sin() + 0.3 * gauss(&mut rng));
-    let y = Mat::from_fn(n, 1, |r, _| z[(r, 0)] * 0.5 + 0.2 * x[(r, 0)] + 0.3 * gauss(&mut rng));
+    let x = Mat::from_fn(n, 1, |r, _| {
+        (z[(r, 0)] + z[(r, 1)]).sin() + 0.3 * gauss(&mut rng)
+    });
+    let y = Mat::from_fn(n, 1, |r, _| {
+        z[(r, 0)] * 0.5 + 0.2 * x[(r, 0)] + 0.3 * gauss(&mut rng)
+    });
     let o = reference(NullDistribution::Gamma);
     let base = kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &o).unwrap();
     let perm: Vec<usize> = (0..n).map(|r| (r * 101 + 7) % n).collect();
@@ -80,14 +122,23 @@ fn spectral_null_is_seeded_and_close_to_gamma() {
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let z = Mat::from_fn(n, 1, |_, _| gauss(&mut rng));
     let x = Mat::from_fn(n, 1, |r, _| z[(r, 0)].sin() + 0.5 * gauss(&mut rng));
-    let y = Mat::from_fn(n, 1, |r, _| z[(r, 0)].cos() + 0.5 * gauss(&mut rng) + 0.15 * x[(r, 0)]);
+    let y = Mat::from_fn(n, 1, |r, _| {
+        z[(r, 0)].cos() + 0.5 * gauss(&mut rng) + 0.15 * x[(r, 0)]
+    });
     for zz in [None, Some(z.as_ref())] {
         let spec = |seed| {
             let mut o = reference(NullDistribution::Spectral { samples: 4000 });
             o.seed = seed;
             kci_test(x.as_ref(), y.as_ref(), zz, &o).unwrap().pvalue
         };
-        let g = kci_test(x.as_ref(), y.as_ref(), zz, &reference(NullDistribution::Gamma)).unwrap().pvalue;
+        let g = kci_test(
+            x.as_ref(),
+            y.as_ref(),
+            zz,
+            &reference(NullDistribution::Gamma),
+        )
+        .unwrap()
+        .pvalue;
         let (a, b, c) = (spec(3), spec(3), spec(4));
         assert_eq!(a, b, "same seed, same p");
         assert!(a != c || a == 0.0 || a == 1.0, "another seed, other draws");
@@ -101,7 +152,11 @@ fn toy(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>, Vec<bool>) {
     let s = Mat::from_fn(n, 3, |_, _| gauss(&mut rng));
     let a = Mat::from_fn(n, 1, |_, _| rng.random::<f64>() * 2.0 - 1.0);
     let next = Mat::from_fn(n, 3, |r, c| {
-        let parent = if c == 0 { 2.0 * a[(r, 0)] } else { 1.5 * (s[(r, c - 1)]).sin() * 1.5 };
+        let parent = if c == 0 {
+            2.0 * a[(r, 0)]
+        } else {
+            1.5 * (s[(r, c - 1)]).sin() * 1.5
+        };
         0.6 * s[(r, c)] + parent + 0.2 * gauss(&mut rng)
     });
     let mut truth = vec![false; 4 * 3];
@@ -115,21 +170,46 @@ fn toy(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>, Vec<bool>) {
 
 fn run(n_jobs: usize, opts: &DiscoverOptions, n: usize) -> focus_rs::Structure {
     let (s, a, next, _) = toy(n, 21);
-    let o = DiscoverOptions { n_jobs: Some(n_jobs), ..opts.clone() };
-    discover(s.as_ref(), a.as_ref(), next.as_ref(), &o, &AtomicBool::new(false), &|_, _| {}).unwrap()
+    let o = DiscoverOptions {
+        n_jobs: Some(n_jobs),
+        ..opts.clone()
+    };
+    discover(
+        s.as_ref(),
+        a.as_ref(),
+        next.as_ref(),
+        &o,
+        &AtomicBool::new(false),
+        &|_, _| {},
+    )
+    .unwrap()
 }
 
 #[test]
 fn thread_count_gives_bit_identical_results() {
     for (test, rule) in [
-        (CiTest::Kci(reference(NullDistribution::Spectral { samples: 300 })), ConditioningRule::Temporal),
-        (CiTest::Kci(reference(NullDistribution::Gamma)), ConditioningRule::All),
+        (
+            CiTest::Kci(reference(NullDistribution::Spectral { samples: 300 })),
+            ConditioningRule::Temporal,
+        ),
+        (
+            CiTest::Kci(reference(NullDistribution::Gamma)),
+            ConditioningRule::All,
+        ),
         (CiTest::FisherZ, ConditioningRule::Temporal),
     ] {
-        let o = DiscoverOptions { test, rule, threshold: ThresholdRule::Alpha(0.01), ..DiscoverOptions::default() };
+        let o = DiscoverOptions {
+            test,
+            rule,
+            threshold: ThresholdRule::Alpha(0.01),
+            ..DiscoverOptions::default()
+        };
         let one = run(1, &o, 160);
         let two = run(2, &o, 160);
-        assert_eq!(one.pvalues.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), two.pvalues.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            one.pvalues.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            two.pvalues.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
         assert_eq!(one, two);
     }
 }
@@ -139,8 +219,21 @@ fn shared_temporal_sweep_equals_single_tests_and_finds_the_graph() {
     let n = 300;
     let (s, a, next, truth) = toy(n, 21);
     let k = reference(NullDistribution::Gamma);
-    let o = DiscoverOptions { test: CiTest::Kci(k.clone()), threshold: ThresholdRule::Alpha(0.01), n_jobs: Some(2), ..DiscoverOptions::default() };
-    let st = discover(s.as_ref(), a.as_ref(), next.as_ref(), &o, &AtomicBool::new(false), &|_, _| {}).unwrap();
+    let o = DiscoverOptions {
+        test: CiTest::Kci(k.clone()),
+        threshold: ThresholdRule::Alpha(0.01),
+        n_jobs: Some(2),
+        ..DiscoverOptions::default()
+    };
+    let st = discover(
+        s.as_ref(),
+        a.as_ref(),
+        next.as_ref(),
+        &o,
+        &AtomicBool::new(false),
+        &|_, _| {},
+    )
+    .unwrap();
     assert_eq!((st.n_inputs, st.n_outputs, st.samples_used), (4, 3, n));
     let x_all = Mat::from_fn(n, 4, |r, c| if c < 3 { s[(r, c)] } else { a[(r, 0)] });
     for i in 0..4 {
@@ -151,11 +244,19 @@ fn shared_temporal_sweep_equals_single_tests_and_finds_the_graph() {
             let yj = Mat::from_fn(n, 1, |r, _| next[(r, j)]);
             let single = kci_test(xi.as_ref(), yj.as_ref(), Some(z.as_ref()), &k).unwrap();
             let swept = st.pvalues[i * 3 + j];
-            assert!((single.pvalue - swept).abs() <= 1e-9, "cell ({i},{j}): {swept} vs {}", single.pvalue);
+            assert!(
+                (single.pvalue - swept).abs() <= 1e-9,
+                "cell ({i},{j}): {swept} vs {}",
+                single.pvalue
+            );
         }
     }
     let correct = st.mask.iter().zip(&truth).filter(|(a, b)| a == b).count();
-    assert!(correct >= 11, "structure accuracy {correct}/12, mask {:?}", st.mask);
+    assert!(
+        correct >= 11,
+        "structure accuracy {correct}/12, mask {:?}",
+        st.mask
+    );
 }
 
 #[test]
@@ -194,32 +295,70 @@ fn errors_and_constant_columns() {
     assert_eq!((r.statistic, r.pvalue), (0.0, 1.0));
     // A constant z column is dropped: same as the unconditional test.
     let un = kci_test(x.as_ref(), y.as_ref(), None, &o).unwrap();
-    assert_eq!(kci_test(x.as_ref(), y.as_ref(), Some(c.as_ref()), &o).unwrap(), un);
+    assert_eq!(
+        kci_test(x.as_ref(), y.as_ref(), Some(c.as_ref()), &o).unwrap(),
+        un
+    );
     y[(7, 0)] = f64::NAN;
     match kci_test(x.as_ref(), y.as_ref(), None, &o) {
-        Err(FocusError::InvalidInput(m)) => assert!(m.contains("y") && m.contains("row 7") && m.contains("column 0"), "{m}"),
+        Err(FocusError::InvalidInput(m)) => assert!(
+            m.contains("y") && m.contains("row 7") && m.contains("column 0"),
+            "{m}"
+        ),
         other => panic!("expected InvalidInput, got {other:?}"),
     }
     let short = Mat::from_fn(n - 1, 1, |r, _| r as f64);
-    assert!(matches!(kci_test(x.as_ref(), short.as_ref(), None, &o), Err(FocusError::InvalidInput(_))));
-    let bad = KciOptions { epsilon: -1.0, ..o.clone() };
-    assert!(matches!(kci_test(x.as_ref(), x.as_ref(), None, &bad), Err(FocusError::InvalidOption(m)) if m.contains("epsilon")));
+    assert!(matches!(
+        kci_test(x.as_ref(), short.as_ref(), None, &o),
+        Err(FocusError::InvalidInput(_))
+    ));
+    let bad = KciOptions {
+        epsilon: -1.0,
+        ..o.clone()
+    };
+    assert!(
+        matches!(kci_test(x.as_ref(), x.as_ref(), None, &bad), Err(FocusError::InvalidOption(m)) if m.contains("epsilon"))
+    );
     match check_memory(1_000_000, 6) {
-        Err(FocusError::TooLarge(m)) => assert!(m.contains("max_samples") && m.contains("GiB"), "{m}"),
+        Err(FocusError::TooLarge(m)) => {
+            assert!(m.contains("max_samples") && m.contains("GiB"), "{m}")
+        }
         other => panic!("expected TooLarge, got {other:?}"),
     }
     assert!(check_memory(100, 6).is_ok());
     // Cancellation.
     let (s, a, next, _) = toy(100, 1);
     let cancel = AtomicBool::new(true);
-    let r = discover(s.as_ref(), a.as_ref(), next.as_ref(), &DiscoverOptions::default(), &cancel, &|_, _| {});
+    let r = discover(
+        s.as_ref(),
+        a.as_ref(),
+        next.as_ref(),
+        &DiscoverOptions::default(),
+        &cancel,
+        &|_, _| {},
+    );
     assert_eq!(r.unwrap_err(), FocusError::Interrupted);
     // Wrong width of next_states.
-    let r = discover(s.as_ref(), a.as_ref(), s.subcols(0, 2), &DiscoverOptions::default(), &AtomicBool::new(false), &|_, _| {});
+    let r = discover(
+        s.as_ref(),
+        a.as_ref(),
+        s.subcols(0, 2),
+        &DiscoverOptions::default(),
+        &AtomicBool::new(false),
+        &|_, _| {},
+    );
     assert!(matches!(r, Err(FocusError::InvalidInput(m)) if m.contains("next_states")));
     // Autonomous system: zero action columns.
     let none = Mat::<f64>::zeros(100, 0);
-    let st = discover(s.as_ref(), none.as_ref(), next.as_ref(), &DiscoverOptions::default(), &AtomicBool::new(false), &|_, _| {}).unwrap();
+    let st = discover(
+        s.as_ref(),
+        none.as_ref(),
+        next.as_ref(),
+        &DiscoverOptions::default(),
+        &AtomicBool::new(false),
+        &|_, _| {},
+    )
+    .unwrap();
     assert_eq!((st.n_inputs, st.n_outputs), (3, 3));
 }
 
@@ -234,18 +373,45 @@ fn subtract_own_state_tests_the_difference_off_the_diagonal() {
         subtract_own_state: true,
         ..DiscoverOptions::default()
     };
-    let st = discover(s.as_ref(), a.as_ref(), next.as_ref(), &o, &AtomicBool::new(false), &|_, _| {}).unwrap();
+    let st = discover(
+        s.as_ref(),
+        a.as_ref(),
+        next.as_ref(),
+        &o,
+        &AtomicBool::new(false),
+        &|_, _| {},
+    )
+    .unwrap();
     let x_all = Mat::from_fn(n, 4, |r, c| if c < 3 { s[(r, c)] } else { a[(r, 0)] });
     for (i, j) in [(1usize, 2usize), (3, 0), (2, 2)] {
         let others: Vec<usize> = (0..4).filter(|&c| c != i).collect();
         let z = Mat::from_fn(n, 3, |r, c| x_all[(r, others[c])]);
         let xi = Mat::from_fn(n, 1, |r, _| x_all[(r, i)]);
-        let y = Mat::from_fn(n, 1, |r, _| if i != j { next[(r, j)] - s[(r, j)] } else { next[(r, j)] });
+        let y = Mat::from_fn(n, 1, |r, _| {
+            if i != j {
+                next[(r, j)] - s[(r, j)]
+            } else {
+                next[(r, j)]
+            }
+        });
         let single = kci_test(xi.as_ref(), y.as_ref(), Some(z.as_ref()), &k).unwrap();
-        assert!((single.pvalue - st.pvalues[i * 3 + j]).abs() <= 1e-9, "cell ({i},{j})");
+        assert!(
+            (single.pvalue - st.pvalues[i * 3 + j]).abs() <= 1e-9,
+            "cell ({i},{j})"
+        );
     }
-    let bad = DiscoverOptions { rule: ConditioningRule::None, ..o };
-    let r = discover(s.as_ref(), a.as_ref(), next.as_ref(), &bad, &AtomicBool::new(false), &|_, _| {});
+    let bad = DiscoverOptions {
+        rule: ConditioningRule::None,
+        ..o
+    };
+    let r = discover(
+        s.as_ref(),
+        a.as_ref(),
+        next.as_ref(),
+        &bad,
+        &AtomicBool::new(false),
+        &|_, _| {},
+    );
     assert!(matches!(r, Err(FocusError::InvalidOption(m)) if m.contains("subtract_own_state")));
 }
 
@@ -255,9 +421,25 @@ fn gp_sweep_equals_single_gp_tests() {
     let (s, a, next, _) = toy(n, 6);
     let s = s.subcols(0, 2).to_owned();
     let next = next.subcols(0, 2).to_owned();
-    let k = KciOptions { width: WidthRule::Gp(focus_rs::GpOptions::default()), ..reference(NullDistribution::Gamma) };
-    let o = DiscoverOptions { test: CiTest::Kci(k.clone()), threshold: ThresholdRule::Alpha(0.01), n_jobs: Some(2), ..DiscoverOptions::default() };
-    let st = discover(s.as_ref(), a.as_ref(), next.as_ref(), &o, &AtomicBool::new(false), &|_, _| {}).unwrap();
+    let k = KciOptions {
+        width: WidthRule::Gp(focus_rs::GpOptions::default()),
+        ..reference(NullDistribution::Gamma)
+    };
+    let o = DiscoverOptions {
+        test: CiTest::Kci(k.clone()),
+        threshold: ThresholdRule::Alpha(0.01),
+        n_jobs: Some(2),
+        ..DiscoverOptions::default()
+    };
+    let st = discover(
+        s.as_ref(),
+        a.as_ref(),
+        next.as_ref(),
+        &o,
+        &AtomicBool::new(false),
+        &|_, _| {},
+    )
+    .unwrap();
     let x_all = Mat::from_fn(n, 3, |r, c| if c < 2 { s[(r, c)] } else { a[(r, 0)] });
     for i in 0..3 {
         let others: Vec<usize> = (0..3).filter(|&c| c != i).collect();
@@ -266,7 +448,10 @@ fn gp_sweep_equals_single_gp_tests() {
         for j in 0..2 {
             let yj = Mat::from_fn(n, 1, |r, _| next[(r, j)]);
             let single = kci_test(xi.as_ref(), yj.as_ref(), Some(z.as_ref()), &k).unwrap();
-            assert!((single.pvalue - st.pvalues[i * 2 + j]).abs() <= 1e-9, "cell ({i},{j})");
+            assert!(
+                (single.pvalue - st.pvalues[i * 2 + j]).abs() <= 1e-9,
+                "cell ({i},{j})"
+            );
         }
     }
 }

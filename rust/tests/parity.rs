@@ -17,7 +17,14 @@ impl SplitMix {
     }
 }
 
-fn make_case(seed: u64, n: usize, dx: usize, dy: usize, dz: usize, dependent: bool) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
+fn make_case(
+    seed: u64,
+    n: usize,
+    dx: usize,
+    dy: usize,
+    dz: usize,
+    dependent: bool,
+) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
     let mut g = SplitMix(seed);
     let (mut x, mut y, mut z) = (Mat::zeros(n, dx), Mat::zeros(n, dy), Mat::zeros(n, dz));
     for r in 0..n {
@@ -32,7 +39,9 @@ fn make_case(seed: u64, n: usize, dx: usize, dy: usize, dz: usize, dependent: bo
             x[(r, c)] = (1.3 * zs + c as f64).sin() + 0.5 * ex[c];
         }
         for c in 0..dy {
-            y[(r, c)] = (0.9 * zs - c as f64).cos() + 0.5 * ey[c] + if dependent { 0.25 * ex[0] } else { 0.0 };
+            y[(r, c)] = (0.9 * zs - c as f64).cos()
+                + 0.5 * ey[c]
+                + if dependent { 0.25 * ex[0] } else { 0.0 };
         }
     }
     (x, y, z)
@@ -74,8 +83,16 @@ fn run(exact: bool) {
         let r = kci_test(x.as_ref(), y.as_ref(), zr, &opts).unwrap();
         let rel = (r.statistic - stat_ref).abs() / stat_ref.abs();
         eprintln!("case {seed} n={n} dz={dz} exact={exact}: stat {} vs {stat_ref} (rel {rel:.1e}), p {} vs {p_ref}", r.statistic, r.pvalue);
-        assert!(rel < 1e-6, "case {seed}: statistic {} vs reference {stat_ref}", r.statistic);
-        assert!((r.pvalue - p_ref).abs() < 1e-3, "case {seed}: p {} vs reference {p_ref}", r.pvalue);
+        assert!(
+            rel < 1e-6,
+            "case {seed}: statistic {} vs reference {stat_ref}",
+            r.statistic
+        );
+        assert!(
+            (r.pvalue - p_ref).abs() < 1e-3,
+            "case {seed}: p {} vs reference {p_ref}",
+            r.pvalue
+        );
     }
 }
 

@@ -21,6 +21,7 @@ from focus_rs.structure import (
     discover_structure,
     fisher_z_test,
     kci_test,
+    structure_accuracy,
 )
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "fisher_z_test",
     "discover_structure",
     "choose_threshold",
+    "structure_accuracy",
     "CausalStructure",
     "KCIResult",
     "FocusError",

@@ -30,6 +30,7 @@ __all__ = [
     "fisher_z_test",
     "discover_structure",
     "choose_threshold",
+    "structure_accuracy",
     "auto_threshold_rule",
     "auto_kernel_width_rule",
 ]
@@ -314,6 +315,23 @@ def discover_structure(
     )
 
 
+def structure_accuracy(mask: Any, true_mask: Any) -> float:
+    """Share of the n_x * n_s cells where `mask` equals `true_mask` (the paper's accuracy).
+
+    Both must be bool (or 0/1) arrays of the same shape; anything else is an error naming
+    `true_mask`.
+    """
+    mask = np.asarray(mask)
+    truth = np.asarray(true_mask)
+    if truth.dtype.kind not in "biu":
+        raise TypeError(f"true_mask must be a bool (or 0/1) array, got dtype {truth.dtype}")
+    if truth.shape != mask.shape:
+        raise InvalidInputError(f"true_mask must have shape {mask.shape}, got {truth.shape}")
+    if truth.dtype.kind != "b" and not np.isin(truth, (0, 1)).all():
+        raise InvalidInputError("true_mask must hold only 0/1 (or booleans)")
+    return float(np.mean(mask.astype(bool) == truth.astype(bool)))
+
+
 class CausalStructure:
     """A learned (inputs at t) x (states at t+1) causal structure.
 
@@ -400,14 +418,7 @@ class CausalStructure:
 
     def accuracy(self, true_mask: Any) -> float:
         """Share of the n_x * n_s cells where the mask equals `true_mask` (the paper's accuracy)."""
-        truth = np.asarray(true_mask)
-        if truth.dtype.kind not in "biu":
-            raise TypeError(f"true_mask must be a bool (or 0/1) array, got dtype {truth.dtype}")
-        if truth.shape != self.shape:
-            raise InvalidInputError(f"true_mask must have shape {self.shape}, got {truth.shape}")
-        if truth.dtype.kind != "b" and not np.isin(truth, (0, 1)).all():
-            raise InvalidInputError("true_mask must hold only 0/1 (or booleans)")
-        return float(np.mean(self.mask == truth.astype(bool)))
+        return structure_accuracy(self.mask, true_mask)
 
     def format_matrix(self, *, values: str = "pvalues") -> str:
         """The p-value (or edge-frequency) matrix as text, an asterisk marking each edge."""

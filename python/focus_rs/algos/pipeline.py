@@ -277,9 +277,9 @@ def _load_given_mask(spec: Any, shape: tuple[int, int]) -> np.ndarray:
 
 def mask_accuracy(mask: np.ndarray, truth: np.ndarray) -> float:
     """Fraction of cells of ``mask`` equal to ``truth`` (spec/focus.md's structure accuracy)."""
-    if mask.shape != truth.shape:
-        raise ValueError(f"mask shape {mask.shape} differs from true mask shape {truth.shape}")
-    return float((mask.astype(bool) == truth.astype(bool)).mean())
+    from focus_rs.structure import structure_accuracy
+
+    return structure_accuracy(mask, truth)
 
 
 def _true_mask_or_none(env_id: str) -> np.ndarray | None:

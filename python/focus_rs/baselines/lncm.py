@@ -34,6 +34,7 @@ import torch
 
 from focus_rs import _validation as check
 from focus_rs._core import InvalidInputError, InvalidOptionError
+from focus_rs.structure import structure_accuracy
 
 __all__ = ["LNCMConfig", "LNCMResult", "learn_structure_lncm"]
 
@@ -152,14 +153,7 @@ class LNCMResult:
 
     def accuracy(self, true_mask: Any) -> float:
         """Share of the n_x * n_s cells where the mask equals `true_mask` (the paper's accuracy)."""
-        truth = np.asarray(true_mask)
-        if truth.dtype.kind not in "biu":
-            raise TypeError(f"true_mask must be a bool (or 0/1) array, got dtype {truth.dtype}")
-        if truth.shape != self.shape:
-            raise InvalidInputError(f"true_mask must have shape {self.shape}, got {truth.shape}")
-        if truth.dtype.kind != "b" and not np.isin(truth, (0, 1)).all():
-            raise InvalidInputError("true_mask must hold only 0/1 (or booleans)")
-        return float(np.mean(self.mask == truth.astype(bool)))
+        return structure_accuracy(self.mask, true_mask)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python summary (lists), e.g. for JSON."""

@@ -31,6 +31,14 @@ pub struct GpOptions {
     pub max_iter: usize,
     /// Seed of the subsample.
     pub seed: u64,
+    /// Append to z the z-scored least-squares index z b of the leading target (b from the
+    /// OLS of that target on z) before the fit and the kernel. An axis-aligned ARD kernel
+    /// cannot follow a function of one oblique direction of a multi-dimensional z (x and y
+    /// both depending on z only through s = sum z_k / sqrt(6): the fit settles on long
+    /// length scales, leaves the same function of s in both residuals and the test rejects
+    /// 100%); the extra column lets it put a short length scale along that direction.
+    /// Ignored when z has one column. See benches/gp_diagnostics.py.
+    pub index_feature: bool,
 }
 
 impl Default for GpOptions {
@@ -39,6 +47,7 @@ impl Default for GpOptions {
             max_fit_samples: 400,
             max_iter: 100,
             seed: 0,
+            index_feature: true,
         }
     }
 }
@@ -656,6 +665,7 @@ mod tests {
             max_fit_samples: 150,
             max_iter: 50,
             seed: 4,
+            index_feature: true,
         };
         let a = fit_gp_hyper(z.as_ref(), y.as_ref(), &opts).unwrap();
         let b = fit_gp_hyper(z.as_ref(), y.as_ref(), &opts).unwrap();

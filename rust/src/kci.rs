@@ -508,6 +508,49 @@ pub fn gp_targets(data: MatRef<'_, f64>, theta: f64) -> Result<Mat<f64>> {
     Ok(t)
 }
 
+/// Relative ridge of the least-squares index fit (keeps collinear z columns solvable).
+const GP_INDEX_RIDGE: f64 = 1e-8;
+
+/// [z, u] with u the z-scored least-squares index z b, b = argmin |target - c - z b|^2 (see
+/// `GpOptions::index_feature`); None when z has one column or the index is constant.
+/// `zs` is z-scored (column means 0), so the intercept only shifts the target's mean.
+fn with_index_column(
+    zs: MatRef<'_, f64>,
+    target: faer::ColRef<'_, f64>,
+) -> Result<Option<Mat<f64>>> {
+    let (n, d) = (zs.nrows(), zs.ncols());
+    if d < 2 {
+        return Ok(None);
+    }
+    let mean_t = (0..n).map(|i| target[i]).sum::<f64>() / n as f64;
+    let mut gram = linalg::matmul(zs.transpose(), zs);
+    let ridge = GP_INDEX_RIDGE * (0..d).map(|k| gram[(k, k)]).sum::<f64>() / d as f64;
+    for k in 0..d {
+        gram[(k, k)] += ridge.max(1e-300);
+    }
+    let mut b = Mat::from_fn(d, 1, |k, _| {
+        (0..n)
+            .map(|i| zs[(i, k)] * (target[i] - mean_t))
+            .sum::<f64>()
+    });
+    linalg::cholesky_in_place(&mut gram, "the z Gram matrix of the GP index fit")?;
+    linalg::cholesky_solve_in_place(&gram, &mut b);
+    let u = linalg::matmul(zs, b.as_ref());
+    let mean_u = (0..n).map(|i| u[(i, 0)]).sum::<f64>() / n as f64;
+    let var_u = (0..n).map(|i| (u[(i, 0)] - mean_u).powi(2)).sum::<f64>() / (n as f64 - 1.0);
+    if !(var_u > 1e-24) || !var_u.is_finite() {
+        return Ok(None);
+    }
+    let sd_u = var_u.sqrt();
+    Ok(Some(Mat::from_fn(n, d + 1, |i, k| {
+        if k < d {
+            zs[(i, k)]
+        } else {
+            (u[(i, 0)] - mean_u) / sd_u
+        }
+    })))
+}
+
 /// The GP-calibrated conditional test (causal-learn's `use_gp=True` semantics: the learned
 /// z-kernels are NOT centred; epsilon_x, epsilon_y are the learned noise variances).
 fn gp_conditional(
@@ -535,6 +578,12 @@ pub(crate) fn gp_regressed(
     allow_factor: bool,
 ) -> Result<Regressed> {
     let targets = gp_targets(data, theta)?;
+    let z_index = if gp_opts.index_feature {
+        with_index_column(zs, targets.col(0))?
+    } else {
+        None
+    };
+    let zs = z_index.as_ref().map_or(zs, |m| m.as_ref());
     let hyper = gp::fit_gp_hyper(zs, targets.as_ref(), gp_opts)?;
     let eps = hyper.noise_variance;
     if !(eps > 0.0 && eps.is_finite()) {
@@ -630,5 +679,57 @@ mod tests {
             ind,
             "deterministic"
         );
+    }
+
+    #[test]
+    fn index_column_is_the_standardised_least_squares_index() {
+        let n = 120;
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let z = Mat::from_fn(n, 3, |_, _| rng.random::<f64>() * 2.0 - 1.0);
+        let (zs, _) = kernel::zscore(z.as_ref());
+        let index: Vec<f64> = (0..n).map(|i| zs[(i, 0)] - 2.0 * zs[(i, 2)]).collect();
+        let t = Mat::from_fn(n, 1, |i, _| 3.0 * index[i] + 5.0);
+        let za = with_index_column(zs.as_ref(), t.col(0)).unwrap().unwrap();
+        assert_eq!(za.ncols(), 4);
+        let m = index.iter().sum::<f64>() / n as f64;
+        let sd = (index.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n as f64 - 1.0)).sqrt();
+        for i in 0..n {
+            assert!((za[(i, 3)] - (index[i] - m) / sd).abs() < 1e-6);
+            assert_eq!(za[(i, 1)], zs[(i, 1)]);
+        }
+        // One z column: nothing to add.
+        assert!(with_index_column(zs.subcols(0, 1), t.col(0))
+            .unwrap()
+            .is_none());
+    }
+
+    /// x and y depend on a 4-dim z only through s = sum z_k / 2: the ARD GP alone leaves the
+    /// same function of s in both residuals and rejects; with the index column it does not.
+    #[test]
+    fn gp_index_feature_calibrates_a_single_index_null() {
+        let n = 300;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let z = Mat::from_fn(n, 4, |_, _| rng.random::<f64>() * 4.0 - 2.0);
+        let s: Vec<f64> = (0..n)
+            .map(|r| (0..4).map(|k| z[(r, k)]).sum::<f64>() / 2.0)
+            .collect();
+        let x = Mat::from_fn(n, 1, |r, _| {
+            (1.5 * s[r]).sin() + 0.3 * (rng.random::<f64>() - 0.5)
+        });
+        let y = Mat::from_fn(n, 1, |r, _| {
+            2.0 * s[r].tanh() + 0.3 * (rng.random::<f64>() - 0.5)
+        });
+        let with = |index_feature: bool| KciOptions {
+            width: WidthRule::Gp(GpOptions {
+                index_feature,
+                ..GpOptions::default()
+            }),
+            ..KciOptions::default()
+        };
+        let off = kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &with(false)).unwrap();
+        let on = kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &with(true)).unwrap();
+        eprintln!("single-index null: off {off:?} on {on:?}");
+        assert!(off.pvalue < 0.01, "{off:?}");
+        assert!(on.pvalue > 0.05, "{on:?}");
     }
 }

@@ -59,6 +59,15 @@ class KCIResult:
     n_samples: int
 
 
+def _test_arrays(x: Any, y: Any, z: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, int]:
+    """x, y and the optional z of one test as validated float64 matrices, and their common row count."""
+    arrays = {"x": check.as_data_matrix(x, "x"), "y": check.as_data_matrix(y, "y")}
+    if z is not None:
+        arrays["z"] = check.as_data_matrix(z, "z", allow_no_columns=True)
+    n_rows = check.check_same_rows(arrays)
+    return arrays["x"], arrays["y"], arrays.get("z"), n_rows
+
+
 def kci_test(
     x: Any,
     y: Any,
@@ -93,16 +102,9 @@ def kci_test(
     `KCI_CInd().compute_pvalue(x, y, z)` (`KCI_UInd` when z is None), except that p comes from
     the survival function instead of `1 - cdf` and so does not underflow to 0.
     """
-    x_matrix = check.as_data_matrix(x, "x")
-    y_matrix = check.as_data_matrix(y, "y")
-    arrays = {"x": x_matrix, "y": y_matrix}
-    z_matrix = None
-    if z is not None:
-        z_matrix = check.as_data_matrix(z, "z", allow_no_columns=True)
-        arrays["z"] = z_matrix
-        if z_matrix.shape[1] == 0:
-            z_matrix = None
-    n_rows = check.check_same_rows(arrays)
+    x_matrix, y_matrix, z_matrix, n_rows = _test_arrays(x, y, z)
+    if z_matrix is not None and z_matrix.shape[1] == 0:
+        z_matrix = None
     check.check_min_rows(n_rows, what="kci_test")
     width = check.kernel_width(kernel_width)
     null_name = check.choice("null", null, check.NULL_DISTRIBUTIONS)
@@ -125,14 +127,7 @@ def fisher_z_test(x: Any, y: Any, z: Any = None) -> KCIResult:
     The statistic is sqrt(n - |z| - 3) |atanh r| with r the partial correlation; the p-value is
     two-sided normal. causal-learn's `fisherz` semantics.
     """
-    x_matrix = check.as_data_matrix(x, "x")
-    y_matrix = check.as_data_matrix(y, "y")
-    arrays = {"x": x_matrix, "y": y_matrix}
-    z_matrix = None
-    if z is not None:
-        z_matrix = check.as_data_matrix(z, "z", allow_no_columns=True)
-        arrays["z"] = z_matrix
-    n_rows = check.check_same_rows(arrays)
+    x_matrix, y_matrix, z_matrix, n_rows = _test_arrays(x, y, z)
     for name, matrix in (("x", x_matrix), ("y", y_matrix)):
         if matrix.shape[1] != 1:
             raise InvalidInputError(f"fisher_z_test needs one column in {name}, got {matrix.shape[1]}")

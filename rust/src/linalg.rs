@@ -163,21 +163,30 @@ pub fn fused_pair_sums(a: &Mat<f64>, b: &Mat<f64>) -> (f64, f64, f64) {
     let n = a.nrows();
     let (mut s_off, mut s_diag, mut q_off, mut q_diag) = (0.0, 0.0, 0.0, 0.0);
     for j in 0..n {
-        let ca = &a.col_as_slice(j)[j..];
-        let cb = &b.col_as_slice(j)[j..];
-        let d = ca[0] * cb[0];
-        s_diag += d;
-        q_diag += d * d;
-        let (mut s, mut q) = (0.0, 0.0);
-        for (x, y) in ca[1..].iter().zip(&cb[1..]) {
-            let p = x * y;
-            s += p;
-            q += p * p;
-        }
-        s_off += s;
-        q_off += q;
+        fuse_lower_column(
+            &a.col_as_slice(j)[j..],
+            &b.col_as_slice(j)[j..],
+            [&mut s_off, &mut s_diag, &mut q_off, &mut q_diag],
+        );
     }
     (2.0 * s_off + s_diag, s_diag, 2.0 * q_off + q_diag)
+}
+
+/// Adds one lower-triangle column pair (diagonal entry first) of A and B to the running sums
+/// `[sum off-diag A o B, sum diag A o B, sum off-diag (A o B)^2, sum diag (A o B)^2]`.
+#[inline]
+fn fuse_lower_column(ca: &[f64], cb: &[f64], [s_off, s_diag, q_off, q_diag]: [&mut f64; 4]) {
+    let d = ca[0] * cb[0];
+    *s_diag += d;
+    *q_diag += d * d;
+    let (mut s, mut q) = (0.0, 0.0);
+    for (x, y) in ca[1..].iter().zip(&cb[1..]) {
+        let p = x * y;
+        s += p;
+        q += p * p;
+    }
+    *s_off += s;
+    *q_off += q;
 }
 
 /// As [`fused_pair_sums`] with B = P P^T given by its factor P (n x r), without forming B:
@@ -197,18 +206,11 @@ pub fn fused_factor_sums(a: &Mat<f64>, p: &Mat<f64>) -> (f64, f64, f64) {
                 *bv += pj * cv;
             }
         }
-        let ca = &a.col_as_slice(j)[j..];
-        let d = ca[0] * b[0];
-        s_diag += d;
-        q_diag += d * d;
-        let (mut s, mut q) = (0.0, 0.0);
-        for (x, y) in ca[1..].iter().zip(&b[1..]) {
-            let v = x * y;
-            s += v;
-            q += v * v;
-        }
-        s_off += s;
-        q_off += q;
+        fuse_lower_column(
+            &a.col_as_slice(j)[j..],
+            b,
+            [&mut s_off, &mut s_diag, &mut q_off, &mut q_diag],
+        );
     }
     (2.0 * s_off + s_diag, s_diag, 2.0 * q_off + q_diag)
 }

@@ -633,8 +633,7 @@ fn temporal_row(
     let r = kci::regression_operator(kz, k.epsilon)?;
     let mut kx = kernel::gaussian_kernel(xaug.as_ref(), tx);
     kernel::center_in_place(&mut kx);
-    let a = crate::linalg::sandwich(r.as_ref(), kx.as_ref());
-    drop(kx);
+    let a = r.sandwich(kx, k.exact_reference);
     let theta_here = kernel::empirical_theta_kci(n, zs.ncols());
     for j in 0..n_s {
         ctx.check_cancel()?;
@@ -653,11 +652,11 @@ fn temporal_row(
         });
         let b = match (cached, theta_y_shared) {
             // The shared kernel used the typical theta; recompute if this z has another d_z.
-            (Some(ky), Some(t)) if t == theta_here => kci::regressed(&r, ky),
-            (Some(ky), None) => kci::regressed(&r, ky),
+            (Some(ky), Some(t)) if t == theta_here => kci::regressed(&r, ky, k.exact_reference),
+            (Some(ky), None) => kci::regressed(&r, ky, k.exact_reference),
             _ => {
                 let ky = kci::centered_target_kernel(yj, theta_here, !k.exact_reference);
-                kci::regressed(&r, &ky)
+                kci::regressed(&r, &ky, k.exact_reference)
             }
         };
         row.push(kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?);

@@ -11,7 +11,7 @@
 use crate::error::{FocusError, Result};
 use crate::gp::{self, GpOptions};
 use crate::kernel::{self, center_in_place, gaussian_kernel};
-use crate::linalg::{self, fused_pair_sums};
+use crate::linalg::{self, fused_pair_sums, RegressionOperator};
 use crate::null::{gamma_pvalue, spectral_pvalue, truncate_spectrum};
 use faer::{Mat, MatRef};
 
@@ -315,14 +315,9 @@ pub(crate) fn centered_target_kernel(
     CenteredKernel::Full(k)
 }
 
-/// The regression operator R = eps (Kz + eps I)^-1 (full symmetric), Kz given (centred or not).
-pub(crate) fn regression_operator(mut kz: Mat<f64>, eps: f64) -> Result<Mat<f64>> {
-    let n = kz.nrows();
-    for t in 0..n {
-        kz[(t, t)] += eps;
-    }
-    linalg::cholesky_in_place(&mut kz, "the regularised z kernel (Kz + epsilon I)")?;
-    Ok(linalg::scaled_inverse_from_cholesky(&kz, eps))
+/// The regression operator R = eps (Kz + eps I)^-1, Kz given (centred or not).
+pub(crate) fn regression_operator(kz: Mat<f64>, eps: f64) -> Result<RegressionOperator> {
+    RegressionOperator::new(kz, eps, "the regularised z kernel (Kz + epsilon I)")
 }
 
 /// R K~ R, as the full matrix, or as the factor R Q when K~ = Q Q^T (never formed then).
@@ -340,11 +335,12 @@ impl Regressed {
     }
 }
 
-/// R K~ R for a centred kernel in either representation.
-pub(crate) fn regressed(r: &Mat<f64>, k: &CenteredKernel) -> Regressed {
+/// R K~ R for a centred kernel in either representation (`exact`: see
+/// [`RegressionOperator::sandwich`]).
+pub(crate) fn regressed(r: &RegressionOperator, k: &CenteredKernel, exact: bool) -> Regressed {
     match k {
-        CenteredKernel::Full(k) => Regressed::Full(linalg::sandwich(r.as_ref(), k.as_ref())),
-        CenteredKernel::Factor(q) => Regressed::Factor(linalg::matmul(r.as_ref(), q.as_ref())),
+        CenteredKernel::Full(k) => Regressed::Full(r.sandwich(k.clone(), exact)),
+        CenteredKernel::Factor(q) => Regressed::Factor(r.apply(q.as_ref())),
     }
 }
 
@@ -450,10 +446,10 @@ pub(crate) fn conditional_zscored(
     let r = regression_operator(kz, opts.epsilon)?;
     let mut kx = gaussian_kernel(xaug.as_ref(), tx);
     center_in_place(&mut kx);
-    let a = linalg::sandwich(r.as_ref(), kx.as_ref());
+    let a = r.sandwich(kx, opts.exact_reference);
     // The exact path keeps the full target kernel: parity with the reference to round-off.
     let ky = centered_target_kernel(ys, ty, !opts.exact_reference);
-    let b = regressed(&r, &ky);
+    let b = regressed(&r, &ky, opts.exact_reference);
     drop(r);
     conditional_from_ab(&a, &b, opts, opts.seed)
 }
@@ -592,23 +588,23 @@ pub(crate) fn gp_regressed(
         )));
     }
     let mut kz = gp::ard_kernel(zs, &hyper);
-    for t in 0..kz.nrows() {
-        kz[(t, t)] += eps;
-    }
-    linalg::cholesky_in_place(&mut kz, "the regularised GP z kernel (Kz + epsilon I)")?;
+    const WHAT: &str = "the regularised GP z kernel (Kz + epsilon I)";
     match centered_target_kernel(data, theta, allow_factor) {
         // R Q = eps (Kz + eps I)^-1 Q by two triangular solves: no n x n inverse.
         CenteredKernel::Factor(mut q) => {
+            for t in 0..kz.nrows() {
+                kz[(t, t)] += eps;
+            }
+            linalg::cholesky_in_place(&mut kz, WHAT)?;
             linalg::cholesky_solve_in_place(&kz, &mut q);
             for c in 0..q.ncols() {
                 q.col_as_slice_mut(c).iter_mut().for_each(|v| *v *= eps);
             }
             Ok(Regressed::Factor(q))
         }
-        k @ CenteredKernel::Full(_) => {
-            let r = linalg::scaled_inverse_from_cholesky(&kz, eps);
-            drop(kz);
-            Ok(regressed(&r, &k))
+        CenteredKernel::Full(k) => {
+            let r = RegressionOperator::new(kz, eps, WHAT)?;
+            Ok(Regressed::Full(r.sandwich(k, false)))
         }
     }
 }
@@ -641,9 +637,9 @@ mod tests {
         let r = regression_operator(kz, 1e-3).unwrap();
         let mut kx = gaussian_kernel(xaug.as_ref(), t);
         center_in_place(&mut kx);
-        let a = linalg::sandwich(r.as_ref(), kx.as_ref());
-        let full = regressed(&r, &centered_target_kernel(ys.as_ref(), t, false));
-        let fact = regressed(&r, &centered_target_kernel(ys.as_ref(), t, true));
+        let a = r.sandwich(kx, false);
+        let full = regressed(&r, &centered_target_kernel(ys.as_ref(), t, false), false);
+        let fact = regressed(&r, &centered_target_kernel(ys.as_ref(), t, true), false);
         assert!(matches!(full, Regressed::Full(_)) && matches!(fact, Regressed::Factor(_)));
         let o = KciOptions {
             width: WidthRule::Empirical,
@@ -651,8 +647,9 @@ mod tests {
         };
         let pf = conditional_from_ab(&a, &full, &o, 0).unwrap();
         let pl = conditional_from_ab(&a, &fact, &o, 0).unwrap();
+        // The full route's Cholesky jitter (1e-12 tr K) moves the statistic by ~1e-8 relative.
         assert!(
-            (pf.statistic - pl.statistic).abs() < 1e-8 * pf.statistic.abs(),
+            (pf.statistic - pl.statistic).abs() < 1e-7 * pf.statistic.abs(),
             "{pf:?} {pl:?}"
         );
         assert!((pf.pvalue - pl.pvalue).abs() < 1e-6, "{pf:?} {pl:?}");

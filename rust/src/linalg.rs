@@ -3,7 +3,7 @@
 //! for any thread count.
 use crate::error::{FocusError, Result};
 use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::linalg::matmul::triangular::BlockStructure;
+use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Mat, MatRef, Par};
 
 /// Lower Cholesky factor L of a symmetric positive definite `m` (only its lower triangle is
@@ -47,6 +47,143 @@ pub fn scaled_inverse_from_cholesky(l: &Mat<f64>, scale: f64) -> Mat<f64> {
         }
     }
     out
+}
+
+/// The kernel-regression operator R = eps (K + eps I)^-1, held as W = L^-1, the inverse of the
+/// lower Cholesky factor of K + eps I, so that R = eps W^T W. Products with R then run on
+/// triangular matrices: R K R costs about 1.5 n^3 multiply-adds with the Cholesky route below,
+/// against 2 n^3 for an explicit inverse followed by a symmetric sandwich.
+pub struct RegressionOperator {
+    linv: Mat<f64>,
+    eps: f64,
+}
+
+impl RegressionOperator {
+    /// Factors `k + eps I` (`k` consumed; only its lower triangle is read). `what` names the
+    /// matrix in the error.
+    pub fn new(mut k: Mat<f64>, eps: f64, what: &str) -> Result<Self> {
+        let n = k.nrows();
+        for t in 0..n {
+            k[(t, t)] += eps;
+        }
+        cholesky_in_place(&mut k, what)?;
+        let mut linv = Mat::<f64>::zeros(n, n);
+        faer::linalg::triangular_inverse::invert_lower_triangular(
+            linv.as_mut(),
+            k.as_ref(),
+            Par::Seq,
+        );
+        Ok(Self { linv, eps })
+    }
+
+    /// R P = eps W^T (W P) for a tall P (n x r).
+    pub fn apply(&self, p: MatRef<'_, f64>) -> Mat<f64> {
+        let (n, r) = (p.nrows(), p.ncols());
+        let mut wp = Mat::<f64>::zeros(n, r);
+        triangular::matmul(
+            wp.as_mut(),
+            BlockStructure::Rectangular,
+            Accum::Replace,
+            self.linv.as_ref(),
+            BlockStructure::TriangularLower,
+            p,
+            BlockStructure::Rectangular,
+            1.0,
+            Par::Seq,
+        );
+        let mut out = Mat::<f64>::zeros(n, r);
+        triangular::matmul(
+            out.as_mut(),
+            BlockStructure::Rectangular,
+            Accum::Replace,
+            self.linv.as_ref().transpose(),
+            BlockStructure::TriangularUpper,
+            wp.as_ref(),
+            BlockStructure::Rectangular,
+            self.eps,
+            Par::Seq,
+        );
+        out
+    }
+
+    /// The explicit symmetric R.
+    pub fn full(&self) -> Mat<f64> {
+        let n = self.linv.nrows();
+        let mut out = Mat::<f64>::zeros(n, n);
+        triangular::matmul(
+            out.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Replace,
+            self.linv.as_ref().transpose(),
+            BlockStructure::TriangularUpper,
+            self.linv.as_ref(),
+            BlockStructure::TriangularLower,
+            self.eps,
+            Par::Seq,
+        );
+        mirror_lower(&mut out);
+        out
+    }
+
+    /// R K R for a symmetric positive semi-definite K (consumed).
+    ///
+    /// With C the Cholesky factor of K + delta I (delta = 1e-12 tr K: K~ is singular after
+    /// centring, and the jitter moves R K R by at most delta, about 1e-12 relative), F = W C is
+    /// lower triangular, E = eps W^T F, and R K R = E E^T. `exact` (or a failed factorisation)
+    /// takes the explicit route R (K R), round-off identical to the reference's algebra.
+    pub fn sandwich(&self, mut k: Mat<f64>, exact: bool) -> Mat<f64> {
+        let n = k.nrows();
+        if exact {
+            return sandwich(self.full().as_ref(), k.as_ref());
+        }
+        let original = k.clone();
+        let trace: f64 = (0..n).map(|t| k[(t, t)]).sum();
+        let delta = 1e-12 * trace.max(f64::MIN_POSITIVE);
+        for t in 0..n {
+            k[(t, t)] += delta;
+        }
+        if cholesky_in_place(&mut k, "K + delta I").is_err() {
+            return sandwich(self.full().as_ref(), original.as_ref());
+        }
+        drop(original);
+        let mut f = Mat::<f64>::zeros(n, n);
+        triangular::matmul(
+            f.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Replace,
+            self.linv.as_ref(),
+            BlockStructure::TriangularLower,
+            k.as_ref(),
+            BlockStructure::TriangularLower,
+            1.0,
+            Par::Seq,
+        );
+        // E = eps W^T F overwrites K's storage (its factor is no longer needed).
+        triangular::matmul(
+            k.as_mut(),
+            BlockStructure::Rectangular,
+            Accum::Replace,
+            self.linv.as_ref().transpose(),
+            BlockStructure::TriangularUpper,
+            f.as_ref(),
+            BlockStructure::TriangularLower,
+            self.eps,
+            Par::Seq,
+        );
+        triangular::matmul(
+            f.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Replace,
+            k.as_ref(),
+            BlockStructure::Rectangular,
+            k.as_ref().transpose(),
+            BlockStructure::Rectangular,
+            1.0,
+            Par::Seq,
+        );
+        mirror_lower(&mut f);
+        f
+    }
 }
 
 /// Solves M X = B in place for X, given the lower Cholesky factor L of M.
@@ -227,6 +364,43 @@ mod tests {
                 1.0 / (1.0 + (i + j) as f64)
             }
         })
+    }
+
+    #[test]
+    fn regression_operator_matches_the_explicit_inverse() {
+        let n = 9;
+        let eps = 0.3;
+        let kz = spd(n);
+        let op = RegressionOperator::new(kz.clone(), eps, "kz").unwrap();
+        let mut l = kz.clone();
+        for t in 0..n {
+            l[(t, t)] += eps;
+        }
+        cholesky_in_place(&mut l, "kz").unwrap();
+        let r = scaled_inverse_from_cholesky(&l, eps);
+        let rf = op.full();
+        // A semi-definite K with an exact zero eigenvalue (centred), as the KCI kernels are.
+        let g = Mat::from_fn(n, 4, |i, j| ((i * 3 + j * 5) % 7) as f64 - 3.0);
+        let mut k = outer_gram(g.as_ref());
+        crate::kernel::center_in_place(&mut k);
+        let want = sandwich(r.as_ref(), k.as_ref());
+        let fast = op.sandwich(k.clone(), false);
+        let exact = op.sandwich(k.clone(), true);
+        let p = Mat::from_fn(n, 2, |i, j| (i + 2 * j) as f64);
+        let rp = op.apply(p.as_ref());
+        let rp_want = matmul(r.as_ref(), p.as_ref());
+        let scale = (0..n).map(|i| want[(i, i)].abs()).fold(0.0, f64::max);
+        for i in 0..n {
+            for j in 0..n {
+                assert!((rf[(i, j)] - r[(i, j)]).abs() < 1e-12);
+                assert!((exact[(i, j)] - want[(i, j)]).abs() < 1e-12 * scale.max(1.0));
+                assert!((fast[(i, j)] - want[(i, j)]).abs() < 1e-9 * scale.max(1.0));
+                assert_eq!(fast[(i, j)], fast[(j, i)]);
+            }
+            for j in 0..2 {
+                assert!((rp[(i, j)] - rp_want[(i, j)]).abs() < 1e-10);
+            }
+        }
     }
 
     #[test]

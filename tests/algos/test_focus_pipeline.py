@@ -50,6 +50,15 @@ def test_focus_end_to_end_beats_random_policy(car_random, tmp_path):
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
     assert {"eval_return_mean", "eval_normalized_mean", "rollout_penalty_mean"} <= set(rows[0])
+    # TensorBoard scalars mirror metrics.csv (tensorboard is in the test extra).
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tensorboard"))
+    events.Reload()
+    assert {"eval_return_mean", "eval_normalized_mean", "rollout_penalty_mean"} <= set(events.Tags()["scalars"])
+    logged = events.Scalars("eval_return_mean")
+    assert [e.step for e in logged] == [int(float(r["steps"])) for r in rows]
+    assert np.allclose([e.value for e in logged], [float(r["eval_return_mean"]) for r in rows], rtol=1e-5)
     # The saved policy evaluates the same through `focus-rs eval`.
     out = subprocess.run([sys.executable, "-m", "focus_rs.cli", "eval", str(run), "--episodes", "3", "--json"],
                          capture_output=True, text=True, check=True)

@@ -4,7 +4,7 @@
 use crate::error::{FocusError, Result};
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::triangular::{self, BlockStructure};
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 
 /// Lower Cholesky factor L of a symmetric positive definite `m` (only its lower triangle is
 /// read), in place. `what` names the matrix in the error.
@@ -49,6 +49,27 @@ pub fn scaled_inverse_from_cholesky(l: &Mat<f64>, scale: f64) -> Mat<f64> {
     out
 }
 
+/// `dst = alpha * lhs * rhs` reading/writing only the given block structures (sequential).
+fn product(
+    dst: MatMut<'_, f64>,
+    dst_structure: BlockStructure,
+    (lhs, lhs_structure): (MatRef<'_, f64>, BlockStructure),
+    (rhs, rhs_structure): (MatRef<'_, f64>, BlockStructure),
+    alpha: f64,
+) {
+    triangular::matmul(
+        dst,
+        dst_structure,
+        Accum::Replace,
+        lhs,
+        lhs_structure,
+        rhs,
+        rhs_structure,
+        alpha,
+        Par::Seq,
+    );
+}
+
 /// The kernel-regression operator R = eps (K + eps I)^-1, held as W = L^-1, the inverse of the
 /// lower Cholesky factor of K + eps I, so that R = eps W^T W. Products with R then run on
 /// triangular matrices: R K R costs about 1.5 n^3 multiply-adds with the Cholesky route below,
@@ -80,46 +101,45 @@ impl RegressionOperator {
     pub fn apply(&self, p: MatRef<'_, f64>) -> Mat<f64> {
         let (n, r) = (p.nrows(), p.ncols());
         let mut wp = Mat::<f64>::zeros(n, r);
-        triangular::matmul(
+        product(
             wp.as_mut(),
             BlockStructure::Rectangular,
-            Accum::Replace,
-            self.linv.as_ref(),
-            BlockStructure::TriangularLower,
-            p,
-            BlockStructure::Rectangular,
+            (self.linv.as_ref(), BlockStructure::TriangularLower),
+            (p, BlockStructure::Rectangular),
             1.0,
-            Par::Seq,
         );
         let mut out = Mat::<f64>::zeros(n, r);
-        triangular::matmul(
-            out.as_mut(),
-            BlockStructure::Rectangular,
-            Accum::Replace,
-            self.linv.as_ref().transpose(),
-            BlockStructure::TriangularUpper,
-            wp.as_ref(),
-            BlockStructure::Rectangular,
-            self.eps,
-            Par::Seq,
-        );
+        self.eps_wt_times(out.as_mut(), (wp.as_ref(), BlockStructure::Rectangular));
         out
+    }
+
+    /// `dst = eps W^T rhs` (W^T is upper triangular).
+    fn eps_wt_times(&self, dst: MatMut<'_, f64>, rhs: (MatRef<'_, f64>, BlockStructure)) {
+        product(
+            dst,
+            BlockStructure::Rectangular,
+            (
+                self.linv.as_ref().transpose(),
+                BlockStructure::TriangularUpper,
+            ),
+            rhs,
+            self.eps,
+        );
     }
 
     /// The explicit symmetric R.
     pub fn full(&self) -> Mat<f64> {
         let n = self.linv.nrows();
         let mut out = Mat::<f64>::zeros(n, n);
-        triangular::matmul(
+        product(
             out.as_mut(),
             BlockStructure::TriangularLower,
-            Accum::Replace,
-            self.linv.as_ref().transpose(),
-            BlockStructure::TriangularUpper,
-            self.linv.as_ref(),
-            BlockStructure::TriangularLower,
+            (
+                self.linv.as_ref().transpose(),
+                BlockStructure::TriangularUpper,
+            ),
+            (self.linv.as_ref(), BlockStructure::TriangularLower),
             self.eps,
-            Par::Seq,
         );
         mirror_lower(&mut out);
         out
@@ -147,39 +167,21 @@ impl RegressionOperator {
         }
         drop(original);
         let mut f = Mat::<f64>::zeros(n, n);
-        triangular::matmul(
+        product(
             f.as_mut(),
             BlockStructure::TriangularLower,
-            Accum::Replace,
-            self.linv.as_ref(),
-            BlockStructure::TriangularLower,
-            k.as_ref(),
-            BlockStructure::TriangularLower,
+            (self.linv.as_ref(), BlockStructure::TriangularLower),
+            (k.as_ref(), BlockStructure::TriangularLower),
             1.0,
-            Par::Seq,
         );
         // E = eps W^T F overwrites K's storage (its factor is no longer needed).
-        triangular::matmul(
-            k.as_mut(),
-            BlockStructure::Rectangular,
-            Accum::Replace,
-            self.linv.as_ref().transpose(),
-            BlockStructure::TriangularUpper,
-            f.as_ref(),
-            BlockStructure::TriangularLower,
-            self.eps,
-            Par::Seq,
-        );
-        triangular::matmul(
+        self.eps_wt_times(k.as_mut(), (f.as_ref(), BlockStructure::TriangularLower));
+        product(
             f.as_mut(),
             BlockStructure::TriangularLower,
-            Accum::Replace,
-            k.as_ref(),
-            BlockStructure::Rectangular,
-            k.as_ref().transpose(),
-            BlockStructure::Rectangular,
+            (k.as_ref(), BlockStructure::Rectangular),
+            (k.as_ref().transpose(), BlockStructure::Rectangular),
             1.0,
-            Par::Seq,
         );
         mirror_lower(&mut f);
         f
@@ -202,16 +204,12 @@ pub fn sandwich(r: MatRef<'_, f64>, k: MatRef<'_, f64>) -> Mat<f64> {
     let mut kr = Mat::<f64>::zeros(n, n);
     faer::linalg::matmul::matmul(kr.as_mut(), Accum::Replace, k, r, 1.0, Par::Seq);
     let mut out = Mat::<f64>::zeros(n, n);
-    faer::linalg::matmul::triangular::matmul(
+    product(
         out.as_mut(),
         BlockStructure::TriangularLower,
-        Accum::Replace,
-        r,
-        BlockStructure::Rectangular,
-        kr.as_ref(),
-        BlockStructure::Rectangular,
+        (r, BlockStructure::Rectangular),
+        (kr.as_ref(), BlockStructure::Rectangular),
         1.0,
-        Par::Seq,
     );
     drop(kr);
     mirror_lower(&mut out);
@@ -222,16 +220,12 @@ pub fn sandwich(r: MatRef<'_, f64>, k: MatRef<'_, f64>) -> Mat<f64> {
 pub fn outer_gram(p: MatRef<'_, f64>) -> Mat<f64> {
     let n = p.nrows();
     let mut out = Mat::<f64>::zeros(n, n);
-    faer::linalg::matmul::triangular::matmul(
+    product(
         out.as_mut(),
         BlockStructure::TriangularLower,
-        Accum::Replace,
-        p,
-        BlockStructure::Rectangular,
-        p.transpose(),
-        BlockStructure::Rectangular,
+        (p, BlockStructure::Rectangular),
+        (p.transpose(), BlockStructure::Rectangular),
         1.0,
-        Par::Seq,
     );
     mirror_lower(&mut out);
     out

@@ -214,11 +214,14 @@ fn thread_count_gives_bit_identical_results() {
     }
 }
 
-#[test]
-fn shared_temporal_sweep_equals_single_tests_and_finds_the_graph() {
-    let n = 300;
-    let (s, a, next, truth) = toy(n, 21);
-    let k = reference(NullDistribution::Gamma);
+/// The temporal sweep of (s, a) -> next at alpha 0.01 on 2 threads, with every cell checked
+/// against the single conditional test of x_i on next_j given the other inputs.
+fn sweep_matches_single_tests(
+    s: &Mat<f64>,
+    a: &Mat<f64>,
+    next: &Mat<f64>,
+    k: &KciOptions,
+) -> focus_rs::Structure {
     let o = DiscoverOptions {
         test: CiTest::Kci(k.clone()),
         threshold: ThresholdRule::Alpha(0.01),
@@ -234,16 +237,20 @@ fn shared_temporal_sweep_equals_single_tests_and_finds_the_graph() {
         &|_, _| {},
     )
     .unwrap();
-    assert_eq!((st.n_inputs, st.n_outputs, st.samples_used), (4, 3, n));
-    let x_all = Mat::from_fn(n, 4, |r, c| if c < 3 { s[(r, c)] } else { a[(r, 0)] });
-    for i in 0..4 {
-        let others: Vec<usize> = (0..4).filter(|&c| c != i).collect();
-        let z = Mat::from_fn(n, 3, |r, c| x_all[(r, others[c])]);
+    let (n, n_s, n_x) = (s.nrows(), s.ncols(), s.ncols() + a.ncols());
+    let x_all = Mat::from_fn(
+        n,
+        n_x,
+        |r, c| if c < n_s { s[(r, c)] } else { a[(r, c - n_s)] },
+    );
+    for i in 0..n_x {
+        let others: Vec<usize> = (0..n_x).filter(|&c| c != i).collect();
+        let z = Mat::from_fn(n, n_x - 1, |r, c| x_all[(r, others[c])]);
         let xi = Mat::from_fn(n, 1, |r, _| x_all[(r, i)]);
-        for j in 0..3 {
+        for j in 0..n_s {
             let yj = Mat::from_fn(n, 1, |r, _| next[(r, j)]);
-            let single = kci_test(xi.as_ref(), yj.as_ref(), Some(z.as_ref()), &k).unwrap();
-            let swept = st.pvalues[i * 3 + j];
+            let single = kci_test(xi.as_ref(), yj.as_ref(), Some(z.as_ref()), k).unwrap();
+            let swept = st.pvalues[i * n_s + j];
             assert!(
                 (single.pvalue - swept).abs() <= 1e-9,
                 "cell ({i},{j}): {swept} vs {}",
@@ -251,6 +258,15 @@ fn shared_temporal_sweep_equals_single_tests_and_finds_the_graph() {
             );
         }
     }
+    st
+}
+
+#[test]
+fn shared_temporal_sweep_equals_single_tests_and_finds_the_graph() {
+    let n = 300;
+    let (s, a, next, truth) = toy(n, 21);
+    let st = sweep_matches_single_tests(&s, &a, &next, &reference(NullDistribution::Gamma));
+    assert_eq!((st.n_inputs, st.n_outputs, st.samples_used), (4, 3, n));
     let correct = st.mask.iter().zip(&truth).filter(|(a, b)| a == b).count();
     assert!(
         correct >= 11,
@@ -425,33 +441,5 @@ fn gp_sweep_equals_single_gp_tests() {
         width: WidthRule::Gp(focus_rs::GpOptions::default()),
         ..reference(NullDistribution::Gamma)
     };
-    let o = DiscoverOptions {
-        test: CiTest::Kci(k.clone()),
-        threshold: ThresholdRule::Alpha(0.01),
-        n_jobs: Some(2),
-        ..DiscoverOptions::default()
-    };
-    let st = discover(
-        s.as_ref(),
-        a.as_ref(),
-        next.as_ref(),
-        &o,
-        &AtomicBool::new(false),
-        &|_, _| {},
-    )
-    .unwrap();
-    let x_all = Mat::from_fn(n, 3, |r, c| if c < 2 { s[(r, c)] } else { a[(r, 0)] });
-    for i in 0..3 {
-        let others: Vec<usize> = (0..3).filter(|&c| c != i).collect();
-        let z = Mat::from_fn(n, 2, |r, c| x_all[(r, others[c])]);
-        let xi = Mat::from_fn(n, 1, |r, _| x_all[(r, i)]);
-        for j in 0..2 {
-            let yj = Mat::from_fn(n, 1, |r, _| next[(r, j)]);
-            let single = kci_test(xi.as_ref(), yj.as_ref(), Some(z.as_ref()), &k).unwrap();
-            assert!(
-                (single.pvalue - st.pvalues[i * 2 + j]).abs() <= 1e-9,
-                "cell ({i},{j})"
-            );
-        }
-    }
+    sweep_matches_single_tests(&s, &a, &next, &k);
 }

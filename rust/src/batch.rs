@@ -604,17 +604,30 @@ fn temporal_row(
     let n = zs.nrows();
     if let WidthRule::Gp(g) = width {
         let theta = kernel::empirical_theta_kci(n, zs.ncols());
-        let a = kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false)?
-            .full()
-            .into_owned();
-        for j in 0..n_s {
-            ctx.check_cancel()?;
-            let (yj, yc) = prep.target(i, j);
-            let r = if yc {
-                TestResult::INDEPENDENT
-            } else {
-                let b = kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference)?;
-                kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?
+        // The x fit and the n_s y fits of this row are independent rayon tasks, so idle threads
+        // take a share of a row (7 rows on 2 threads would otherwise leave one idle).
+        // Each fit is sequential and deterministic: results do not depend on the schedule.
+        let (a, bs) = rayon::join(
+            || kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false),
+            || {
+                (0..n_s)
+                    .into_par_iter()
+                    .map(|j| {
+                        ctx.check_cancel()?;
+                        let (yj, yc) = prep.target(i, j);
+                        if yc {
+                            return Ok(None);
+                        }
+                        kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference).map(Some)
+                    })
+                    .collect::<Vec<Result<Option<kci::Regressed>>>>()
+            },
+        );
+        let a = a?.into_full();
+        for (j, b) in bs.into_iter().enumerate() {
+            let r = match b? {
+                None => TestResult::INDEPENDENT,
+                Some(b) => kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?,
             };
             row.push(r);
             ctx.tick();

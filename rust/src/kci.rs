@@ -35,17 +35,15 @@ pub enum WidthRule {
     Auto,
 }
 
-/// What `WidthRule::Auto` means. PROVISIONAL: `Empirical`; the GP engineer's calibration
-/// bench decides and the lead fixes this. Why not `Gp` yet (measured with this core, null
-/// x = sin(1.5 s) + e, y = 2 tanh(s) + e', s = a sum of correlated z, rejection rate at 0.05):
-/// n = 500, |z| = 3: Gp 4/30, Empirical 2/30; n = 1000, |z| = 6: Gp 24/24, Empirical 4/24.
-/// causal-learn's own `use_gp=True` also returns p = 0 on the null fixture case 8
-/// (rust/tests/data, n = 800, |z| = 5), so the reference GP recipe does not calibrate here.
-/// On the other hand, on a 6-state 1-action nonlinear chain system (benches/kci_core.rs
-/// `toy_system`, n = 500, temporal rule, alpha 0.01) Gp recovered 42/42 cells and Empirical
-/// 37/42, at 95 s against 0.5 s wall on the shared 2-core machine (49 GP fits of about 1 CPU-s).
+/// What `WidthRule::Auto` means: the GP-learned z-kernel, the calibrated conditional test.
+/// Measured (benches/calibration.py, 200 null repeats per cell, rejection rate at 0.05, x and y
+/// nonlinear in a correlated z): the reference `Empirical` widths reject far too often as |z|
+/// grows (0.28 at n = 500, 0.53 at n = 2000 with |z| = 6), `Gp` stays near alpha (README,
+/// "Calibration"), and recovers more of the Toy Car graph (0.98 against 0.93 at n = 800).
+/// It costs 10 to 50x the reference's time (49 hyperparameter fits per 7 x 6 sweep).
+/// Without z (unconditional test) it is the reference HSIC.
 pub fn auto_width_rule() -> WidthRule {
-    WidthRule::Empirical
+    WidthRule::Gp(GpOptions::default())
 }
 
 impl WidthRule {
@@ -327,6 +325,14 @@ pub(crate) enum Regressed {
 }
 
 impl Regressed {
+    /// The full matrix, moved out (formed from the factor when needed).
+    pub(crate) fn into_full(self) -> Mat<f64> {
+        match self {
+            Regressed::Full(m) => m,
+            Regressed::Factor(p) => linalg::outer_gram(p.as_ref()),
+        }
+    }
+
     pub(crate) fn full(&self) -> std::borrow::Cow<'_, Mat<f64>> {
         match self {
             Regressed::Full(m) => std::borrow::Cow::Borrowed(m),
@@ -558,9 +564,7 @@ fn gp_conditional(
     gp_opts: &GpOptions,
     opts: &KciOptions,
 ) -> Result<TestResult> {
-    let a = gp_regressed(xaug, zs, tx, gp_opts, false)?
-        .full()
-        .into_owned();
+    let a = gp_regressed(xaug, zs, tx, gp_opts, false)?.into_full();
     let b = gp_regressed(ys, zs, ty, gp_opts, !opts.exact_reference)?;
     conditional_from_ab(&a, &b, opts, opts.seed)
 }

@@ -20,7 +20,7 @@
 //! - [`estimate_sweep_bytes`] / [`check_memory`]: the memory guard (also applied inside `discover`).
 //!
 //! Defaults and constants the lead may revise: `WidthRule::Auto` -> [`kci::auto_width_rule`]
-//! (Empirical for now), `ThresholdRule::Auto` -> [`threshold::AUTO_THRESHOLD`] (Alpha(0.01)).
+//! (the GP-learned z-kernel), `ThresholdRule::Auto` -> [`threshold::AUTO_THRESHOLD`] (Alpha(0.01)).
 //! Constant columns: constant x or y gives statistic 0, p = 1; constant z columns are dropped
 //! (see [`kci`]). Seeds: every test of a sweep gets a seed derived from (seed, repeat, i, j),
 //! so results are bit-identical for any `n_jobs`.

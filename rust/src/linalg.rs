@@ -156,16 +156,21 @@ impl RegressionOperator {
         if exact {
             return sandwich(self.full().as_ref(), k.as_ref());
         }
-        let original = k.clone();
-        let trace: f64 = (0..n).map(|t| k[(t, t)]).sum();
-        let delta = 1e-12 * trace.max(f64::MIN_POSITIVE);
+        let diagonal: Vec<f64> = (0..n).map(|t| k[(t, t)]).collect();
+        let delta = 1e-12 * diagonal.iter().sum::<f64>().max(f64::MIN_POSITIVE);
         for t in 0..n {
             k[(t, t)] += delta;
         }
         if cholesky_in_place(&mut k, "K + delta I").is_err() {
-            return sandwich(self.full().as_ref(), original.as_ref());
+            // The factorisation wrote only the lower triangle: K comes back from the upper one.
+            for j in 0..n {
+                k[(j, j)] = diagonal[j];
+                for i in (j + 1)..n {
+                    k[(i, j)] = k[(j, i)];
+                }
+            }
+            return sandwich(self.full().as_ref(), k.as_ref());
         }
-        drop(original);
         let mut f = Mat::<f64>::zeros(n, n);
         product(
             f.as_mut(),
@@ -380,6 +385,11 @@ mod tests {
         let want = sandwich(r.as_ref(), k.as_ref());
         let fast = op.sandwich(k.clone(), false);
         let exact = op.sandwich(k.clone(), true);
+        // An indefinite K fails the Cholesky route and takes the explicit one, unharmed.
+        let mut indefinite = k.clone();
+        indefinite[(0, 0)] -= 1e3;
+        let fallback = op.sandwich(indefinite.clone(), false);
+        let fallback_want = sandwich(r.as_ref(), indefinite.as_ref());
         let p = Mat::from_fn(n, 2, |i, j| (i + 2 * j) as f64);
         let rp = op.apply(p.as_ref());
         let rp_want = matmul(r.as_ref(), p.as_ref());
@@ -390,6 +400,7 @@ mod tests {
                 assert!((exact[(i, j)] - want[(i, j)]).abs() < 1e-12 * scale.max(1.0));
                 assert!((fast[(i, j)] - want[(i, j)]).abs() < 1e-9 * scale.max(1.0));
                 assert_eq!(fast[(i, j)], fast[(j, i)]);
+                assert!((fallback[(i, j)] - fallback_want[(i, j)]).abs() < 1e-9 * scale.max(1.0));
             }
             for j in 0..2 {
                 assert!((rp[(i, j)] - rp_want[(i, j)]).abs() < 1e-10);

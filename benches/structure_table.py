@@ -69,6 +69,10 @@ class StructureTableConfig:
     n_jobs: int | None = None
     #: Write every per-seed result to this JSON file (None: do not).
     json_path: str | None = None
+    #: Methods to run (a subset of METHODS); None = all.
+    methods: list[str] | None = None
+    #: `kernel_width` of the KCI sweeps ("auto" = the project default, "empirical" = the reference).
+    kernel_width: str = "auto"
 
 
 def quick_config() -> StructureTableConfig:
@@ -106,7 +110,7 @@ def run(config: StructureTableConfig) -> dict:
     for n in sizes:
         for seed, full in enumerate(data):
             part = {key: value[:n] for key, value in full.items()}
-            for method in METHODS:
+            for method in config.methods or METHODS:
                 if method == "FOCUS(-CONDITION)" and n > config.max_condition_n:
                     continue
                 start = time.perf_counter()
@@ -117,7 +121,8 @@ def run(config: StructureTableConfig) -> dict:
                     record["edge_probability"] = np.round(result.edge_probability, 4).tolist()
                 else:
                     structure = focus_rs.discover_structure(
-                        **part, **SWEEP_OPTIONS[method], max_samples=max(n, 2000), seed=seed, n_jobs=config.n_jobs
+                        **part, **SWEEP_OPTIONS[method], max_samples=max(n, 2000), seed=seed, n_jobs=config.n_jobs,
+                        kernel_width=config.kernel_width,
                     )
                     mask = structure.mask
                     record["threshold"] = structure.threshold
@@ -181,14 +186,15 @@ def rule_records(records: list[dict]) -> list[dict]:
 def print_tables(result: dict, config: StructureTableConfig) -> None:
     """Markdown: Table 1, the per-size grid, the FOCUS threshold-rule breakdown."""
     records = result["records"]
+    methods = list(config.methods or METHODS)
     sizes = sorted(config.sizes)
     summary = summarise(records, config)
-    common = [n for n in sizes if all((m, n) in summary for m in METHODS)]
+    common = [n for n in sizes if all((m, n) in summary for m in methods)]
     table_n = max(common)
     print(f"\n### Table 1 (Toy Car Driving, random data, n = {table_n}, {config.seeds} seeds)\n")
-    print("| index | " + " | ".join(METHODS) + " |")
-    print("|---|" + "---|" * len(METHODS))
-    row = lambda name, fmt: print(f"| {name} | " + " | ".join(fmt(summary[(m, table_n)]) for m in METHODS) + " |")  # noqa: E731
+    print("| index | " + " | ".join(methods) + " |")
+    print("|---|" + "---|" * len(methods))
+    row = lambda name, fmt: print(f"| {name} | " + " | ".join(fmt(summary[(m, table_n)]) for m in methods) + " |")  # noqa: E731
     row("accuracy (mean)", lambda c: f"{c['mean']:.3f}")
     row("robustness (variance)", lambda c: f"{c['var']:.4f}")
     row("std", lambda c: f"{c['std']:.3f}")
@@ -196,13 +202,13 @@ def print_tables(result: dict, config: StructureTableConfig) -> None:
     row("same mask on all seeds", lambda c: "yes" if c["stable"] else "no")
     print(
         f"| efficiency (samples; stable and acc >= {config.efficiency_accuracy}) | "
-        + " | ".join(efficiency(summary, m, sizes, config.seeds) for m in METHODS)
+        + " | ".join(efficiency(summary, m, sizes, config.seeds) for m in methods)
         + " |"
     )
     print("\n### Accuracy by method and n\n")
     print("| method | n | seeds | mean | std | variance | stable | mean edges | s / fit |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for method in METHODS:
+    for method in methods:
         for n in sizes:
             if (method, n) not in summary:
                 print(f"| {method} | {n} | 0 | not run | | | | | |")
@@ -212,6 +218,8 @@ def print_tables(result: dict, config: StructureTableConfig) -> None:
                 f"| {method} | {n} | {c['seeds']} | {c['mean']:.3f} | {c['std']:.3f} | {c['var']:.4f} | "
                 f"{'yes' if c['stable'] else 'no'} | {c['edges']:.1f} | {c['seconds']:.1f} |"
             )
+    if "FOCUS" not in methods:
+        return
     by_rule = summarise(rule_records(records), config, key="rule")
     print("\n### FOCUS (kci, temporal) by threshold rule, same p-values\n")
     print("| rule | n | seeds | mean | std | stable | mean edges | efficiency |")
@@ -234,9 +242,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lncm-rounds", type=int, help="LNCM rounds (default: LNCMConfig's)")
     parser.add_argument("--n-jobs", type=int, help="threads of the KCI sweep (default: all)")
     parser.add_argument("--json", dest="json_path", help="write the per-seed records here")
+    parser.add_argument("--methods", nargs="+", choices=METHODS, help="run only these methods")
+    parser.add_argument("--kernel-width", help='kernel_width of the KCI sweeps (default "auto")')
     args = parser.parse_args(argv)
     config = quick_config() if args.quick else StructureTableConfig()
-    for name in ("sizes", "seeds", "max_condition_n", "lncm_rounds", "n_jobs", "json_path"):
+    for name in ("sizes", "seeds", "max_condition_n", "lncm_rounds", "n_jobs", "json_path", "methods", "kernel_width"):
         value = getattr(args, name)
         if value is not None:
             setattr(config, name, value)

@@ -133,6 +133,15 @@ def test_config_presets_and_errors(tmp_path):
     paper = build_config("paper")
     assert cpu.mopo.epochs < paper.mopo.epochs and paper.world_model.per_output_hidden_dim == 200
     assert preset_values("cpu")["preset"] == "cpu"
+    assert cpu.structure.max_samples == paper.structure.max_samples == 2000 and cpu.structure.options == {}
+    # The shipped config that reproduces the README's cpu-preset tables (reference widths, 1000 rows).
+    import tomllib
+
+    repo = Path(__file__).resolve().parents[2]
+    with open(repo / "configs" / "reference-widths.toml", "rb") as handle:
+        reference = build_config("cpu", tomllib.load(handle))
+    assert reference.structure.max_samples == 1000 and reference.structure.options == {"kernel_width": "empirical"}
+    assert reference.mopo == cpu.mopo and reference.world_model == cpu.world_model
     custom = build_config("cpu", {"mopo": {"epochs": 2}, "sac": {"hidden_sizes": [8]}})
     assert custom.mopo.epochs == 2 and custom.mopo.rollout_batch_size == cpu.mopo.rollout_batch_size
     with pytest.raises(ValueError, match="unknown mopo option"):

@@ -68,7 +68,7 @@ class StructureSettings:
     """
 
     mask: Any = None
-    max_samples: int = 1000
+    max_samples: int = 2000
     options: dict[str, Any] = field(default_factory=dict)
 
 
@@ -125,12 +125,13 @@ def preset_values(preset: str) -> dict[str, Any]:
     """The nested overrides a preset applies on top of the dataclass defaults."""
     if preset == "paper":
         # The defaults are the paper / MOPO budget: 7x200x4 ensembles, 1000 epochs x 1000 steps.
-        # Structure: 1000 rows for both presets (measured on car random: more rows add false edges).
-        return {"preset": "paper", "structure": {"max_samples": 1000}}
+        # Structure: 2000 rows for both presets. Measured on car random with the calibrated (gp)
+        # test: accuracy 0.981 at 1000 rows, 0.995 at 2000 (5 seeds), sweep 33 s -> 48 s on 2 cores.
+        return {"preset": "paper", "structure": {"max_samples": 2000}}
     if preset == "cpu":
         return {
             "preset": "cpu",
-            "structure": {"max_samples": 1000},
+            "structure": {"max_samples": 2000},
             # Epoch-bounded, never time-bounded: a wall-clock cap would make the model depend on machine load.
             "world_model": {"per_output_hidden_dim": 48, "max_epochs": 30},
             "mopo": {"epochs": 30, "steps_per_epoch": 1000, "rollout_batch_size": 5000},

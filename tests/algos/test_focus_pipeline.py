@@ -28,6 +28,9 @@ def car_random():
 
 
 def test_focus_end_to_end_beats_random_policy(car_random, tmp_path):
+    import torch
+
+    threads_before = torch.get_num_threads()
     result = focus_rs.train(
         algo="focus",
         dataset=car_random,
@@ -38,6 +41,7 @@ def test_focus_end_to_end_beats_random_policy(car_random, tmp_path):
         world_model=SMALL_MODEL,
         mopo={"epochs": 3, "steps_per_epoch": 800, "rollout_batch_size": 1000, "eval_episodes": 10},
     )
+    assert torch.get_num_threads() == threads_before  # torch_threads is pinned for the run only
     random_returns = random_policy_returns("car", 10, seed=0)
     # Measured (seeds 0 and 1): the random policy scores about -230 to -280, FOCUS about -55 after
     # 3 x 800 steps on this budget (and near the expert's +119 with a longer one).
@@ -152,6 +156,8 @@ def test_config_presets_and_errors(tmp_path):
         build_config("cpu", {"sac": {"lr": 1.0}})
     with pytest.raises(ValueError, match="algo must be one of"):
         build_config("cpu", {"algo": "cql"})
+    with pytest.raises(ValueError, match="torch_threads must be a positive int"):
+        build_config("cpu", {"torch_threads": 0})
     with pytest.raises(ValueError, match="preset must be one of"):
         build_config("gpu")
     with pytest.raises(ValueError, match="needs world_model_architecture 'per_output'"):

@@ -83,6 +83,9 @@ class TrainConfig:
         out: run directory (None = no files, for quick experiments and tests).
         preset: "cpu" (a 2-core machine, well under an hour) or "paper" (full budget, GPU).
         device: torch device for the world model and SAC.
+        torch_threads: `torch.set_num_threads` during the run (restored afterwards). Pinned, not
+            "all cores", so that a seed gives the same run on any machine (torch's CPU kernels sum
+            in a thread-dependent order) and 2-core machines are not oversubscribed.
         world_model_architecture: "per_output" (the causal architecture; MOPO uses the
             all-ones mask) or "shared" (the classic single network; MOPO only).
         progress: show progress bars.
@@ -98,6 +101,7 @@ class TrainConfig:
     out: str | None = None
     preset: Literal["cpu", "paper"] = "cpu"
     device: str = "cpu"
+    torch_threads: int = 1
     world_model_architecture: Literal["per_output", "shared"] = "per_output"
     progress: bool = True
     structure: StructureSettings = field(default_factory=StructureSettings)
@@ -116,6 +120,8 @@ class TrainConfig:
             raise ValueError("algo 'focus' needs world_model_architecture 'per_output' (a shared network cannot apply a mask)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+        if isinstance(self.torch_threads, bool) or not isinstance(self.torch_threads, int) or self.torch_threads < 1:
+            raise ValueError(f"torch_threads must be a positive int, got {self.torch_threads!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -464,7 +470,16 @@ def train(
 
 
 def run_pipeline(config: TrainConfig, dataset_obj: Any = None, resume: bool = False) -> TrainResult:
-    """Run (or resume) the stages for a resolved TrainConfig."""
+    """Run (or resume) the stages for a resolved TrainConfig, with torch pinned to `torch_threads`."""
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
+    try:
+        return _run_pipeline(config, dataset_obj, resume)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _run_pipeline(config: TrainConfig, dataset_obj: Any, resume: bool) -> TrainResult:
     from focus_rs.envs import make_env, resolve_env_id, termination_fn
     from focus_rs.policies.evaluation import evaluate_policy
     from focus_rs.policies.replay_buffer import ReplayBuffer

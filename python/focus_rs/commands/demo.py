@@ -27,7 +27,8 @@ class DemoConfig:
         out: folder for the plots, the two run directories and summary.json.
         seed: root seed (dataset, structure, models, SAC, evaluation).
         dataset_size: transitions of the random car dataset made on the spot.
-        structure_samples: transitions the KCI sweep runs on.
+        structure_samples: transitions the KCI sweep runs on (2000, as the train presets: with the
+            calibrated test the car's mask is more accurate at 2000 than at 1000 rows).
         per_output_hidden_dim: hidden width of each per-output network of the world models.
         model_max_epochs: cap on world-model training epochs.
         model_max_seconds: optional cap on world-model training time (None: epochs only, so the
@@ -43,7 +44,7 @@ class DemoConfig:
     out: str = "focus-demo"
     seed: int = 0
     dataset_size: int = 20_000
-    structure_samples: int = 1000
+    structure_samples: int = 2000
     per_output_hidden_dim: int = 48
     model_max_epochs: int = 30
     model_max_seconds: float | None = None

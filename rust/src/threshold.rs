@@ -19,8 +19,10 @@ pub enum ThresholdRule {
     Auto,
 }
 
-/// What `ThresholdRule::Auto` means. PROVISIONAL: the measured structure-accuracy comparison
-/// (README) decides; the lead fixes this constant.
+/// What `ThresholdRule::Auto` means: alpha 0.01, best or tied best on structure accuracy in every
+/// measured system and kernel width (benches/RESULTS.md: vehicle, chain and car at n = 800 with
+/// both widths, and the car's Table 1 with `gp` at n = 1000 and 2000); the paper's gap rule is
+/// worst everywhere.
 pub const AUTO_THRESHOLD: ThresholdRule = ThresholdRule::Alpha(0.01);
 
 impl ThresholdRule {

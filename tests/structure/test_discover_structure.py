@@ -206,6 +206,11 @@ def test_an_error_in_the_progress_callback_stops_the_sweep(system):
 
 
 def send_sigint_after(seconds):
+    # Python's own SIGINT handling is the precondition of these tests: another library loaded
+    # earlier in the same pytest process (seen once in a full CI run, not reproduced alone) may
+    # have replaced the C-level handler or blocked the signal.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
     timer = threading.Timer(seconds, os.kill, args=(os.getpid(), signal.SIGINT))
     timer.start()
     return timer

@@ -591,16 +591,13 @@ pub(crate) fn gp_regressed(
             "GP fit returned a noise variance of {eps}"
         )));
     }
-    let mut kz = gp::ard_kernel(zs, &hyper);
+    let kz = gp::ard_kernel(zs, &hyper);
     const WHAT: &str = "the regularised GP z kernel (Kz + epsilon I)";
     match centered_target_kernel(data, theta, allow_factor) {
         // R Q = eps (Kz + eps I)^-1 Q by two triangular solves: no n x n inverse.
         CenteredKernel::Factor(mut q) => {
-            for t in 0..kz.nrows() {
-                kz[(t, t)] += eps;
-            }
-            linalg::cholesky_in_place(&mut kz, WHAT)?;
-            linalg::cholesky_solve_in_place(&kz, &mut q);
+            let l = linalg::regularised_cholesky(kz, eps, WHAT)?;
+            linalg::cholesky_solve_in_place(&l, &mut q);
             for c in 0..q.ncols() {
                 q.col_as_slice_mut(c).iter_mut().for_each(|v| *v *= eps);
             }

@@ -30,23 +30,13 @@ pub fn cholesky_in_place(m: &mut Mat<f64>, what: &str) -> Result<()> {
     Ok(())
 }
 
-/// `scale * M^-1` (full symmetric matrix) from the lower Cholesky factor L of M.
-pub fn scaled_inverse_from_cholesky(l: &Mat<f64>, scale: f64) -> Mat<f64> {
-    use faer::linalg::cholesky::llt::inverse;
-    let n = l.nrows();
-    let par = Par::Seq;
-    let mut out = Mat::<f64>::zeros(n, n);
-    let mut buf = MemBuffer::new(inverse::inverse_scratch::<f64>(n, par));
-    inverse::inverse(out.as_mut(), l.as_ref(), par, MemStack::new(&mut buf));
-    // `inverse` fills the lower triangle; mirror it and scale.
-    for j in 0..n {
-        for i in j..n {
-            let v = out[(i, j)] * scale;
-            out[(i, j)] = v;
-            out[(j, i)] = v;
-        }
+/// Lower Cholesky factor of `k + eps I` (`k` consumed; only its lower triangle is read).
+pub fn regularised_cholesky(mut k: Mat<f64>, eps: f64, what: &str) -> Result<Mat<f64>> {
+    for t in 0..k.nrows() {
+        k[(t, t)] += eps;
     }
-    out
+    cholesky_in_place(&mut k, what)?;
+    Ok(k)
 }
 
 /// `dst = alpha * lhs * rhs` reading/writing only the given block structures (sequential).
@@ -82,16 +72,13 @@ pub struct RegressionOperator {
 impl RegressionOperator {
     /// Factors `k + eps I` (`k` consumed; only its lower triangle is read). `what` names the
     /// matrix in the error.
-    pub fn new(mut k: Mat<f64>, eps: f64, what: &str) -> Result<Self> {
+    pub fn new(k: Mat<f64>, eps: f64, what: &str) -> Result<Self> {
         let n = k.nrows();
-        for t in 0..n {
-            k[(t, t)] += eps;
-        }
-        cholesky_in_place(&mut k, what)?;
+        let l = regularised_cholesky(k, eps, what)?;
         let mut linv = Mat::<f64>::zeros(n, n);
         faer::linalg::triangular_inverse::invert_lower_triangular(
             linv.as_mut(),
-            k.as_ref(),
+            l.as_ref(),
             Par::Seq,
         );
         Ok(Self { linv, eps })
@@ -365,18 +352,27 @@ mod tests {
         })
     }
 
+    /// `scale * M^-1` by Cholesky solves against the identity, symmetrised: an independent
+    /// reference for the triangular-inverse route.
+    fn scaled_inverse(m: &Mat<f64>, scale: f64) -> Mat<f64> {
+        let n = m.nrows();
+        let l = regularised_cholesky(m.clone(), 0.0, "m").unwrap();
+        let mut x = Mat::from_fn(n, n, |i, j| if i == j { scale } else { 0.0 });
+        cholesky_solve_in_place(&l, &mut x);
+        Mat::from_fn(n, n, |i, j| 0.5 * (x[(i, j)] + x[(j, i)]))
+    }
+
     #[test]
     fn regression_operator_matches_the_explicit_inverse() {
         let n = 9;
         let eps = 0.3;
         let kz = spd(n);
         let op = RegressionOperator::new(kz.clone(), eps, "kz").unwrap();
-        let mut l = kz.clone();
+        let mut regularised = kz.clone();
         for t in 0..n {
-            l[(t, t)] += eps;
+            regularised[(t, t)] += eps;
         }
-        cholesky_in_place(&mut l, "kz").unwrap();
-        let r = scaled_inverse_from_cholesky(&l, eps);
+        let r = scaled_inverse(&regularised, eps);
         let rf = op.full();
         // A semi-definite K with an exact zero eigenvalue (centred), as the KCI kernels are.
         let g = Mat::from_fn(n, 4, |i, j| ((i * 3 + j * 5) % 7) as f64 - 3.0);
@@ -412,9 +408,8 @@ mod tests {
     fn inverse_solve_and_sandwich_agree() {
         let n = 7;
         let m = spd(n);
-        let mut l = m.clone();
-        cholesky_in_place(&mut l, "m").unwrap();
-        let r = scaled_inverse_from_cholesky(&l, 2.0);
+        let l = regularised_cholesky(m.clone(), 0.0, "m").unwrap();
+        let r = scaled_inverse(&m, 2.0);
         let prod = matmul(m.as_ref(), r.as_ref());
         for i in 0..n {
             for j in 0..n {

@@ -168,21 +168,32 @@ fn toy(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>, Vec<bool>) {
     (s, a, next, truth)
 }
 
+/// `discover` with no cancellation and no progress callback.
+fn discover_plain(
+    s: faer::MatRef<'_, f64>,
+    a: faer::MatRef<'_, f64>,
+    next: faer::MatRef<'_, f64>,
+    opts: &DiscoverOptions,
+) -> focus_rs::Result<focus_rs::Structure> {
+    discover(s, a, next, opts, &AtomicBool::new(false), &|_, _| {})
+}
+
+/// Input i of the temporal rule and its conditioning set (every other input), as columns.
+fn input_and_rest(s: &Mat<f64>, a: &Mat<f64>, i: usize) -> (Mat<f64>, Mat<f64>) {
+    let (n, n_s, n_x) = (s.nrows(), s.ncols(), s.ncols() + a.ncols());
+    let col = |r: usize, c: usize| if c < n_s { s[(r, c)] } else { a[(r, c - n_s)] };
+    let others: Vec<usize> = (0..n_x).filter(|&c| c != i).collect();
+    let z = Mat::from_fn(n, n_x - 1, |r, c| col(r, others[c]));
+    (Mat::from_fn(n, 1, |r, _| col(r, i)), z)
+}
+
 fn run(n_jobs: usize, opts: &DiscoverOptions, n: usize) -> focus_rs::Structure {
     let (s, a, next, _) = toy(n, 21);
     let o = DiscoverOptions {
         n_jobs: Some(n_jobs),
         ..opts.clone()
     };
-    discover(
-        s.as_ref(),
-        a.as_ref(),
-        next.as_ref(),
-        &o,
-        &AtomicBool::new(false),
-        &|_, _| {},
-    )
-    .unwrap()
+    discover_plain(s.as_ref(), a.as_ref(), next.as_ref(), &o).unwrap()
 }
 
 #[test]
@@ -228,25 +239,10 @@ fn sweep_matches_single_tests(
         n_jobs: Some(2),
         ..DiscoverOptions::default()
     };
-    let st = discover(
-        s.as_ref(),
-        a.as_ref(),
-        next.as_ref(),
-        &o,
-        &AtomicBool::new(false),
-        &|_, _| {},
-    )
-    .unwrap();
+    let st = discover_plain(s.as_ref(), a.as_ref(), next.as_ref(), &o).unwrap();
     let (n, n_s, n_x) = (s.nrows(), s.ncols(), s.ncols() + a.ncols());
-    let x_all = Mat::from_fn(
-        n,
-        n_x,
-        |r, c| if c < n_s { s[(r, c)] } else { a[(r, c - n_s)] },
-    );
     for i in 0..n_x {
-        let others: Vec<usize> = (0..n_x).filter(|&c| c != i).collect();
-        let z = Mat::from_fn(n, n_x - 1, |r, c| x_all[(r, others[c])]);
-        let xi = Mat::from_fn(n, 1, |r, _| x_all[(r, i)]);
+        let (xi, z) = input_and_rest(s, a, i);
         for j in 0..n_s {
             let yj = Mat::from_fn(n, 1, |r, _| next[(r, j)]);
             let single = kci_test(xi.as_ref(), yj.as_ref(), Some(z.as_ref()), k).unwrap();
@@ -355,24 +351,20 @@ fn errors_and_constant_columns() {
     );
     assert_eq!(r.unwrap_err(), FocusError::Interrupted);
     // Wrong width of next_states.
-    let r = discover(
+    let r = discover_plain(
         s.as_ref(),
         a.as_ref(),
         s.subcols(0, 2),
         &DiscoverOptions::default(),
-        &AtomicBool::new(false),
-        &|_, _| {},
     );
     assert!(matches!(r, Err(FocusError::InvalidInput(m)) if m.contains("next_states")));
     // Autonomous system: zero action columns.
     let none = Mat::<f64>::zeros(100, 0);
-    let st = discover(
+    let st = discover_plain(
         s.as_ref(),
         none.as_ref(),
         next.as_ref(),
         &DiscoverOptions::default(),
-        &AtomicBool::new(false),
-        &|_, _| {},
     )
     .unwrap();
     assert_eq!((st.n_inputs, st.n_outputs), (3, 3));
@@ -389,20 +381,9 @@ fn subtract_own_state_tests_the_difference_off_the_diagonal() {
         subtract_own_state: true,
         ..DiscoverOptions::default()
     };
-    let st = discover(
-        s.as_ref(),
-        a.as_ref(),
-        next.as_ref(),
-        &o,
-        &AtomicBool::new(false),
-        &|_, _| {},
-    )
-    .unwrap();
-    let x_all = Mat::from_fn(n, 4, |r, c| if c < 3 { s[(r, c)] } else { a[(r, 0)] });
+    let st = discover_plain(s.as_ref(), a.as_ref(), next.as_ref(), &o).unwrap();
     for (i, j) in [(1usize, 2usize), (3, 0), (2, 2)] {
-        let others: Vec<usize> = (0..4).filter(|&c| c != i).collect();
-        let z = Mat::from_fn(n, 3, |r, c| x_all[(r, others[c])]);
-        let xi = Mat::from_fn(n, 1, |r, _| x_all[(r, i)]);
+        let (xi, z) = input_and_rest(&s, &a, i);
         let y = Mat::from_fn(n, 1, |r, _| {
             if i != j {
                 next[(r, j)] - s[(r, j)]
@@ -420,14 +401,7 @@ fn subtract_own_state_tests_the_difference_off_the_diagonal() {
         rule: ConditioningRule::None,
         ..o
     };
-    let r = discover(
-        s.as_ref(),
-        a.as_ref(),
-        next.as_ref(),
-        &bad,
-        &AtomicBool::new(false),
-        &|_, _| {},
-    );
+    let r = discover_plain(s.as_ref(), a.as_ref(), next.as_ref(), &bad);
     assert!(matches!(r, Err(FocusError::InvalidOption(m)) if m.contains("subtract_own_state")));
 }
 

@@ -67,6 +67,9 @@ fn product(
 pub struct RegressionOperator {
     linv: Mat<f64>,
     eps: f64,
+    /// The explicit R, formed on first use only (the exact path and the fallback need it, once
+    /// for A and again for B on the exact path).
+    full: std::cell::OnceCell<Mat<f64>>,
 }
 
 impl RegressionOperator {
@@ -81,7 +84,11 @@ impl RegressionOperator {
             l.as_ref(),
             Par::Seq,
         );
-        Ok(Self { linv, eps })
+        Ok(Self {
+            linv,
+            eps,
+            full: std::cell::OnceCell::new(),
+        })
     }
 
     /// R P = eps W^T (W P) for a tall P (n x r).
@@ -114,8 +121,12 @@ impl RegressionOperator {
         );
     }
 
-    /// The explicit symmetric R.
-    pub fn full(&self) -> Mat<f64> {
+    /// The explicit symmetric R (computed once, then kept).
+    pub fn full(&self) -> &Mat<f64> {
+        self.full.get_or_init(|| self.explicit())
+    }
+
+    fn explicit(&self) -> Mat<f64> {
         let n = self.linv.nrows();
         let mut out = Mat::<f64>::zeros(n, n);
         product(

@@ -1,9 +1,12 @@
 //! Criterion benches of the KCI core: kernels, one conditional test (n = 500, 1000, 2000,
-//! |z| = 6, reference widths, Gamma null, fast path), and the 7 x 6 temporal sweep at n = 2000.
+//! |z| = 6, reference widths, Gamma null, fast path), the GP hyperparameter fit of the calibrated
+//! test, and the 7 x 6 temporal sweep at n = 2000.
 //! `cargo bench --bench kci_core` (a few minutes on 2 cores). Set FOCUS_BENCH_N5000=1 to add the
 //! n = 5000 sweep (one sample).
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use faer::Mat;
+use focus_rs::gp::{fit_gp_hyper, GpOptions};
+use focus_rs::kci::gp_targets;
 use focus_rs::kernel::{center_in_place, gaussian_kernel};
 use focus_rs::{
     discover, kci_test, CiTest, DiscoverOptions, KciOptions, NullDistribution, ThresholdRule,
@@ -73,6 +76,27 @@ fn benches(c: &mut Criterion) {
         g.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
             b.iter(|| {
                 black_box(kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &reference()).unwrap())
+            })
+        });
+    }
+    g.finish();
+
+    // The GP marginal-likelihood fit of the calibrated test (400 fit rows, d_z = 6 + the index
+    // column, targets from gp_targets): 49 of these dominate the calibrated 7 x 6 sweep.
+    let mut g = c.benchmark_group("gp_hyper_fit");
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(10))
+        .warm_up_time(Duration::from_millis(500));
+    {
+        let n = 2000;
+        let z = uniform(n, 7, 4);
+        let y = Mat::from_fn(n, 1, |r, _| (1.5 * z[(r, 0)]).sin() + 0.5 * z[(r, 3)]);
+        let targets = gp_targets(y.as_ref(), 1.0).unwrap();
+        g.bench_function("n2000_fit400_dz7", |b| {
+            b.iter(|| {
+                black_box(
+                    fit_gp_hyper(z.as_ref(), targets.as_ref(), &GpOptions::default()).unwrap(),
+                )
             })
         });
     }

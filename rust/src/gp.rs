@@ -96,7 +96,7 @@ impl GpHyper {
 // Box bounds in log space, on standardised targets (see module docs).
 const LOG_LS_BOUNDS: (f64, f64) = (-4.605170185988091, 4.605170185988091); // 1e-2 .. 1e2
 const LOG_SIGNAL_BOUNDS: (f64, f64) = (-6.907755278982137, 6.907755278982137); // 1e-3 .. 1e3
-const LOG_NOISE_BOUNDS: (f64, f64) = (-23.025850929940457, 2.302585092994046); // 1e-10 .. 10
+const LOG_NOISE_BOUNDS: (f64, f64) = (-23.025850929940457, std::f64::consts::LN_10); // 1e-10 .. 10
 /// Added to the diagonal for numerical safety (relative to standardised targets), like
 /// scikit-learn's default `alpha = 1e-10`; not part of the learned noise.
 const JITTER: f64 = 1e-10;
@@ -215,6 +215,7 @@ pub fn ard_kernel(z: MatRef<'_, f64>, hyper: &GpHyper) -> Mat<f64> {
     let inv: Vec<f64> = hyper.lengthscales.iter().map(|l| 1.0 / l).collect();
     let zs = Mat::from_fn(n, d_z, |i, k| z[(i, k)] * inv[k]);
     let mut out = Mat::zeros(n, n);
+    crate::linalg::clear_upper_vector_state();
     for j in 0..n {
         out[(j, j)] = hyper.signal_variance;
         for i in (j + 1)..n {
@@ -294,28 +295,35 @@ fn fit_rows(n: usize, max: usize, seed: u64) -> Vec<usize> {
     rows
 }
 
-/// Per-dimension squared differences, stored for the lower triangle (i > j), dimension-major:
-/// entry [k][p] with p the packed index of (i, j).
+/// Per-dimension squared differences of the strict lower triangle (i > j), packed column by
+/// column (column j holds rows j+1..n), dimension-major: entry [k][p].
+///
+/// Column-major packing matches faer's column-major matrices, so filling the kernel and reading
+/// the gradient weights walk memory contiguously: a row-major packing made every access a
+/// stride-n jump and was 6x the cost of the Cholesky at 400 fit rows.
 struct SqDiffs {
     n: usize,
     d_z: usize,
     per_dim: Vec<Vec<f64>>,
 }
 
-fn packed(i: usize, j: usize) -> usize {
-    i * (i - 1) / 2 + j
+/// Start of packed column j (rows j+1..n) for an n x n matrix.
+fn column_offset(n: usize, j: usize) -> usize {
+    j * (2 * n - j - 1) / 2
 }
 
 fn pairwise_sq_diffs(z: MatRef<'_, f64>) -> SqDiffs {
     let (n, d_z) = (z.nrows(), z.ncols());
     let npairs = n * n.saturating_sub(1) / 2;
-    let mut per_dim = vec![vec![0.0; npairs]; d_z];
+    let mut per_dim = vec![Vec::with_capacity(npairs); d_z];
     for (k, dim) in per_dim.iter_mut().enumerate() {
-        for i in 1..n {
-            for j in 0..i {
-                let diff = z[(i, k)] - z[(j, k)];
-                dim[packed(i, j)] = diff * diff;
-            }
+        let col = z.col(k);
+        for j in 0..n {
+            let zj = col[j];
+            dim.extend((j + 1..n).map(|i| {
+                let diff = col[i] - zj;
+                diff * diff
+            }));
         }
     }
     SqDiffs { n, d_z, per_dim }
@@ -345,21 +353,25 @@ fn nll_and_grad(sq: &SqDiffs, y: MatRef<'_, f64>, theta: &[f64]) -> Option<(f64,
     let signal = theta[d_z].exp();
     let noise = theta[d_z + 1].exp();
 
-    // E (unit-signal kernel), packed lower triangle.
+    // E (unit-signal kernel), packed lower triangle; dimension-outer loops over contiguous
+    // slices (the sum over k runs in the same order for every pair).
     let npairs = n * n.saturating_sub(1) / 2;
     let mut e = vec![0.0; npairs];
-    for (p, ep) in e.iter_mut().enumerate() {
-        let mut d2 = 0.0;
-        for k in 0..d_z {
-            d2 += sq.per_dim[k][p] * inv_ls2[k];
+    for (dim, &inv) in sq.per_dim.iter().zip(&inv_ls2) {
+        let s = -0.5 * inv;
+        for (ep, &d) in e.iter_mut().zip(dim) {
+            *ep += d * s;
         }
-        *ep = (-0.5 * d2).exp();
     }
+    crate::linalg::clear_upper_vector_state();
+    e.iter_mut().for_each(|v| *v = v.exp());
     let mut l = Mat::<f64>::zeros(n, n);
-    for i in 0..n {
-        l[(i, i)] = signal + noise + JITTER;
-        for j in 0..i {
-            l[(i, j)] = signal * e[packed(i, j)];
+    for j in 0..n {
+        let off = column_offset(n, j);
+        let col = l.col_as_slice_mut(j);
+        col[j] = signal + noise + JITTER;
+        for (c, &ep) in col[j + 1..].iter_mut().zip(&e[off..off + n - j - 1]) {
+            *c = signal * ep;
         }
     }
     let mut mem = MemBuffer::new(llt::factor::cholesky_in_place_scratch::<f64>(
@@ -431,25 +443,21 @@ fn nll_and_grad(sq: &SqDiffs, y: MatRef<'_, f64>, theta: &[f64]) -> Option<(f64,
         -1.0,
         Par::Seq,
     );
-    let w = |i: usize, j: usize| -> f64 { w[(i, j)] };
     let mut grad = vec![0.0; d_z + 2];
-    let mut trace_w = 0.0;
-    for i in 0..n {
-        trace_w += w(i, i);
-    }
+    let trace_w: f64 = (0..n).map(|i| w[(i, i)]).sum();
     // Off-diagonal sums count each pair twice (symmetry); the diagonal of E is 1, of D is 0.
-    let mut g_signal = trace_w;
-    let mut g_ls = vec![0.0; d_z];
-    for i in 1..n {
-        for j in 0..i {
-            let p = packed(i, j);
-            let we = 2.0 * w(i, j) * e[p];
-            g_signal += we;
-            for k in 0..d_z {
-                g_ls[k] += we * sq.per_dim[k][p];
-            }
+    // e becomes the pair weights 2 W_ij E_ij in place.
+    for j in 0..n {
+        let off = column_offset(n, j);
+        let wcol = &w.col_as_slice(j)[j + 1..];
+        for (ep, &wij) in e[off..off + n - j - 1].iter_mut().zip(wcol) {
+            *ep *= 2.0 * wij;
         }
     }
+    let g_signal = trace_w + e.iter().sum::<f64>();
+    let g_ls: Vec<f64> = (0..d_z)
+        .map(|k| e.iter().zip(&sq.per_dim[k]).map(|(a, b)| a * b).sum())
+        .collect();
     for k in 0..d_z {
         grad[k] = norm * 0.5 * signal * g_ls[k] * inv_ls2[k];
     }

@@ -68,6 +68,7 @@ pub fn gaussian_kernel(x: MatRef<'_, f64>, theta: f64) -> Mat<f64> {
         .collect();
     let mut k = Mat::<f64>::zeros(n, n);
     let half = -0.5 * theta;
+    crate::linalg::clear_upper_vector_state();
     for b in 0..n {
         let rb = &rows[b * d..(b + 1) * d];
         let col = k.col_as_slice_mut(b);
@@ -194,6 +195,7 @@ pub fn pivoted_cholesky_partial(
     let mut diag = vec![1.0f64; n];
     let mut cols: Vec<Vec<f64>> = Vec::new();
     let half = -0.5 * theta;
+    crate::linalg::clear_upper_vector_state();
     loop {
         let residual: f64 = diag.iter().sum();
         if residual <= tol {

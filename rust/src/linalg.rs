@@ -6,6 +6,25 @@ use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 
+/// Clears the upper halves of the vector registers (`vzeroupper`) when the CPU has AVX.
+///
+/// faer's AVX-512 kernels return with that state dirty, and glibc's scalar `exp` then runs about
+/// 25 times slower on this project's Xeon (measured: 6 ns -> 150 ns per call after one matmul,
+/// back to 6 ns after this call), which made the kernel builds and the GP fit exp-bound. Call it
+/// before a loop of libm calls that may follow faer work on the same thread. It changes no
+/// value: code compiled without AVX holds nothing in those register halves.
+#[inline]
+pub fn clear_upper_vector_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: AVX is present (checked above), and vzeroupper touches only register state
+            // that no live value of this (non-AVX) code occupies.
+            unsafe { std::arch::x86_64::_mm256_zeroupper() }
+        }
+    }
+}
+
 /// Lower Cholesky factor L of a symmetric positive definite `m` (only its lower triangle is
 /// read), in place. `what` names the matrix in the error.
 pub fn cholesky_in_place(m: &mut Mat<f64>, what: &str) -> Result<()> {

@@ -5,11 +5,13 @@
 //! so the output is bit-identical for any thread count.
 //!
 //! Sharing under the `temporal` rule (the default): for input i, x = X_i and z = X_{-i} are the
-//! same for every target j, so R_i = eps (K~z + eps I)^-1 and A_i = R_i K~x R_i are computed once
-//! per i; each target kernel K~y_j is computed once per j, as a pivoted-Cholesky factor Q_j when
+//! same for every target j, so R_i = eps (K~z + eps I)^-1 (held as its Cholesky factor) and
+//! A_i = R_i K~x R_i are computed once per i; each target kernel K~y_j is computed once per j, as a pivoted-Cholesky factor Q_j when
 //! one exists at residual trace <= 1e-10 n (the p-value moves by < 1e-6 in the tests), so
-//! B_ij = (R_i Q_j)(R_i Q_j)^T costs O(n^2 r) per test. Live n x n matrices per worker: at most 5
-//! (K~z/L, R, K~x, a product temporary, A) while building A_i, then R_i, A_i, B_ij.
+//! B_ij = (R_i Q_j)(R_i Q_j)^T costs O(n^2 r) per test. Live n x n matrices per worker: 3 (the
+//! factor L_i of K~z + eps I, K~x overwritten by its factor and then by E, A_i) while building
+//! A_i, then L_i and A_i, plus B_ij and its temporary when a target has no low-rank factor; the
+//! memory check budgets 6.
 //!
 //! Subsampling with votes: when n > max_samples, `repeats` seeded subsamples of max_samples rows
 //! (without replacement) are each tested and thresholded on their own; `edge_frequency` is the

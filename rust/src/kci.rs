@@ -594,15 +594,10 @@ pub(crate) fn gp_regressed(
     let kz = gp::ard_kernel(zs, &hyper);
     const WHAT: &str = "the regularised GP z kernel (Kz + epsilon I)";
     match centered_target_kernel(data, theta, allow_factor) {
-        // R Q = eps (Kz + eps I)^-1 Q by two triangular solves: no n x n inverse.
-        CenteredKernel::Factor(mut q) => {
-            let l = linalg::regularised_cholesky(kz, eps, WHAT)?;
-            linalg::cholesky_solve_in_place(&l, &mut q);
-            for c in 0..q.ncols() {
-                q.col_as_slice_mut(c).iter_mut().for_each(|v| *v *= eps);
-            }
-            Ok(Regressed::Factor(q))
-        }
+        // R Q by two triangular solves: no n x n inverse.
+        CenteredKernel::Factor(q) => Ok(Regressed::Factor(
+            RegressionOperator::new(kz, eps, WHAT)?.apply(q.as_ref()),
+        )),
         CenteredKernel::Full(k) => {
             let r = RegressionOperator::new(kz, eps, WHAT)?;
             Ok(Regressed::Full(r.sandwich(k, false)))

@@ -79,65 +79,38 @@ fn product(
     );
 }
 
-/// The kernel-regression operator R = eps (K + eps I)^-1, held as W = L^-1, the inverse of the
-/// lower Cholesky factor of K + eps I, so that R = eps W^T W. Products with R then run on
-/// triangular matrices: R K R costs about 1.5 n^3 multiply-adds with the Cholesky route below,
-/// against 2 n^3 for an explicit inverse followed by a symmetric sandwich.
+/// The kernel-regression operator R = eps (K + eps I)^-1, held as L, the lower Cholesky factor
+/// of K + eps I (R = eps L^-T L^-1). Products with R are triangular solves: R K R costs about
+/// 1.17 n^3 multiply-adds with the Cholesky route below (K's factor n^3/6, L^-1 C n^3/6, L^-T
+/// n^3/2, E E^T n^3/2), against 2 n^3 for an explicit inverse and a symmetric sandwich.
 pub struct RegressionOperator {
-    linv: Mat<f64>,
+    chol: Mat<f64>,
     eps: f64,
     /// The explicit R, formed on first use only (the exact path and the fallback need it, once
     /// for A and again for B on the exact path).
     full: std::cell::OnceCell<Mat<f64>>,
 }
 
+/// Column-block width of the triangular solve whose right-hand side is lower triangular.
+const TRIANGULAR_RHS_BLOCK: usize = 256;
+
 impl RegressionOperator {
     /// Factors `k + eps I` (`k` consumed; only its lower triangle is read). `what` names the
     /// matrix in the error.
     pub fn new(k: Mat<f64>, eps: f64, what: &str) -> Result<Self> {
-        let n = k.nrows();
-        let l = regularised_cholesky(k, eps, what)?;
-        let mut linv = Mat::<f64>::zeros(n, n);
-        faer::linalg::triangular_inverse::invert_lower_triangular(
-            linv.as_mut(),
-            l.as_ref(),
-            Par::Seq,
-        );
         Ok(Self {
-            linv,
+            chol: regularised_cholesky(k, eps, what)?,
             eps,
             full: std::cell::OnceCell::new(),
         })
     }
 
-    /// R P = eps W^T (W P) for a tall P (n x r).
+    /// R P = eps L^-T (L^-1 P) for a tall P (n x r).
     pub fn apply(&self, p: MatRef<'_, f64>) -> Mat<f64> {
-        let (n, r) = (p.nrows(), p.ncols());
-        let mut wp = Mat::<f64>::zeros(n, r);
-        product(
-            wp.as_mut(),
-            BlockStructure::Rectangular,
-            (self.linv.as_ref(), BlockStructure::TriangularLower),
-            (p, BlockStructure::Rectangular),
-            1.0,
-        );
-        let mut out = Mat::<f64>::zeros(n, r);
-        self.eps_wt_times(out.as_mut(), (wp.as_ref(), BlockStructure::Rectangular));
+        let mut out = p.to_owned();
+        cholesky_solve_in_place(&self.chol, &mut out);
+        scale_in_place(&mut out, self.eps);
         out
-    }
-
-    /// `dst = eps W^T rhs` (W^T is upper triangular).
-    fn eps_wt_times(&self, dst: MatMut<'_, f64>, rhs: (MatRef<'_, f64>, BlockStructure)) {
-        product(
-            dst,
-            BlockStructure::Rectangular,
-            (
-                self.linv.as_ref().transpose(),
-                BlockStructure::TriangularUpper,
-            ),
-            rhs,
-            self.eps,
-        );
     }
 
     /// The explicit symmetric R (computed once, then kept).
@@ -146,16 +119,19 @@ impl RegressionOperator {
     }
 
     fn explicit(&self) -> Mat<f64> {
-        let n = self.linv.nrows();
+        let n = self.chol.nrows();
+        let mut linv = Mat::<f64>::zeros(n, n);
+        faer::linalg::triangular_inverse::invert_lower_triangular(
+            linv.as_mut(),
+            self.chol.as_ref(),
+            Par::Seq,
+        );
         let mut out = Mat::<f64>::zeros(n, n);
         product(
             out.as_mut(),
             BlockStructure::TriangularLower,
-            (
-                self.linv.as_ref().transpose(),
-                BlockStructure::TriangularUpper,
-            ),
-            (self.linv.as_ref(), BlockStructure::TriangularLower),
+            (linv.as_ref().transpose(), BlockStructure::TriangularUpper),
+            (linv.as_ref(), BlockStructure::TriangularLower),
             self.eps,
         );
         mirror_lower(&mut out);
@@ -165,10 +141,14 @@ impl RegressionOperator {
     /// R K R for a symmetric positive semi-definite K (consumed).
     ///
     /// With C the Cholesky factor of K + delta I (delta = 1e-12 tr K: K~ is singular after
-    /// centring, and the jitter moves R K R by at most delta, about 1e-12 relative), F = W C is
-    /// lower triangular, E = eps W^T F, and R K R = E E^T. `exact` (or a failed factorisation)
-    /// takes the explicit route R (K R), round-off identical to the reference's algebra.
+    /// centring, and the jitter moves R K R by at most delta, about 1e-12 relative),
+    /// E = eps L^-T (L^-1 C) and R K R = E E^T; L^-1 C is lower triangular, so its solve skips
+    /// the zero blocks. `exact` (or a failed factorisation) takes the explicit route R (K R),
+    /// round-off identical to the reference's algebra.
     pub fn sandwich(&self, mut k: Mat<f64>, exact: bool) -> Mat<f64> {
+        use faer::linalg::triangular_solve::{
+            solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+        };
         let n = k.nrows();
         if exact {
             return sandwich(self.full().as_ref(), k.as_ref());
@@ -188,25 +168,39 @@ impl RegressionOperator {
             }
             return sandwich(self.full().as_ref(), k.as_ref());
         }
-        let mut f = Mat::<f64>::zeros(n, n);
+        // C is K's lower triangle now; clear the upper one (still K) so that C is the whole
+        // matrix, then E = eps L^-T (L^-1 C) in place.
+        for j in 1..n {
+            k.col_as_slice_mut(j)[..j].iter_mut().for_each(|v| *v = 0.0);
+        }
+        let mut j0 = 0;
+        while j0 < n {
+            // Columns j0..j1 of C are zero above row j0: only the trailing block is solved.
+            let j1 = (j0 + TRIANGULAR_RHS_BLOCK).min(n);
+            solve_lower_triangular_in_place(
+                self.chol.as_ref().submatrix(j0, j0, n - j0, n - j0),
+                k.as_mut().submatrix_mut(j0, j0, n - j0, j1 - j0),
+                Par::Seq,
+            );
+            j0 = j1;
+        }
+        solve_upper_triangular_in_place(self.chol.as_ref().transpose(), k.as_mut(), Par::Seq);
+        let mut a = Mat::<f64>::zeros(n, n);
         product(
-            f.as_mut(),
-            BlockStructure::TriangularLower,
-            (self.linv.as_ref(), BlockStructure::TriangularLower),
-            (k.as_ref(), BlockStructure::TriangularLower),
-            1.0,
-        );
-        // E = eps W^T F overwrites K's storage (its factor is no longer needed).
-        self.eps_wt_times(k.as_mut(), (f.as_ref(), BlockStructure::TriangularLower));
-        product(
-            f.as_mut(),
+            a.as_mut(),
             BlockStructure::TriangularLower,
             (k.as_ref(), BlockStructure::Rectangular),
             (k.as_ref().transpose(), BlockStructure::Rectangular),
-            1.0,
+            self.eps * self.eps,
         );
-        mirror_lower(&mut f);
-        f
+        mirror_lower(&mut a);
+        a
+    }
+}
+
+fn scale_in_place(m: &mut Mat<f64>, s: f64) {
+    for c in 0..m.ncols() {
+        m.col_as_slice_mut(c).iter_mut().for_each(|v| *v *= s);
     }
 }
 

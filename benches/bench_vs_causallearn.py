@@ -6,7 +6,8 @@ Cases (reference widths = causal-learn's "empirical" rule unless said otherwise)
   eigendecomposition);
 - the FOCUS 7 x 6 temporal sweep (6 states, 1 action, 42 tests) at n = 2000 and n = 5000 with
   `focus_rs.discover_structure`, with reference widths and with the calibrated widths ("gp"),
-  compared with ONE causal-learn conditional test at n = 2000.
+  compared with ONE causal-learn conditional test at n = 2000; at n = 5000 also the default
+  route for more rows than `max_samples` (3 seeded subsamples of 2000 and a majority vote).
 
 Each case runs in its own subprocess (fresh interpreter, `resource.getrusage` max RSS: tracemalloc
 cannot see Rust allocations; "+MiB" is the growth beyond the imports and the data), `--repeats` times; the table shows the median time. causal-learn's
@@ -119,7 +120,13 @@ def run_case(case: dict, repeats: int, seed: int, n_jobs: int | None, budget_s: 
 
         def once():
             structure = focus_rs.discover_structure(
-                states, actions, next_states, kernel_width=case["width"], max_samples=n, n_jobs=n_jobs
+                states,
+                actions,
+                next_states,
+                kernel_width=case["width"],
+                max_samples=case.get("max_samples", n),
+                repeats=case.get("repeats", 1),
+                n_jobs=n_jobs,
             )
             return int(structure.mask.sum())
 
@@ -170,6 +177,12 @@ def build_cases(config: BenchConfig) -> list[dict]:
             {"name": f"focus-rs 7x6 sweep, empirical, n={n}", "kind": "focus_sweep", "n": n, "width": "empirical",
              "vs": "causal-learn KCI_CInd, |z|=6, n=2000"}
         )
+        if n > 2000:
+            # What discover_structure does by default on more rows: seeded subsamples and a vote.
+            cases.append(
+                {"name": f"focus-rs 7x6 sweep, empirical, n={n}, 3 x 2000 vote", "kind": "focus_sweep", "n": n,
+                 "width": "empirical", "max_samples": 2000, "repeats": 3, "vs": "causal-learn KCI_CInd, |z|=6, n=2000"}
+            )
     if config.gp_sweep:
         cases.append(
             {"name": "focus-rs 7x6 sweep, gp (calibrated), n=2000", "kind": "focus_sweep", "n": 2000, "width": "gp",
@@ -181,7 +194,7 @@ def build_cases(config: BenchConfig) -> list[dict]:
 def print_table(rows: list[dict]) -> None:
     by_name = {row["name"]: row for row in rows}
     header = (
-        f"{'case':48s} {'runs':>4s} {'median s':>10s} {'min s':>8s} {'peak MiB':>9s} {'+MiB':>7s} "
+        f"{'case':56s} {'runs':>4s} {'median s':>10s} {'min s':>8s} {'peak MiB':>9s} {'+MiB':>7s} "
         f"{'vs causal-learn':>28s}"
     )
     print(header)
@@ -195,7 +208,7 @@ def print_table(rows: list[dict]) -> None:
             ratio = f"{ref_median / median:.1f}x faster" if median < ref_median else f"{median / ref_median:.2f}x slower"
             ratio += "" if row["n"] == reference["n"] else " (vs 1 test n=2000)"
         print(
-            f"{row['name']:48s} {len(row['times']):4d} {median:10.3f} {min(row['times']):8.3f} {row['peak_mib']:9.0f} "
+            f"{row['name']:56s} {len(row['times']):4d} {median:10.3f} {min(row['times']):8.3f} {row['peak_mib']:9.0f} "
             f"{row['growth_mib']:7.0f} {ratio:>28s}"
         )
     print("peak MiB: max RSS of the case's process; +MiB: growth beyond its imports and data.")

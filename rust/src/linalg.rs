@@ -81,7 +81,7 @@ fn product(
 
 /// The kernel-regression operator R = eps (K + eps I)^-1, held as L, the lower Cholesky factor
 /// of K + eps I (R = eps L^-T L^-1). Products with R are triangular solves: R K R costs about
-/// 1.17 n^3 multiply-adds with the Cholesky route below (K's factor n^3/6, L^-1 C n^3/6, L^-T
+/// 1.33 n^3 multiply-adds with the Cholesky route below (K's factor n^3/6, L^-1 C n^3/6, L^-T
 /// n^3/2, E E^T n^3/2), against 2 n^3 for an explicit inverse and a symmetric sandwich.
 pub struct RegressionOperator {
     chol: Mat<f64>,
@@ -424,6 +424,34 @@ mod tests {
             }
             for j in 0..2 {
                 assert!((rp[(i, j)] - rp_want[(i, j)]).abs() < 1e-10);
+            }
+        }
+    }
+
+    /// Sizes past the solve's column-block width, so the skipped zero blocks and the trailing
+    /// partial block are exercised.
+    #[test]
+    fn blocked_sandwich_matches_the_explicit_route_past_one_block() {
+        for n in [TRIANGULAR_RHS_BLOCK + 1, 2 * TRIANGULAR_RHS_BLOCK + 37] {
+            let x = Mat::from_fn(n, 2, |i, c| ((i * (c + 3)) as f64 * 0.173).sin());
+            let mut kz = crate::kernel::gaussian_kernel(x.as_ref(), 1.0);
+            crate::kernel::center_in_place(&mut kz);
+            let op = RegressionOperator::new(kz.clone(), 1e-3, "kz").unwrap();
+            // Full rank (narrow kernel on 6 columns), so every block of C carries weight.
+            let y = Mat::from_fn(n, 6, |i, c| ((i * (2 * c + 1)) as f64 * 0.37).sin());
+            let k = crate::kernel::gaussian_kernel(y.as_ref(), 4.0);
+            let fast = op.sandwich(k.clone(), false);
+            let want = op.sandwich(k, true);
+            let scale = (0..n).map(|i| want[(i, i)].abs()).fold(0.0, f64::max);
+            for j in 0..n {
+                for i in 0..n {
+                    assert!(
+                        (fast[(i, j)] - want[(i, j)]).abs() < 1e-8 * scale,
+                        "n = {n}, ({i}, {j}): {} vs {}",
+                        fast[(i, j)],
+                        want[(i, j)]
+                    );
+                }
             }
         }
     }

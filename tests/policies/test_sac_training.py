@@ -48,7 +48,9 @@ def actor_params(result) -> torch.Tensor:
 
 
 def test_run_writes_curve_files_and_checkpoint(tmp_path):
-    result = train_sac(tiny_config(300), tmp_path)
+    threads_before = torch.get_num_threads()
+    result = train_sac(tiny_config(300, torch_threads=threads_before + 1), tmp_path)
+    assert torch.get_num_threads() == threads_before  # pinned for the run only
     assert result.step == 300 and result.stopped_by == "steps"
     with open(tmp_path / "learning_curve.csv") as handle:
         rows = list(csv.DictReader(handle))

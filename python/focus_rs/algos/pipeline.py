@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from focus_rs.algos.mopo import MOPOConfig, MOPOTrainer
+from focus_rs.utils.threads import pinned_torch_threads
 from focus_rs.world_models.ensemble import EnsembleDynamics, WorldModelConfig
 
 ALGOS = ("focus", "mopo")
@@ -471,12 +472,8 @@ def train(
 
 def run_pipeline(config: TrainConfig, dataset_obj: Any = None, resume: bool = False) -> TrainResult:
     """Run (or resume) the stages for a resolved TrainConfig, with torch pinned to `torch_threads`."""
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(config.torch_threads)
-    try:
+    with pinned_torch_threads(config.torch_threads):
         return _run_pipeline(config, dataset_obj, resume)
-    finally:
-        torch.set_num_threads(previous_threads)
 
 
 def _run_pipeline(config: TrainConfig, dataset_obj: Any, resume: bool) -> TrainResult:

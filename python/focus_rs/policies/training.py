@@ -34,6 +34,7 @@ from focus_rs.utils.gym_helpers import (
     resolve_any_env_id,
 )
 from focus_rs.utils.seeding import derive_seed, numpy_generator
+from focus_rs.utils.threads import pinned_torch_threads
 
 CHECKPOINT_NAME = "checkpoint.pt"
 CURVE_CSV = "learning_curve.csv"
@@ -196,10 +197,20 @@ def run_sac(
         settings; `steps`, `progress`, `checkpoint_every`, `stop_return`, `stop_score` may change).
     stop_when: called with each new curve row; returning True stops the run right after that
         evaluation (the agent and buffer are returned as they were at that moment).
+    torch runs on `config.torch_threads` threads for the run; the caller's count is restored.
     """
+    with pinned_torch_threads(config.torch_threads):
+        return _run_sac(config, out_dir, resume, stop_when)
+
+
+def _run_sac(
+    config: SACTrainConfig,
+    out_dir: str | os.PathLike[str] | None,
+    resume: bool,
+    stop_when: Callable[[dict[str, float]], bool] | None,
+) -> SACRunResult:
     from tqdm.auto import tqdm
 
-    torch.set_num_threads(int(config.torch_threads))
     env_id = resolve_any_env_id(config.env)
     references = reference_returns_or_none(env_id)
     env = make_any_env(env_id)

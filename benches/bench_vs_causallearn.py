@@ -11,8 +11,11 @@ Cases (reference widths = causal-learn's "empirical" rule unless said otherwise)
 
 Each case runs in its own subprocess (fresh interpreter, `resource.getrusage` max RSS: tracemalloc
 cannot see Rust allocations; "+MiB" is the growth beyond the imports and the data), `--repeats` times; the table shows the median time. causal-learn's
-BLAS is pinned to one thread (threadpoolctl); focus-rs sweeps use `--n-jobs` worker threads and a
-single focus-rs test runs on one thread.
+BLAS is pinned to one thread (threadpoolctl) and a single focus-rs test runs on one thread
+(`n_jobs=1`), except in the two "2" cases at the largest n: causal-learn with 2 BLAS threads and
+`kci_test(n_jobs=2)` (the test's independent blocks on both cores; same p-value to the bit), both
+compared with the one-thread causal-learn test as the issue's goal is stated. focus-rs sweeps use
+`--n-jobs` worker threads.
 
     python benches/bench_vs_causallearn.py            # everything, 3 repeats (a few minutes)
     python benches/bench_vs_causallearn.py --quick    # skip n = 5000 and the gp sweep
@@ -101,8 +104,10 @@ def run_case(case: dict, repeats: int, seed: int, n_jobs: int | None, budget_s: 
 
         x, y, z = conditional_data(n, 6, seed)
 
+        blas_threads = case.get("threads", 1)
+
         def once():
-            with threadpool_limits(limits=1):
+            with threadpool_limits(limits=blas_threads):
                 return KCI_CInd().compute_pvalue(x, y, z)[0]
 
     elif kind == "focus_single":
@@ -111,7 +116,7 @@ def run_case(case: dict, repeats: int, seed: int, n_jobs: int | None, budget_s: 
         x, y, z = conditional_data(n, 6, seed)
 
         def once():
-            return focus_rs.kci_test(x, y, z, kernel_width=case["width"]).pvalue
+            return focus_rs.kci_test(x, y, z, kernel_width=case["width"], n_jobs=case.get("threads", 1)).pvalue
 
     elif kind == "focus_sweep":
         import focus_rs
@@ -172,6 +177,14 @@ def build_cases(config: BenchConfig) -> list[dict]:
             {"name": f"focus-rs kci_test, |z|=6, n={n}", "kind": "focus_single", "n": n, "width": "empirical",
              "vs": f"causal-learn KCI_CInd, |z|=6, n={n}"}
         )
+    # Both cores: focus-rs splits one test into independent blocks, causal-learn's BLAS threads.
+    n = max(config.single_sizes)
+    cases.append({"name": f"causal-learn KCI_CInd, |z|=6, n={n}, 2 BLAS thr", "kind": "causallearn", "n": n,
+                  "threads": 2})
+    cases.append(
+        {"name": f"focus-rs kci_test, |z|=6, n={n}, n_jobs=2", "kind": "focus_single", "n": n, "width": "empirical",
+         "threads": 2, "vs": f"causal-learn KCI_CInd, |z|=6, n={n}"}
+    )
     for n in config.sweep_sizes:
         cases.append(
             {"name": f"focus-rs 7x6 sweep, empirical, n={n}", "kind": "focus_sweep", "n": n, "width": "empirical",

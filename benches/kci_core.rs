@@ -69,15 +69,28 @@ fn benches(c: &mut Criterion) {
     g.sample_size(10)
         .measurement_time(Duration::from_secs(5))
         .warm_up_time(Duration::from_millis(500));
+    // One test's independent blocks are rayon tasks: timed on a 1-thread and a 2-thread pool.
+    let pools: Vec<(usize, rayon::ThreadPool)> = [1usize, 2]
+        .into_iter()
+        .map(|t| (t, focus_rs::batch::worker_pool(t).unwrap()))
+        .collect();
     for &n in &[500usize, 1000, 2000] {
         let z = uniform(n, 6, 2);
         let x = Mat::from_fn(n, 1, |r, _| (z[(r, 0)] + z[(r, 1)]).sin());
         let y = Mat::from_fn(n, 1, |r, _| (z[(r, 2)] - z[(r, 0)]).cos());
-        g.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
-            b.iter(|| {
-                black_box(kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &reference()).unwrap())
-            })
-        });
+        for (threads, pool) in &pools {
+            let id = BenchmarkId::new(format!("threads{threads}"), n);
+            g.bench_with_input(id, &n, |b, _| {
+                b.iter(|| {
+                    pool.install(|| {
+                        black_box(
+                            kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &reference())
+                                .unwrap(),
+                        )
+                    })
+                })
+            });
+        }
     }
     g.finish();
 

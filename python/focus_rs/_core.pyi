@@ -26,8 +26,9 @@ def kci_test(
     null_samples: int,
     seed: int,
     exact_reference: bool,
+    n_jobs: int | None = None,
 ) -> tuple[float, float]:
-    """(pvalue, statistic) of one KCI test."""
+    """(pvalue, statistic) of one KCI test on `n_jobs` threads (None: all cores)."""
 
 def fisher_z_test(
     x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], z: npt.NDArray[np.float64] | None

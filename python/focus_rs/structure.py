@@ -79,6 +79,7 @@ def kci_test(
     null_samples: int = 5000,
     seed: int = 0,
     exact_reference: bool = False,
+    n_jobs: int | None = None,
 ) -> KCIResult:
     """Kernel (conditional) independence test of x and y given z.
 
@@ -97,6 +98,9 @@ def kci_test(
         seed: seed of the spectral draws and of any subsample (median rule).
         exact_reference: reproduce causal-learn's eigen-truncated Gamma moments exactly instead
             of the fast untruncated trace identities (which move p by about 1e-5).
+        n_jobs: threads for the test's independent blocks (the z and x factorisations, column
+            blocks of the solves, row blocks of R K R; None or -1: all cores). The blocks are
+            fixed, so the result is bit-identical for any n_jobs.
 
     With `kernel_width="empirical", null="gamma"` this reproduces causal-learn 0.1.4.8's
     `KCI_CInd().compute_pvalue(x, y, z)` (`KCI_UInd` when z is None), except that p comes from
@@ -113,8 +117,9 @@ def kci_test(
     seed_value = check.seed(seed)
     if not isinstance(exact_reference, bool):
         raise TypeError(f"exact_reference must be a bool, got {type(exact_reference).__name__}")
+    jobs = check.n_jobs(n_jobs)
     pvalue, statistic = _core.kci_test(
-        x_matrix, y_matrix, z_matrix, width, null_name, epsilon_value, draws, seed_value, exact_reference
+        x_matrix, y_matrix, z_matrix, width, null_name, epsilon_value, draws, seed_value, exact_reference, jobs
     )
     return KCIResult(
         pvalue=float(pvalue), statistic=float(statistic), null=null_name, kernel_width=width, n_samples=n_rows

@@ -1,6 +1,9 @@
 //! The FOCUS sweep: every (input i at t, state j at t+1) test over one data matrix in one call.
 //!
-//! Parallelism: rayon across tests on a local pool of `n_jobs` threads, faer sequential inside.
+//! Parallelism: rayon across tests on a local pool of `n_jobs` threads, and across the fixed
+//! blocks of one test's products (the z and x factorisations, column blocks of the solves, row
+//! blocks of R K R: nested rayon tasks on the same pool, so idle threads help the last rows);
+//! faer sequential inside every task.
 //! Every test's seed is derived from (seed, repeat, i, j) and results are collected by index,
 //! so the output is bit-identical for any thread count.
 //!
@@ -167,6 +170,30 @@ pub(crate) fn derive_seed(seed: u64, a: u64, b: u64, c: u64) -> u64 {
     x
 }
 
+/// Worker threads for `n_jobs`: None = all available cores.
+pub fn resolve_workers(n_jobs: Option<usize>) -> usize {
+    n_jobs.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|v| v.get())
+            .unwrap_or(1)
+    })
+}
+
+/// A local rayon pool of `workers` threads (results never depend on the count).
+pub fn worker_pool(workers: usize) -> Result<rayon::ThreadPool> {
+    if workers == 0 {
+        return Err(FocusError::InvalidOption(
+            "n_jobs must be >= 1 (or None for all cores)".into(),
+        ));
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(workers)
+        .build()
+        .map_err(|e| {
+            FocusError::Numerical(format!("could not start {workers} worker threads: {e}"))
+        })
+}
+
 /// Runs the sweep. `cancel` is polled between tests (set it from a signal handler: the call
 /// then returns Interrupted); `progress(done, total)` is called after every test from worker
 /// threads, total = n_inputs * n_outputs * runs.
@@ -227,11 +254,7 @@ pub fn discover(
         Target::Next => next_states[(r, c)],
         Target::Delta => next_states[(r, c)] - states[(r, c)],
     });
-    let workers = opts.n_jobs.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|v| v.get())
-            .unwrap_or(1)
-    });
+    let workers = resolve_workers(opts.n_jobs);
     let (runs, m) = if n > opts.max_samples {
         (opts.repeats, opts.max_samples)
     } else {
@@ -246,12 +269,7 @@ pub fn discover(
         m,
         matrices_per_worker(&opts.test) * workers.min(n_x * n_s) + cached,
     )?;
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(workers)
-        .build()
-        .map_err(|e| {
-            FocusError::Numerical(format!("could not start {workers} worker threads: {e}"))
-        })?;
+    let pool = worker_pool(workers)?;
     let total = n_x * n_s * runs;
     let done = AtomicUsize::new(0);
     let mut repeat_p = Vec::with_capacity(runs);
@@ -643,12 +661,14 @@ fn temporal_row(
         width,
         ctx.run_seed,
     );
-    let mut kz = kernel::gaussian_kernel(zs.as_ref(), tz);
-    kernel::center_in_place(&mut kz);
-    let r = kci::regression_operator(kz, k.epsilon)?;
-    let mut kx = kernel::gaussian_kernel(xaug.as_ref(), tx);
-    kernel::center_in_place(&mut kx);
-    let a = r.sandwich(kx, k.exact_reference);
+    let (r, a) = kci::regression_and_a(
+        zs.as_ref(),
+        xaug.as_ref(),
+        tz,
+        tx,
+        k.epsilon,
+        k.exact_reference,
+    )?;
     let theta_here = kernel::empirical_theta_kci(n, zs.ncols());
     for j in 0..n_s {
         ctx.check_cancel()?;

@@ -447,17 +447,59 @@ pub(crate) fn conditional_zscored(
     if let WidthRule::Gp(g) = opts.width.resolved() {
         return gp_conditional(xaug.as_ref(), ys, zs, tx, ty, &g, opts);
     }
-    let mut kz = gaussian_kernel(zs, tz);
-    center_in_place(&mut kz);
-    let r = regression_operator(kz, opts.epsilon)?;
-    let mut kx = gaussian_kernel(xaug.as_ref(), tx);
-    center_in_place(&mut kx);
-    let a = r.sandwich(kx, opts.exact_reference);
-    // The exact path keeps the full target kernel: parity with the reference to round-off.
-    let ky = centered_target_kernel(ys, ty, !opts.exact_reference);
+    let (ra, ky) = rayon::join(
+        || {
+            regression_and_a(
+                zs,
+                xaug.as_ref(),
+                tz,
+                tx,
+                opts.epsilon,
+                opts.exact_reference,
+            )
+        },
+        // The exact path keeps the full target kernel: parity with the reference to round-off.
+        || centered_target_kernel(ys, ty, !opts.exact_reference),
+    );
+    let (r, a) = ra?;
     let b = regressed(&r, &ky, opts.exact_reference);
     drop(r);
     conditional_from_ab(&a, &b, opts, opts.seed)
+}
+
+/// R = eps (K~z + eps I)^-1 and A = R K~x R under fixed kernel precisions. The z side (kernel,
+/// centring, factor) and the x side (kernel, centring, jittered factor) are independent rayon
+/// tasks; sequential inside, so the values do not depend on the thread count.
+pub(crate) fn regression_and_a(
+    zs: MatRef<'_, f64>,
+    xaug: MatRef<'_, f64>,
+    tz: f64,
+    tx: f64,
+    eps: f64,
+    exact: bool,
+) -> Result<(RegressionOperator, Mat<f64>)> {
+    let (r, kx) = rayon::join(
+        || {
+            let mut kz = gaussian_kernel(zs, tz);
+            center_in_place(&mut kz);
+            regression_operator(kz, eps)
+        },
+        || {
+            let mut kx = gaussian_kernel(xaug, tx);
+            center_in_place(&mut kx);
+            if exact {
+                Err(kx)
+            } else {
+                linalg::jittered_factor(kx)
+            }
+        },
+    );
+    let r = r?;
+    let a = match kx {
+        Ok(c) => r.sandwich_from_factor(c),
+        Err(kx) => r.explicit_sandwich(kx),
+    };
+    Ok((r, a))
 }
 
 /// Largest number of GP targets. The reference uses min(400, n/4); the fit's cost grows
@@ -599,8 +641,16 @@ pub(crate) fn gp_regressed(
             RegressionOperator::new(kz, eps, WHAT)?.apply(q.as_ref()),
         )),
         CenteredKernel::Full(k) => {
-            let r = RegressionOperator::new(kz, eps, WHAT)?;
-            Ok(Regressed::Full(r.sandwich(k, false)))
+            // The z factor and K's jittered factor are independent rayon tasks.
+            let (r, c) = rayon::join(
+                || RegressionOperator::new(kz, eps, WHAT),
+                || linalg::jittered_factor(k),
+            );
+            let r = r?;
+            Ok(Regressed::Full(match c {
+                Ok(c) => r.sandwich_from_factor(c),
+                Err(k) => r.explicit_sandwich(k),
+            }))
         }
     }
 }

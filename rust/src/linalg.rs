@@ -1,10 +1,12 @@
-//! Dense linear-algebra helpers on faer, always sequential (`Par::Seq`): the batch engine
-//! parallelises across tests with rayon, and sequential kernels keep results bit-identical
-//! for any thread count.
+//! Dense linear-algebra helpers on faer, always sequential (`Par::Seq`). Parallelism is rayon
+//! tasks over fixed pieces of work: the batch engine's tests, and inside one test the fixed
+//! column and row blocks of R K R (`PARALLEL_BLOCK`). The pieces never depend on the thread
+//! count and each runs sequential faer, so results are bit-identical for any thread count.
 use crate::error::{FocusError, Result};
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Mat, MatMut, MatRef, Par};
+use rayon::prelude::*;
 
 /// Clears the upper halves of the vector registers (`vzeroupper`) when the CPU has AVX.
 ///
@@ -91,9 +93,6 @@ pub struct RegressionOperator {
     full: std::cell::OnceCell<Mat<f64>>,
 }
 
-/// Column-block width of the triangular solve whose right-hand side is lower triangular.
-const TRIANGULAR_RHS_BLOCK: usize = 256;
-
 impl RegressionOperator {
     /// Factors `k + eps I` (`k` consumed; only its lower triangle is read). `what` names the
     /// matrix in the error.
@@ -140,62 +139,131 @@ impl RegressionOperator {
 
     /// R K R for a symmetric positive semi-definite K (consumed).
     ///
-    /// With C the Cholesky factor of K + delta I (delta = 1e-12 tr K: K~ is singular after
-    /// centring, and the jitter moves R K R by at most delta, about 1e-12 relative),
-    /// E = eps L^-T (L^-1 C) and R K R = E E^T; L^-1 C is lower triangular, so its solve skips
-    /// the zero blocks. `exact` (or a failed factorisation) takes the explicit route R (K R),
-    /// round-off identical to the reference's algebra.
-    pub fn sandwich(&self, mut k: Mat<f64>, exact: bool) -> Mat<f64> {
+    /// With C = [`jittered_factor`] of K, E = eps L^-T (L^-1 C) and R K R = E E^T; L^-1 C is
+    /// lower triangular, so its solve skips the zero blocks. `exact` (or a failed
+    /// factorisation) takes the explicit route R (K R), round-off identical to the reference's
+    /// algebra.
+    pub fn sandwich(&self, k: Mat<f64>, exact: bool) -> Mat<f64> {
+        if exact {
+            return self.explicit_sandwich(k);
+        }
+        match jittered_factor(k) {
+            Ok(c) => self.sandwich_from_factor(c),
+            Err(k) => self.explicit_sandwich(k),
+        }
+    }
+
+    /// R K R from C = [`jittered_factor`] of K (consumed): E = L^-T (L^-1 C) in place, then
+    /// eps^2 E E^T.
+    pub fn sandwich_from_factor(&self, mut c: Mat<f64>) -> Mat<f64> {
+        self.solve_factor_in_place(c.as_mut());
+        lower_gram_in_blocks(c.as_ref(), self.eps * self.eps)
+    }
+
+    /// R K R by the explicit R: R (K R), as the reference computes it.
+    pub fn explicit_sandwich(&self, k: Mat<f64>) -> Mat<f64> {
+        sandwich(self.full().as_ref(), k.as_ref())
+    }
+
+    /// E = L^-T (L^-1 C) in place, C lower triangular. Column blocks are independent, so they
+    /// are rayon tasks (faer sequential in each; the blocks do not depend on the thread count,
+    /// so neither do the values). Columns j0.. of C are zero above row j0: the first solve of a
+    /// block only runs on the trailing rows.
+    fn solve_factor_in_place(&self, c: MatMut<'_, f64>) {
         use faer::linalg::triangular_solve::{
             solve_lower_triangular_in_place, solve_upper_triangular_in_place,
         };
-        let n = k.nrows();
-        if exact {
-            return sandwich(self.full().as_ref(), k.as_ref());
-        }
-        let diagonal: Vec<f64> = (0..n).map(|t| k[(t, t)]).collect();
-        let delta = 1e-12 * diagonal.iter().sum::<f64>().max(f64::MIN_POSITIVE);
-        for t in 0..n {
-            k[(t, t)] += delta;
-        }
-        if cholesky_in_place(&mut k, "K + delta I").is_err() {
-            // The factorisation wrote only the lower triangle: K comes back from the upper one.
-            for j in 0..n {
-                k[(j, j)] = diagonal[j];
-                for i in (j + 1)..n {
-                    k[(i, j)] = k[(j, i)];
-                }
+        let n = c.nrows();
+        let l = self.chol.as_ref();
+        column_blocks_mut(c, PARALLEL_BLOCK)
+            .into_par_iter()
+            .for_each(|(j0, mut block)| {
+                let w = block.ncols();
+                solve_lower_triangular_in_place(
+                    l.submatrix(j0, j0, n - j0, n - j0),
+                    block.as_mut().submatrix_mut(j0, 0, n - j0, w),
+                    Par::Seq,
+                );
+                solve_upper_triangular_in_place(l.transpose(), block, Par::Seq);
+            });
+    }
+}
+
+/// The lower Cholesky factor C of K + delta I with the upper triangle cleared (K consumed),
+/// delta = 1e-12 tr K: a centred kernel is singular, and the jitter moves R K R by at most
+/// delta, about 1e-12 relative. When the factorisation fails, K comes back unchanged.
+pub fn jittered_factor(mut k: Mat<f64>) -> std::result::Result<Mat<f64>, Mat<f64>> {
+    let n = k.nrows();
+    let diagonal: Vec<f64> = (0..n).map(|t| k[(t, t)]).collect();
+    let delta = 1e-12 * diagonal.iter().sum::<f64>().max(f64::MIN_POSITIVE);
+    for t in 0..n {
+        k[(t, t)] += delta;
+    }
+    if cholesky_in_place(&mut k, "K + delta I").is_err() {
+        // The factorisation wrote only the lower triangle: K comes back from the upper one.
+        for j in 0..n {
+            k[(j, j)] = diagonal[j];
+            for i in (j + 1)..n {
+                k[(i, j)] = k[(j, i)];
             }
-            return sandwich(self.full().as_ref(), k.as_ref());
         }
-        // C is K's lower triangle now; clear the upper one (still K) so that C is the whole
-        // matrix, then E = eps L^-T (L^-1 C) in place.
-        for j in 1..n {
-            k.col_as_slice_mut(j)[..j].iter_mut().for_each(|v| *v = 0.0);
+        return Err(k);
+    }
+    for j in 1..n {
+        k.col_as_slice_mut(j)[..j].iter_mut().for_each(|v| *v = 0.0);
+    }
+    Ok(k)
+}
+
+/// Width of the row and column blocks that one test's large products are split into (rayon
+/// tasks; fixed, so results do not depend on the thread count).
+const PARALLEL_BLOCK: usize = 256;
+
+/// (first column, view) of consecutive column blocks of `m`, `width` wide (the last narrower).
+fn column_blocks_mut(m: MatMut<'_, f64>, width: usize) -> Vec<(usize, MatMut<'_, f64>)> {
+    let mut blocks = Vec::with_capacity(m.ncols().div_ceil(width.max(1)));
+    let mut rest = m;
+    let mut j0 = 0;
+    while rest.ncols() > 0 {
+        let w = width.min(rest.ncols());
+        let (head, tail) = rest.split_at_col_mut(w);
+        blocks.push((j0, head));
+        j0 += w;
+        rest = tail;
+    }
+    blocks
+}
+
+/// `scale * E E^T` (symmetric, n x n). Row blocks I of the lower part, E_I E_{0..end(I)}^T, are
+/// independent rayon tasks (sequential faer each); the upper triangle is mirrored at the end.
+pub fn lower_gram_in_blocks(e: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
+    let n = e.nrows();
+    let mut out = Mat::<f64>::zeros(n, n);
+    {
+        let mut blocks = Vec::with_capacity(n.div_ceil(PARALLEL_BLOCK));
+        let mut rest = out.as_mut();
+        let mut i0 = 0;
+        while rest.nrows() > 0 {
+            let h = PARALLEL_BLOCK.min(rest.nrows());
+            let (head, tail) = rest.split_at_row_mut(h);
+            blocks.push((i0, head));
+            i0 += h;
+            rest = tail;
         }
-        let mut j0 = 0;
-        while j0 < n {
-            // Columns j0..j1 of C are zero above row j0: only the trailing block is solved.
-            let j1 = (j0 + TRIANGULAR_RHS_BLOCK).min(n);
-            solve_lower_triangular_in_place(
-                self.chol.as_ref().submatrix(j0, j0, n - j0, n - j0),
-                k.as_mut().submatrix_mut(j0, j0, n - j0, j1 - j0),
+        blocks.into_par_iter().for_each(|(i0, block)| {
+            let i1 = i0 + block.nrows();
+            faer::linalg::matmul::matmul(
+                block.submatrix_mut(0, 0, i1 - i0, i1),
+                Accum::Replace,
+                e.subrows(i0, i1 - i0),
+                e.subrows(0, i1).transpose(),
+                scale,
                 Par::Seq,
             );
-            j0 = j1;
-        }
-        solve_upper_triangular_in_place(self.chol.as_ref().transpose(), k.as_mut(), Par::Seq);
-        let mut a = Mat::<f64>::zeros(n, n);
-        product(
-            a.as_mut(),
-            BlockStructure::TriangularLower,
-            (k.as_ref(), BlockStructure::Rectangular),
-            (k.as_ref().transpose(), BlockStructure::Rectangular),
-            self.eps * self.eps,
-        );
-        mirror_lower(&mut a);
-        a
+        });
     }
+    mirror_lower(&mut out);
+    out
 }
 
 fn scale_in_place(m: &mut Mat<f64>, s: f64) {
@@ -432,7 +500,7 @@ mod tests {
     /// partial block are exercised.
     #[test]
     fn blocked_sandwich_matches_the_explicit_route_past_one_block() {
-        for n in [TRIANGULAR_RHS_BLOCK + 1, 2 * TRIANGULAR_RHS_BLOCK + 37] {
+        for n in [PARALLEL_BLOCK + 1, 2 * PARALLEL_BLOCK + 37] {
             let x = Mat::from_fn(n, 2, |i, c| ((i * (c + 3)) as f64 * 0.173).sin());
             let mut kz = crate::kernel::gaussian_kernel(x.as_ref(), 1.0);
             crate::kernel::center_in_place(&mut kz);

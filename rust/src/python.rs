@@ -321,7 +321,7 @@ fn parse_core_option<T: std::str::FromStr<Err = CoreError>>(
 
 /// One KCI test; returns (pvalue, statistic).
 #[pyfunction]
-#[pyo3(signature = (x, y, z, kernel_width, null, epsilon, null_samples, seed, exact_reference))]
+#[pyo3(signature = (x, y, z, kernel_width, null, epsilon, null_samples, seed, exact_reference, n_jobs=None))]
 #[allow(clippy::too_many_arguments)]
 fn kci_test(
     py: Python<'_>,
@@ -334,6 +334,7 @@ fn kci_test(
     null_samples: usize,
     seed: u64,
     exact_reference: bool,
+    n_jobs: Option<usize>,
 ) -> PyResult<(f64, f64)> {
     let options = KciOptions {
         width: parse_width(py, kernel_width, seed)?,
@@ -344,12 +345,16 @@ fn kci_test(
     };
     let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
     let result = run_guarded(py, 1, None, move |control| {
-        let result = crate::kci_test(
-            x.as_ref(),
-            y.as_ref(),
-            z.as_ref().map(|z| z.as_ref()),
-            &options,
-        )?;
+        // One test's independent blocks are rayon tasks on this pool.
+        let pool = crate::batch::worker_pool(crate::batch::resolve_workers(n_jobs))?;
+        let result = pool.install(|| {
+            crate::kci_test(
+                x.as_ref(),
+                y.as_ref(),
+                z.as_ref().map(|z| z.as_ref()),
+                &options,
+            )
+        })?;
         control.report(1, 1);
         Ok(result)
     })?;

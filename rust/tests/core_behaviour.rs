@@ -225,6 +225,35 @@ fn thread_count_gives_bit_identical_results() {
     }
 }
 
+/// n = 600 spans three blocks of a test's parallel products (column blocks of the solves, row
+/// blocks of R K R): one test and a sweep must not depend on the pool size either.
+#[test]
+fn tests_past_one_parallel_block_are_thread_count_independent() {
+    let (s, a, next, _) = toy(600, 5);
+    let (x, z) = input_and_rest(&s, &a, 1);
+    let y = Mat::from_fn(600, 1, |r, _| next[(r, 2)]);
+    let on = |threads: usize| {
+        focus_rs::batch::worker_pool(threads).unwrap().install(|| {
+            kci_test(
+                x.as_ref(),
+                y.as_ref(),
+                Some(z.as_ref()),
+                &reference(NullDistribution::Gamma),
+            )
+            .unwrap()
+        })
+    };
+    let (one, two) = (on(1), on(2));
+    assert_eq!(one.pvalue.to_bits(), two.pvalue.to_bits());
+    assert_eq!(one.statistic.to_bits(), two.statistic.to_bits());
+    let o = DiscoverOptions {
+        test: CiTest::Kci(reference(NullDistribution::Gamma)),
+        threshold: ThresholdRule::Alpha(0.01),
+        ..DiscoverOptions::default()
+    };
+    assert_eq!(run(1, &o, 600), run(2, &o, 600));
+}
+
 /// The temporal sweep of (s, a) -> next at alpha 0.01 on 2 threads, with every cell checked
 /// against the single conditional test of x_i on next_j given the other inputs.
 fn sweep_matches_single_tests(

@@ -179,6 +179,19 @@ def test_n_jobs_1_and_2_are_bit_identical(system, options):
     np.testing.assert_array_equal(one.mask, two.mask)
 
 
+@pytest.mark.parametrize("kernel_width", ["empirical", "gp"])
+def test_one_kci_test_is_bit_identical_for_n_jobs_1_and_2(kernel_width):
+    # n = 600: three column / row blocks of the parallel products (block width 256).
+    rng = np.random.default_rng(5)
+    z = rng.normal(size=(600, 3))
+    x = np.sin(z[:, 0] + z[:, 1]) + 0.3 * rng.normal(size=600)
+    y = np.cos(z[:, 1] - z[:, 2]) + 0.3 * rng.normal(size=600)
+    one = kci_test(x, y, z, kernel_width=kernel_width, n_jobs=1)
+    two = kci_test(x, y, z, kernel_width=kernel_width, n_jobs=2)
+    assert (one.pvalue, one.statistic) == (two.pvalue, two.statistic)
+    assert 0.0 < one.pvalue <= 1.0
+
+
 def test_progress_callback_reaches_the_total(system):
     calls = []
     discover_structure(

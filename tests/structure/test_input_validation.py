@@ -166,6 +166,8 @@ def test_invalid_discover_options_are_rejected_by_name(data, option, value, erro
         ("null_samples", 0, InvalidOptionError),
         ("seed", 2**64, InvalidOptionError),
         ("kernel_width", True, TypeError),
+        ("n_jobs", 0, InvalidOptionError),
+        ("n_jobs", 1.5, TypeError),
     ],
 )
 def test_invalid_kci_options_are_rejected_by_name(option, value, error):

@@ -234,8 +234,9 @@ fn column_blocks_mut(m: MatMut<'_, f64>, width: usize) -> Vec<(usize, MatMut<'_,
     blocks
 }
 
-/// `scale * E E^T` (symmetric, n x n). Row blocks I of the lower part, E_I E_{0..end(I)}^T, are
-/// independent rayon tasks (sequential faer each); the upper triangle is mirrored at the end.
+/// `scale * E E^T` (symmetric, n x n). Row blocks I of the lower part (E_I E_{0..start(I)}^T and
+/// the lower triangle of E_I E_I^T) are independent rayon tasks (sequential faer each); the
+/// upper triangle is mirrored at the end.
 pub fn lower_gram_in_blocks(e: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
     let n = e.nrows();
     let mut out = Mat::<f64>::zeros(n, n);
@@ -251,14 +252,23 @@ pub fn lower_gram_in_blocks(e: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
             rest = tail;
         }
         blocks.into_par_iter().for_each(|(i0, block)| {
-            let i1 = i0 + block.nrows();
+            let h = block.nrows();
+            let rows = e.subrows(i0, h);
+            let (left, diagonal) = block.split_at_col_mut(i0);
             faer::linalg::matmul::matmul(
-                block.submatrix_mut(0, 0, i1 - i0, i1),
+                left,
                 Accum::Replace,
-                e.subrows(i0, i1 - i0),
-                e.subrows(0, i1).transpose(),
+                rows,
+                e.subrows(0, i0).transpose(),
                 scale,
                 Par::Seq,
+            );
+            product(
+                diagonal.submatrix_mut(0, 0, h, h),
+                BlockStructure::TriangularLower,
+                (rows, BlockStructure::Rectangular),
+                (rows.transpose(), BlockStructure::Rectangular),
+                scale,
             );
         });
     }

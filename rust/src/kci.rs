@@ -495,10 +495,7 @@ pub(crate) fn regression_and_a(
         },
     );
     let r = r?;
-    let a = match kx {
-        Ok(c) => r.sandwich_from_factor(c),
-        Err(kx) => r.explicit_sandwich(kx),
-    };
+    let a = r.sandwich_from_factor(kx);
     Ok((r, a))
 }
 
@@ -646,11 +643,7 @@ pub(crate) fn gp_regressed(
                 || RegressionOperator::new(kz, eps, WHAT),
                 || linalg::jittered_factor(k),
             );
-            let r = r?;
-            Ok(Regressed::Full(match c {
-                Ok(c) => r.sandwich_from_factor(c),
-                Err(k) => r.explicit_sandwich(k),
-            }))
+            Ok(Regressed::Full(r?.sandwich_from_factor(c)))
         }
     }
 }

@@ -147,17 +147,22 @@ impl RegressionOperator {
         if exact {
             return self.explicit_sandwich(k);
         }
-        match jittered_factor(k) {
-            Ok(c) => self.sandwich_from_factor(c),
-            Err(k) => self.explicit_sandwich(k),
-        }
+        self.sandwich_from_factor(jittered_factor(k))
     }
 
-    /// R K R from C = [`jittered_factor`] of K (consumed): E = L^-T (L^-1 C) in place, then
-    /// eps^2 E E^T.
-    pub fn sandwich_from_factor(&self, mut c: Mat<f64>) -> Mat<f64> {
-        self.solve_factor_in_place(c.as_mut());
-        lower_gram_in_blocks(c.as_ref(), self.eps * self.eps)
+    /// R K R from the outcome of [`jittered_factor`] (consumed): from C, E = L^-T (L^-1 C) in
+    /// place, then eps^2 E E^T; from K (the factorisation failed), the explicit route.
+    pub fn sandwich_from_factor(
+        &self,
+        factored: std::result::Result<Mat<f64>, Mat<f64>>,
+    ) -> Mat<f64> {
+        match factored {
+            Ok(mut c) => {
+                self.solve_factor_in_place(c.as_mut());
+                lower_gram_in_blocks(c.as_ref(), self.eps * self.eps)
+            }
+            Err(k) => self.explicit_sandwich(k),
+        }
     }
 
     /// R K R by the explicit R: R (K R), as the reference computes it.
@@ -240,18 +245,11 @@ fn column_blocks_mut(m: MatMut<'_, f64>, width: usize) -> Vec<(usize, MatMut<'_,
 pub fn lower_gram_in_blocks(e: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
     let n = e.nrows();
     let mut out = Mat::<f64>::zeros(n, n);
-    {
-        let mut blocks = Vec::with_capacity(n.div_ceil(PARALLEL_BLOCK));
-        let mut rest = out.as_mut();
-        let mut i0 = 0;
-        while rest.nrows() > 0 {
-            let h = PARALLEL_BLOCK.min(rest.nrows());
-            let (head, tail) = rest.split_at_row_mut(h);
-            blocks.push((i0, head));
-            i0 += h;
-            rest = tail;
-        }
-        blocks.into_par_iter().for_each(|(i0, block)| {
+    // Column blocks of the transposed view are the row blocks of `out`.
+    column_blocks_mut(out.as_mut().transpose_mut(), PARALLEL_BLOCK)
+        .into_par_iter()
+        .for_each(|(i0, block_t)| {
+            let block = block_t.transpose_mut();
             let h = block.nrows();
             let rows = e.subrows(i0, h);
             let (left, diagonal) = block.split_at_col_mut(i0);
@@ -271,7 +269,6 @@ pub fn lower_gram_in_blocks(e: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
                 scale,
             );
         });
-    }
     mirror_lower(&mut out);
     out
 }

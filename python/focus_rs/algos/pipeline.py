@@ -49,7 +49,8 @@ CHECKPOINT_KEYS = ("format", "config", "epoch", "agent", "trainer", "metrics", "
 # Rollout horizon H and penalty lambda per (env, dataset kind); the env entry is the fallback for
 # other kinds. H = 5, lambda = 1 are MOPO's common values, not yet tuned here: on car random
 # (20k transitions, true mask) they gave a near-expert FOCUS policy (+116 against expert +119)
-# after 2000 SAC steps; no sweep over H and lambda has been run yet for any dataset.
+# after 2000 SAC steps. No sweep over H and lambda has been run for any dataset; a one-seed
+# lambda pilot on car random (0.5 / 1 / 2.5, README) is not enough to move these.
 DATASET_DEFAULTS: dict[tuple[str, str | None], dict[str, float]] = {
     ("focus_rs/CarDriving-v0", None): {"rollout_horizon": 5, "penalty_coef": 1.0},
     ("InvertedPendulum-v5", None): {"rollout_horizon": 5, "penalty_coef": 1.0},

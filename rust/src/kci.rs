@@ -40,7 +40,8 @@ pub enum WidthRule {
 /// nonlinear in a correlated z): the reference `Empirical` widths reject far too often as |z|
 /// grows (0.28 at n = 500, 0.53 at n = 2000 with |z| = 6), `Gp` stays near alpha (README,
 /// "Calibration"), and recovers more of the Toy Car graph (0.98 against 0.93 at n = 800).
-/// It costs 10 to 50x the reference's time (49 hyperparameter fits per 7 x 6 sweep).
+/// It costs 2 to 40x the reference's time per test (20-40x at n = 500, 2-4x at n = 2000; 49
+/// hyperparameter fits per 7 x 6 sweep).
 /// Without z (unconditional test) it is the reference HSIC.
 pub fn auto_width_rule() -> WidthRule {
     WidthRule::Gp(GpOptions::default())
@@ -542,10 +543,7 @@ pub fn gp_targets(data: MatRef<'_, f64>, theta: f64) -> Result<Mat<f64>> {
         }
     }
     let mut t = linalg::matmul(g.as_ref(), sel.as_ref());
-    let s = 2.0 * (n as f64).sqrt() / w0.sqrt();
-    for c in 0..t.ncols() {
-        t.col_as_slice_mut(c).iter_mut().for_each(|v| *v *= s);
-    }
+    linalg::scale_in_place(&mut t, 2.0 * (n as f64).sqrt() / w0.sqrt());
     Ok(t)
 }
 

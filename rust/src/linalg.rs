@@ -273,7 +273,8 @@ pub fn lower_gram_in_blocks(e: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
     out
 }
 
-fn scale_in_place(m: &mut Mat<f64>, s: f64) {
+/// `m *= s`, column by column.
+pub(crate) fn scale_in_place(m: &mut Mat<f64>, s: f64) {
     for c in 0..m.ncols() {
         m.col_as_slice_mut(c).iter_mut().for_each(|v| *v *= s);
     }

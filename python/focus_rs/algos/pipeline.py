@@ -134,7 +134,8 @@ def preset_values(preset: str) -> dict[str, Any]:
     if preset == "paper":
         # The defaults are the paper / MOPO budget: 7x200x4 ensembles, 1000 epochs x 1000 steps.
         # Structure: 2000 rows for both presets. Measured on car random with the calibrated (gp)
-        # test: accuracy 0.981 at 1000 rows, 0.995 at 2000 (5 seeds), sweep 33 s -> 48 s on 2 cores.
+        # test: accuracy 0.981 at 1000 rows, 0.995 at 2000 (5 seeds); the 2000-row car sweep takes
+        # about 12 s on 2 cores (the demo's structure step).
         return {"preset": "paper", "structure": {"max_samples": 2000}}
     if preset == "cpu":
         return {

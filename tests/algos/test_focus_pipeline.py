@@ -132,6 +132,45 @@ def test_corrupted_checkpoint_error_in_process(car_random, tmp_path):
         run_pipeline(config, dataset_obj=car_random.select(np.arange(500)), resume=True)
 
 
+def test_reused_world_model_gives_the_run_that_fitting_gives(car_random, tmp_path):
+    from focus_rs.algos.pipeline import run_pipeline
+
+    data = car_random.select(np.arange(800))
+    small = {"algo": "mopo", "seed": 3, "progress": False,
+             "world_model": {"per_output_hidden_dim": 8, "hidden_dims": [16, 16, 16, 16], "max_epochs": 2},
+             "mopo": {"epochs": 2, "steps_per_epoch": 60, "rollout_freq": 30, "rollout_batch_size": 100, "eval_episodes": 2},
+             "sac": {"hidden_sizes": [16, 16]}}
+    fitted = run_pipeline(build_config("cpu", {**small, "out": str(tmp_path / "fitted")}), dataset_obj=data)
+    reused = run_pipeline(build_config("cpu", {**small, "out": str(tmp_path / "reused"), "world_model_from": str(tmp_path / "fitted")}),
+                          dataset_obj=data)
+    # Same seed, same model: the policy-learning stage is the same run, epoch by epoch.
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    assert strip(reused.metrics) == strip(fitted.metrics)
+    assert json.loads((tmp_path / "reused" / "fit_report.json").read_text())["reused_from"].endswith("world_model")
+    assert (tmp_path / "reused" / "world_model" / "weights.pt").is_file()
+
+    source = str(tmp_path / "fitted")
+    with pytest.raises(ValueError, match="model seed"):
+        run_pipeline(build_config("cpu", {**small, "seed": 4, "world_model_from": source}), dataset_obj=data)
+    with pytest.raises(ValueError, match="max_epochs = 2 \\(this run: 3\\)"):
+        run_pipeline(build_config("cpu", {**small, "world_model": {**small["world_model"], "max_epochs": 3}, "world_model_from": source}),
+                     dataset_obj=data)
+    one_edge_off = np.ones((car_random.observations.shape[1] + car_random.actions.shape[1], car_random.observations.shape[1]), dtype=int)
+    one_edge_off[0, 1] = 0
+    with pytest.raises(ValueError, match="another mask \\(1 of"):
+        run_pipeline(build_config("cpu", {**small, "structure": {"mask": one_edge_off.tolist()}, "world_model_from": source}),
+                     dataset_obj=data)
+    with pytest.raises(FileNotFoundError, match="model.json"):
+        run_pipeline(build_config("cpu", {**small, "world_model_from": str(tmp_path / "nowhere")}), dataset_obj=data)
+
+    # The command line's flag sets the same field.
+    from focus_rs.cli import build_parser
+    from focus_rs.commands.train import config_from_args
+
+    args = build_parser().parse_args(["train", "--out", str(tmp_path / "x"), "--world-model-from", source])
+    assert config_from_args(args).world_model_from == source
+
+
 def test_config_presets_and_errors(tmp_path):
     cpu = build_config("cpu")
     paper = build_config("paper")

@@ -90,6 +90,12 @@ class TrainConfig:
             in a thread-dependent order) and 2-core machines are not oversubscribed.
         world_model_architecture: "per_output" (the causal architecture; MOPO uses the
             all-ones mask) or "shared" (the classic single network; MOPO only).
+        world_model_from: a trained world model to use instead of fitting one: a run directory
+            (its ``world_model/``) or a directory saved by `EnsembleDynamics.save`. Its settings
+            must equal ``world_model``, its mask this run's mask, and it must have been trained
+            with this run's seed, so the run is the one that fitting afresh would give (the fit is
+            deterministic); a sweep over MOPO settings (H, lambda) then shares one model per seed.
+            None = fit the model (stage 2a).
         progress: show progress bars.
         structure: stage 1 settings.
         world_model: the ensemble's settings.
@@ -105,6 +111,7 @@ class TrainConfig:
     device: str = "cpu"
     torch_threads: int = 1
     world_model_architecture: Literal["per_output", "shared"] = "per_output"
+    world_model_from: str | None = None
     progress: bool = True
     structure: StructureSettings = field(default_factory=StructureSettings)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
@@ -323,6 +330,32 @@ def discover_mask(arrays: dict[str, np.ndarray], settings: StructureSettings, se
         **kwargs,
     )
     return np.asarray(structure.mask, dtype=bool), structure
+
+
+def _reused_world_model(config: TrainConfig, mask: np.ndarray, obs_dim: int, act_dim: int, device: torch.device) -> tuple[EnsembleDynamics, Path]:
+    """Load ``config.world_model_from`` and check that it is the model this run would fit."""
+    from focus_rs.utils.seeding import derive_seed
+
+    source = Path(str(config.world_model_from))
+    if not (source / "model.json").is_file() and (source / "world_model" / "model.json").is_file():
+        source = source / "world_model"
+    model = EnsembleDynamics.load(source, device=device)
+    where = f"world_model_from {source}"
+    if (model.obs_dim, model.act_dim) != (obs_dim, act_dim):
+        raise ValueError(f"{where} has (obs_dim, act_dim) = ({model.obs_dim}, {model.act_dim}); the dataset has ({obs_dim}, {act_dim})")
+    if model.architecture != config.world_model_architecture:
+        raise ValueError(f"{where} is a {model.architecture!r} model; this run's world_model_architecture is {config.world_model_architecture!r}")
+    saved, wanted = asdict(model.config), asdict(config.world_model)
+    differing = sorted(k for k in wanted if json.dumps(saved.get(k), default=str) != json.dumps(wanted[k], default=str))
+    if differing:
+        raise ValueError(f"{where} was trained with other world_model settings: " + ", ".join(f"{k} = {saved.get(k)!r} (this run: {wanted[k]!r})" for k in differing))
+    if model.mask is not None and not np.array_equal(model.mask, mask):
+        cells = int((model.mask != mask).sum())
+        raise ValueError(f"{where} was trained with another mask ({cells} of {mask.size} cells differ from this run's)")
+    expected_seed = derive_seed(config.seed, "world_model")
+    if model.seed != expected_seed:
+        raise ValueError(f"{where} was trained with model seed {model.seed}; run seed {config.seed} fits with {expected_seed} (reuse a model of the same run seed)")
+    return model, source
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -552,6 +585,13 @@ def _run_pipeline(config: TrainConfig, dataset_obj: Any, resume: bool) -> TrainR
         model = EnsembleDynamics.load(model_dir, device=torch_device)
         if model.mask is not None and not np.array_equal(model.mask, mask):
             raise ValueError(f"{model_dir} was trained with another mask than {mask_file}; the run is inconsistent")
+    elif config.world_model_from is not None:
+        model, source = _reused_world_model(config, mask, obs_dim, act_dim, torch_device)
+        if run_dir is not None:
+            model.save(model_dir)
+            report_path = source.parent / "fit_report.json"
+            report = json.loads(report_path.read_text()) if report_path.is_file() else {}
+            _write_json(run_dir / "fit_report.json", {**report, "reused_from": str(source)})
     else:
         use_mask = None if config.world_model_architecture == "shared" else mask
         model = EnsembleDynamics(obs_dim, act_dim, config.world_model, mask=use_mask, seed=derive_seed(config.seed, "world_model"), device=torch_device)

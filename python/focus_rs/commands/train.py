@@ -34,6 +34,8 @@ def config_from_args(args: argparse.Namespace):
     for name in ("algo", "dataset", "seed", "preset"):
         if getattr(args, name) is not None:
             flags[name] = getattr(args, name)
+    if args.world_model_from is not None:
+        flags["world_model_from"] = args.world_model_from
     flags["out"] = args.out
     flags["progress"] = not args.no_progress
     if args.resume:
@@ -83,6 +85,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", required=True, help="run directory (config, structure, model, metrics, checkpoints, policy)")
     parser.add_argument("--config", default=None, help="TOML file overriding TrainConfig fields and its [structure]/[world_model]/[mopo]/[sac] tables")
     parser.add_argument("--preset", choices=("cpu", "paper"), default=None, help="cpu: a 2-core machine, well under an hour; paper: the full budget (GPU)")
+    parser.add_argument("--world-model-from", default=None, metavar="DIR", help="use the world model of this run directory (same seed, mask and world_model settings) instead of fitting one")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)

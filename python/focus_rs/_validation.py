@@ -122,11 +122,16 @@ def integer(name: str, value: Any, *, minimum: int, maximum: int | None = None) 
     return as_int
 
 
+def _real_number(name: str, value: Any, expected: str) -> float:
+    """`value` as a float, refusing bools and non-numbers with a TypeError saying what was expected."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be {expected}, got {type(value).__name__} {value!r}")
+    return float(value)
+
+
 def positive_float(name: str, value: Any) -> float:
     """`value` as a finite float > 0."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a positive number, got {type(value).__name__} {value!r}")
-    as_float = float(value)
+    as_float = _real_number(name, value, "a positive number")
     if not (np.isfinite(as_float) and as_float > 0):
         raise InvalidOptionError(f"{name} must be a finite number > 0, got {value!r}")
     return as_float
@@ -134,9 +139,7 @@ def positive_float(name: str, value: Any) -> float:
 
 def open_unit_float(name: str, value: Any) -> float:
     """`value` as a float strictly between 0 and 1 (a level such as alpha or q)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a number in (0, 1), got {type(value).__name__} {value!r}")
-    as_float = float(value)
+    as_float = _real_number(name, value, "a number in (0, 1)")
     if not (0.0 < as_float < 1.0):
         raise InvalidOptionError(f"{name} must be in (0, 1), got {value!r}")
     return as_float

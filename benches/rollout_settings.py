@@ -26,6 +26,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tomllib
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -41,6 +42,27 @@ def _cell(text: str) -> tuple[int, float]:
         raise argparse.ArgumentTypeError(f"a cell is H:lambda such as 5:1, got {text!r}") from exc
 
 
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def _to_toml(settings: dict) -> str:
+    """The nested settings as TOML: top-level values, then one table per nested dict."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in settings.items() if not isinstance(v, dict)]
+    for table, values in settings.items():
+        if isinstance(values, dict):
+            lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
+
+
 def _run_name(algo: str, horizon: int, penalty: float, seed: int) -> str:
     return f"{algo}-H{horizon}-lam{penalty:g}-s{seed}"
 
@@ -54,13 +76,19 @@ def _train(command: list[str], log: Path) -> int:
 def run_grid(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    base_settings: dict = {}
+    if args.config is not None:
+        with open(args.config, "rb") as handle:
+            base_settings = tomllib.load(handle)
     base_cell, other_cells = args.cells[0], args.cells[1:]
 
     def command(algo: str, cell: tuple[int, float], seed: int, base: Path | None) -> tuple[list[str], Path]:
         horizon, penalty = cell
         run_dir = out / _run_name(algo, horizon, penalty, seed)
         toml = out / f"H{horizon}-lam{penalty:g}.toml"
-        toml.write_text(f"[mopo]\nrollout_horizon = {horizon}\npenalty_coef = {penalty!r}\n")
+        settings = json.loads(json.dumps(base_settings))
+        settings.setdefault("mopo", {}).update(rollout_horizon=horizon, penalty_coef=float(penalty))
+        toml.write_text(_to_toml(settings))
         cmd = [sys.executable, "-m", "focus_rs.cli", "train", "--algo", algo, "--dataset", args.dataset,
                "--seed", str(seed), "--preset", args.preset, "--config", str(toml), "--out", str(run_dir), "--no-progress"]
         if (run_dir / "checkpoints" / "last.pt").exists():
@@ -140,7 +168,7 @@ def table(args: argparse.Namespace) -> int:
             print(f"note: {run['dir']} repeats {twin['dir']} (seed {run['seed']}, {'identical' if same else 'DIFFERENT'} returns); counted once")
             continue
         groups[key].append(run)
-    if len({key[4] for key in groups}) > 1:
+    if any(len({key[4] for key in groups if key[:2] == pair}) > 1 for pair in {key[:2] for key in groups}):
         print("note: the runs hold several configs besides H and lambda (column 'config'); only rows of one config are compared")
     print(f"| dataset | algo | H | lambda | config | seeds | final return | normalised | last-{args.last} return | last-{args.last} normalised |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -181,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     grid.add_argument("--cells", nargs="+", type=_cell, default=[(5, 1.0), (1, 1.0), (5, 0.5), (5, 2.5)],
                       help="H:lambda pairs; the first fits the world models the others reuse")
     grid.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
+    grid.add_argument("--config", default=None, help="TOML of further TrainConfig overrides, the same in every cell")
     grid.add_argument("--out", required=True)
     grid.add_argument("--jobs", type=int, default=2, help="runs side by side (each pinned to one torch thread)")
     grid.set_defaults(func=run_grid)

@@ -106,3 +106,24 @@ def test_mopo_config_validation():
         MOPOConfig.from_dict({"horizon": 3})
     with pytest.raises(ValueError, match="resolved"):
         make_trainer(np.zeros((4, OBS_DIM), np.float32), horizon=None)
+
+
+def test_rollout_settings_come_from_the_dataset_then_the_env_then_the_fallback():
+    from focus_rs.algos import DATASET_DEFAULTS
+    from focus_rs.algos.pipeline import resolve_rollout_settings
+
+    def resolved(env_id, kind, **given):
+        cfg = resolve_rollout_settings(MOPOConfig(**given), env_id, kind)
+        return cfg.rollout_horizon, cfg.penalty_coef
+
+    pendulum_random = DATASET_DEFAULTS[("InvertedPendulum-v5", "random")]
+    assert resolved("InvertedPendulum-v5", "random") == (pendulum_random["rollout_horizon"], pendulum_random["penalty_coef"])
+    # Measured on car random: H = 5, lambda = 1 (README, "Rollout horizon and penalty").
+    assert resolved("focus_rs/CarDriving-v0", "random") == (5, 1.0)
+    env_level = DATASET_DEFAULTS[("InvertedPendulum-v5", None)]
+    assert resolved("InvertedPendulum-v5", "medium") == (env_level["rollout_horizon"], env_level["penalty_coef"])
+    assert resolved("SomeOtherEnv-v0", None) == (5, 1.0)
+    # Values given in the config win over every default.
+    assert resolved("InvertedPendulum-v5", "random", rollout_horizon=2, penalty_coef=0.25) == (2, 0.25)
+    # The shipped defaults are the measured values.
+    assert pendulum_random == {"rollout_horizon": 5, "penalty_coef": 5.0}

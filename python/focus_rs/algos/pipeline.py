@@ -47,13 +47,18 @@ CHECKPOINT_FORMAT = 1
 CHECKPOINT_KEYS = ("format", "config", "epoch", "agent", "trainer", "metrics", "wall_seconds")
 
 # Rollout horizon H and penalty lambda per (env, dataset kind); the env entry is the fallback for
-# other kinds. H = 5, lambda = 1 are MOPO's common values, not yet tuned here: on car random
-# (20k transitions, true mask) they gave a near-expert FOCUS policy (+116 against expert +119)
-# after 2000 SAC steps. No sweep over H and lambda has been run for any dataset; a one-seed
-# lambda pilot on car random (0.5 / 1 / 2.5, README) is not enough to move these.
+# the env's other kinds, _FALLBACK_DEFAULTS (MOPO's common H = 5, lambda = 1) for other envs.
+# Measured with the `cpu` preset, 3 seeds x FOCUS and MOPO per cell, chosen on the mean normalised
+# return of the last 5 evaluations (`benches/rollout_settings.py`; README "Rollout horizon and
+# penalty"): car random over H = 1 / 5 x lambda = 0.5 / 1 / 2.5 -> H = 5, lambda = 1; pendulum
+# random over those and lambda = 5 -> H = 5, lambda = 5 (the grid's edge: lambda <= 1 never
+# balanced in 6 runs, lambda = 5 balanced in 4 of 6). The medium and medium-replay datasets are
+# not measured with 3 seeds: they take the env entry, which is the env's random-dataset value.
 DATASET_DEFAULTS: dict[tuple[str, str | None], dict[str, float]] = {
+    ("focus_rs/CarDriving-v0", "random"): {"rollout_horizon": 5, "penalty_coef": 1.0},
     ("focus_rs/CarDriving-v0", None): {"rollout_horizon": 5, "penalty_coef": 1.0},
-    ("InvertedPendulum-v5", None): {"rollout_horizon": 5, "penalty_coef": 1.0},
+    ("InvertedPendulum-v5", "random"): {"rollout_horizon": 5, "penalty_coef": 5.0},
+    ("InvertedPendulum-v5", None): {"rollout_horizon": 5, "penalty_coef": 5.0},
 }
 _FALLBACK_DEFAULTS = {"rollout_horizon": 5, "penalty_coef": 1.0}
 

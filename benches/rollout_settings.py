@@ -101,7 +101,7 @@ def run_grid(args: argparse.Namespace) -> int:
         cmd, run_dir = job
         if (run_dir / "result.json").is_file():
             return run_dir, 0
-        code = _train(cmd, run_dir.with_suffix(".log"))
+        code = _train(cmd, run_dir.parent / f"{run_dir.name}.log")  # not with_suffix: "lam0.5" holds a dot
         print(f"{'done' if code == 0 else f'FAILED ({code})'}: {run_dir}", flush=True)
         return run_dir, code
 

@@ -51,8 +51,8 @@ CHECKPOINT_KEYS = ("format", "config", "epoch", "agent", "trainer", "metrics", "
 # Measured with the `cpu` preset, 3 seeds x FOCUS and MOPO per cell, chosen on the mean normalised
 # return of the last 5 evaluations (`benches/rollout_settings.py`; README "Rollout horizon and
 # penalty"): car random over H = 1 / 5 x lambda = 0.5 / 1 / 2.5 -> H = 5, lambda = 1; pendulum
-# random over those and lambda = 5 -> H = 5, lambda = 5 (the grid's edge: lambda <= 1 never
-# balanced in 6 runs, lambda = 5 balanced in 4 of 6). The medium and medium-replay datasets are
+# random over those and lambda = 5 -> H = 5, lambda = 5 (the grid's edge: lambda <= 1 balanced in
+# none of 10 runs, lambda = 5 in 4 of 6). The medium and medium-replay datasets are
 # not measured with 3 seeds: they take the env entry, which is the env's random-dataset value.
 DATASET_DEFAULTS: dict[tuple[str, str | None], dict[str, float]] = {
     ("focus_rs/CarDriving-v0", "random"): {"rollout_horizon": 5, "penalty_coef": 1.0},

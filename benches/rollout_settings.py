@@ -81,16 +81,18 @@ def run_grid(args: argparse.Namespace) -> int:
         with open(args.config, "rb") as handle:
             base_settings = tomllib.load(handle)
     base_cell, other_cells = args.cells[0], args.cells[1:]
-
-    def command(algo: str, cell: tuple[int, float], seed: int, base: Path | None) -> tuple[list[str], Path]:
-        horizon, penalty = cell
-        run_dir = out / _run_name(algo, horizon, penalty, seed)
-        toml = out / f"H{horizon}-lam{penalty:g}.toml"
+    # One TOML per cell, written before any run starts: the shared overrides plus its H and lambda.
+    cell_tomls: dict[tuple[int, float], Path] = {}
+    for horizon, penalty in args.cells:
         settings = json.loads(json.dumps(base_settings))
         settings.setdefault("mopo", {}).update(rollout_horizon=horizon, penalty_coef=float(penalty))
-        toml.write_text(_to_toml(settings))
-        cmd = [sys.executable, "-m", "focus_rs.cli", "train", "--algo", algo, "--dataset", args.dataset,
-               "--seed", str(seed), "--preset", args.preset, "--config", str(toml), "--out", str(run_dir), "--no-progress"]
+        cell_tomls[(horizon, penalty)] = out / f"H{horizon}-lam{penalty:g}.toml"
+        cell_tomls[(horizon, penalty)].write_text(_to_toml(settings))
+
+    def command(algo: str, cell: tuple[int, float], seed: int, base: Path | None) -> tuple[list[str], Path]:
+        run_dir = out / _run_name(algo, *cell, seed)
+        cmd = [sys.executable, "-m", "focus_rs.cli", "train", "--algo", algo, "--dataset", args.dataset, "--seed", str(seed),
+               "--preset", args.preset, "--config", str(cell_tomls[cell]), "--out", str(run_dir), "--no-progress"]
         if (run_dir / "checkpoints" / "last.pt").exists():
             cmd.append("--resume")  # an interrupted grid continues where it stopped
         if base is not None:

@@ -594,8 +594,9 @@ def _run_pipeline(config: TrainConfig, dataset_obj: Any, resume: bool) -> TrainR
         model, source = _reused_world_model(config, mask, obs_dim, act_dim, torch_device)
         if run_dir is not None:
             model.save(model_dir)
+            # The fit report lives beside world_model/ in a run directory; a bare saved model has none.
             report_path = source.parent / "fit_report.json"
-            report = json.loads(report_path.read_text()) if report_path.is_file() else {}
+            report = json.loads(report_path.read_text()) if source.name == "world_model" and report_path.is_file() else {}
             _write_json(run_dir / "fit_report.json", {**report, "reused_from": str(source)})
     else:
         use_mask = None if config.world_model_architecture == "shared" else mask

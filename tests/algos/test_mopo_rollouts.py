@@ -108,7 +108,7 @@ def test_mopo_config_validation():
         make_trainer(np.zeros((4, OBS_DIM), np.float32), horizon=None)
 
 
-def test_rollout_settings_come_from_the_dataset_then_the_env_then_the_fallback():
+def test_rollout_settings_come_from_the_dataset_then_the_env_then_the_fallback(monkeypatch):
     from focus_rs.algos import DATASET_DEFAULTS
     from focus_rs.algos.pipeline import resolve_rollout_settings
 
@@ -127,3 +127,8 @@ def test_rollout_settings_come_from_the_dataset_then_the_env_then_the_fallback()
     assert resolved("InvertedPendulum-v5", "random", rollout_horizon=2, penalty_coef=0.25) == (2, 0.25)
     # The shipped defaults are the measured values.
     assert pendulum_random == {"rollout_horizon": 5, "penalty_coef": 5.0}
+    # The env entry, not the random one, serves the other kinds (the shipped values are equal, so
+    # tell them apart with distinct ones).
+    monkeypatch.setitem(DATASET_DEFAULTS, ("InvertedPendulum-v5", None), {"rollout_horizon": 3, "penalty_coef": 7.0})
+    assert resolved("InvertedPendulum-v5", "medium") == (3, 7.0)
+    assert resolved("InvertedPendulum-v5", "random") == (5, 5.0)

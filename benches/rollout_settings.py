@@ -147,8 +147,9 @@ def _load_run(run_dir: Path, last: int) -> dict | None:
 
 def _spread(values: list[float]) -> str:
     mean = statistics.fmean(values)
-    std = statistics.stdev(values) if len(values) > 1 else float("nan")
-    return f"{mean:.1f} +- {std:.1f}"
+    if len(values) < 2:
+        return f"{mean:.1f}"  # one seed: no spread to give
+    return f"{mean:.1f} +- {statistics.stdev(values):.1f}"
 
 
 def table(args: argparse.Namespace) -> int:

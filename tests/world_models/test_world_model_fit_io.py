@@ -62,6 +62,21 @@ def test_early_stopping_stops_without_improvement():
     assert report.epochs < 30
 
 
+
+def test_gradient_step_cap_bounds_the_same_work_for_any_dataset_size():
+    # Early stopping cannot fire (no epoch may go without a 1e-9 relative improvement for 1000
+    # epochs), so only the step cap ends training, after the epoch in which it is reached.
+    never_stop = dict(max_epochs=None, max_epochs_since_update=1000, improvement_threshold=1e-9, batch_size=32)
+    for n, steps_per_epoch in ((300, 8), (1200, 30)):  # train rows 240 and 960; ceil(rows / 32)
+        obs, act, nxt, rew = synthetic(n=n, seed=3)
+        model = EnsembleDynamics(OBS_DIM, ACT_DIM, config(**never_stop, max_gradient_steps=100), seed=0)
+        report = model.fit(obs, act, nxt, rew)
+        assert report.gradient_steps == report.epochs * steps_per_epoch
+        assert report.gradient_steps >= 100 > report.gradient_steps - steps_per_epoch
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="max_gradient_steps must be a positive integer or None"):
+            config(max_gradient_steps=bad)
+
 def test_prediction_shapes_and_penalty(fitted):
     model, *_ = fitted
     obs, act, *_ = synthetic(n=50, seed=2)

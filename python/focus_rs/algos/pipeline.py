@@ -153,8 +153,11 @@ def preset_values(preset: str) -> dict[str, Any]:
         return {
             "preset": "cpu",
             "structure": {"max_samples": 2000},
-            # Epoch-bounded, never time-bounded: a wall-clock cap would make the model depend on machine load.
-            "world_model": {"per_output_hidden_dim": 48, "max_epochs": 30},
+            # Bounded in optimiser steps, never in time (a wall-clock cap would make the model depend
+            # on machine load) nor in epochs (30 epochs, the first cap, were 480 steps on car
+            # medium-replay's 5000 transitions and left it far from converged). 11,600 steps stop a
+            # 100k dataset (99,000 training rows, 387 steps an epoch) after epoch 30, as before.
+            "world_model": {"per_output_hidden_dim": 48, "max_gradient_steps": 11_600},
             "mopo": {"epochs": 30, "steps_per_epoch": 1000, "rollout_batch_size": 5000},
         }
     raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")

@@ -57,6 +57,9 @@ class WorldModelConfig:
             improvement of ``improvement_threshold`` for any member.
         improvement_threshold: relative holdout improvement that counts (0.01 = 1%).
         max_epochs: hard cap on training epochs (None = only early stopping).
+        max_gradient_steps: hard cap on optimiser steps, checked at the end of each epoch (None =
+            no cap). Unlike ``max_epochs`` it bounds the work the same way for any dataset size: an
+            epoch of 5000 transitions is 16 steps, of 100k 387.
         max_train_seconds: wall-clock cap on training (None = no cap).
         logvar_bound_coef: weight of the penalty coef * (sum max_logvar - sum min_logvar).
         init_max_logvar: initial upper log-variance bound.
@@ -75,6 +78,7 @@ class WorldModelConfig:
     max_epochs_since_update: int = 5
     improvement_threshold: float = 0.01
     max_epochs: int | None = None
+    max_gradient_steps: int | None = None
     max_train_seconds: float | None = None
     logvar_bound_coef: float = 0.01
     init_max_logvar: float = 0.5
@@ -95,6 +99,10 @@ class WorldModelConfig:
             raise ValueError(f"holdout_ratio must be in (0, 1), got {self.holdout_ratio}")
         if self.batch_size < 1 or self.per_output_hidden_dim < 1 or min(self.hidden_dims, default=1) < 1:
             raise ValueError("batch_size, per_output_hidden_dim and hidden_dims must be positive")
+        for name in ("max_epochs", "max_gradient_steps"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> WorldModelConfig:
@@ -132,6 +140,7 @@ class FitReport:
     """What `EnsembleDynamics.fit` did."""
 
     epochs: int
+    gradient_steps: int
     seconds: float
     holdout_mse: list[float]
     elites: list[int]
@@ -353,7 +362,7 @@ class EnsembleDynamics(nn.Module):
         ens, n_train = cfg.ensemble_size, x_train.shape[0]
         best = self._holdout_mse(x_hold, y_hold).cpu()
         snapshot = [p.detach().clone() for p, _ in self._member_params()]
-        epochs_since_update, epoch = 0, 0
+        epochs_since_update, epoch, steps = 0, 0, 0
         history: list[dict[str, float]] = []
         start = time.perf_counter()
         bar = None
@@ -372,6 +381,7 @@ class EnsembleDynamics(nn.Module):
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
+                steps += 1
                 losses.append(loss.item())
             self.eval()
             epoch += 1
@@ -395,6 +405,7 @@ class EnsembleDynamics(nn.Module):
             if (
                 epochs_since_update >= cfg.max_epochs_since_update
                 or (cfg.max_epochs is not None and epoch >= cfg.max_epochs)
+                or (cfg.max_gradient_steps is not None and steps >= cfg.max_gradient_steps)
                 or (cfg.max_train_seconds is not None and elapsed >= cfg.max_train_seconds)
             ):
                 break
@@ -408,6 +419,7 @@ class EnsembleDynamics(nn.Module):
         self.elites.copy_(elites.to(self.elites.device))
         return FitReport(
             epochs=epoch,
+            gradient_steps=steps,
             seconds=time.perf_counter() - start,
             holdout_mse=[float(v) for v in mse],
             elites=[int(e) for e in elites],

@@ -120,15 +120,21 @@ def test_rollout_settings_come_from_the_dataset_then_the_env_then_the_fallback(m
     assert resolved("InvertedPendulum-v5", "random") == (pendulum_random["rollout_horizon"], pendulum_random["penalty_coef"])
     # Measured on car random: H = 5, lambda = 1 (README, "Rollout horizon and penalty").
     assert resolved("focus_rs/CarDriving-v0", "random") == (5, 1.0)
+    # A kind without its own entry (the mixed-X datasets are not measured) takes the env's.
     env_level = DATASET_DEFAULTS[("InvertedPendulum-v5", None)]
-    assert resolved("InvertedPendulum-v5", "medium") == (env_level["rollout_horizon"], env_level["penalty_coef"])
+    assert ("InvertedPendulum-v5", "mixed-50") not in DATASET_DEFAULTS
+    assert resolved("InvertedPendulum-v5", "mixed-50") == (env_level["rollout_horizon"], env_level["penalty_coef"])
     assert resolved("SomeOtherEnv-v0", None) == (5, 1.0)
     # Values given in the config win over every default.
     assert resolved("InvertedPendulum-v5", "random", rollout_horizon=2, penalty_coef=0.25) == (2, 0.25)
-    # The shipped defaults are the measured values.
+    # The shipped defaults are the measured values (README, "Rollout horizon and penalty").
     assert pendulum_random == {"rollout_horizon": 5, "penalty_coef": 5.0}
+    assert resolved("InvertedPendulum-v5", "medium") == (5, 5.0)
+    assert resolved("InvertedPendulum-v5", "medium-replay") == (5, 1.0)
+    assert resolved("focus_rs/CarDriving-v0", "medium") == (5, 1.0)
+    assert resolved("focus_rs/CarDriving-v0", "medium-replay") == (5, 1.0)
     # The env entry, not the random one, serves the other kinds (the shipped values are equal, so
     # tell them apart with distinct ones).
     monkeypatch.setitem(DATASET_DEFAULTS, ("InvertedPendulum-v5", None), {"rollout_horizon": 3, "penalty_coef": 7.0})
-    assert resolved("InvertedPendulum-v5", "medium") == (3, 7.0)
+    assert resolved("InvertedPendulum-v5", "mixed-50") == (3, 7.0)
     assert resolved("InvertedPendulum-v5", "random") == (5, 5.0)

@@ -47,17 +47,25 @@ CHECKPOINT_FORMAT = 1
 CHECKPOINT_KEYS = ("format", "config", "epoch", "agent", "trainer", "metrics", "wall_seconds")
 
 # Rollout horizon H and penalty lambda per (env, dataset kind); the env entry is the fallback for
-# the env's other kinds, _FALLBACK_DEFAULTS (MOPO's common H = 5, lambda = 1) for other envs.
-# Measured with the `cpu` preset, 3 seeds x FOCUS and MOPO per cell, chosen on the mean normalised
-# return of the last 5 evaluations (`benches/rollout_settings.py`; README "Rollout horizon and
-# penalty"): car random over H = 1 / 5 x lambda = 0.5 / 1 / 2.5 -> H = 5, lambda = 1; pendulum
-# random over those and lambda = 5 -> H = 5, lambda = 5 (the grid's edge: lambda <= 1 balanced in
-# none of 10 runs, lambda = 5 in 4 of 6). The medium and medium-replay datasets are
-# not measured with 3 seeds: they take the env entry, which is the env's random-dataset value.
+# the env's other kinds (the mixed-X datasets), _FALLBACK_DEFAULTS (MOPO's common H = 5,
+# lambda = 1) for other envs. Measured with the `cpu` preset, 3 seeds x FOCUS and MOPO per cell,
+# chosen on the mean normalised return of the last 5 evaluations (`benches/rollout_settings.py`;
+# README "Rollout horizon and penalty"):
+# - car random over H = 1 / 5 x lambda = 0.5 / 1 / 2.5 -> H = 5, lambda = 1;
+# - pendulum random over those and lambda = 5 -> H = 5, lambda = 5 (the grid's edge);
+# - car medium, one cell (H = 5, lambda = 1: 97.0, both algorithms at the expert's level);
+# - car medium-replay, one cell (H = 5, lambda = 1: MOPO at the expert's level in every seed);
+# - pendulum medium over lambda = 1 (seed 0 only) / 5 -> lambda = 5;
+# - pendulum medium-replay over lambda = 5 / 1 -> lambda = 1 (at lambda = 5 the penalty, about
+#   0.4 x 5 a step, outweighs the reward of 1 for staying up: the policy learns to fall at once).
 DATASET_DEFAULTS: dict[tuple[str, str | None], dict[str, float]] = {
     ("focus_rs/CarDriving-v0", "random"): {"rollout_horizon": 5, "penalty_coef": 1.0},
+    ("focus_rs/CarDriving-v0", "medium"): {"rollout_horizon": 5, "penalty_coef": 1.0},
+    ("focus_rs/CarDriving-v0", "medium-replay"): {"rollout_horizon": 5, "penalty_coef": 1.0},
     ("focus_rs/CarDriving-v0", None): {"rollout_horizon": 5, "penalty_coef": 1.0},
     ("InvertedPendulum-v5", "random"): {"rollout_horizon": 5, "penalty_coef": 5.0},
+    ("InvertedPendulum-v5", "medium"): {"rollout_horizon": 5, "penalty_coef": 5.0},
+    ("InvertedPendulum-v5", "medium-replay"): {"rollout_horizon": 5, "penalty_coef": 1.0},
     ("InvertedPendulum-v5", None): {"rollout_horizon": 5, "penalty_coef": 5.0},
 }
 _FALLBACK_DEFAULTS = {"rollout_horizon": 5, "penalty_coef": 1.0}

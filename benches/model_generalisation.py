@@ -14,28 +14,13 @@ a run directory (its `world_model/`) or a directory saved by `EnsembleDynamics.s
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from focus_rs.algos import training_arrays, world_model_dir
 from focus_rs.data import load_dataset
 from focus_rs.world_models import EnsembleDynamics
-
-
-def _transitions(dataset_id: str) -> tuple[np.ndarray, ...]:
-    """(obs, act, next_obs, reward) of the transitions with finite values (as training uses them)."""
-    ds = load_dataset(dataset_id)
-    obs, nxt = np.asarray(ds.observations, np.float32), np.asarray(ds.next_observations, np.float32)
-    act = np.asarray(ds.actions, np.float32).reshape(obs.shape[0], -1)
-    rew = np.asarray(ds.rewards, np.float32).reshape(-1)
-    ok = np.isfinite(obs).all(1) & np.isfinite(nxt).all(1) & np.isfinite(act).all(1) & np.isfinite(rew)
-    return obs[ok], act[ok], nxt[ok], rew[ok]
-
-
-def _model_dir(path: str) -> Path:
-    root = Path(path)
-    return root / "world_model" if (root / "world_model" / "model.json").is_file() else root
 
 
 def main() -> int:
@@ -47,14 +32,14 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    models = {path: EnsembleDynamics.load(_model_dir(path)) for path in args.models}
+    models = {path: EnsembleDynamics.load(world_model_dir(path)) for path in args.models}
     print("| model | architecture | dataset | rows | next-state MSE | reward MSE | mean penalty |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for dataset_id in args.datasets:
-        data = _transitions(dataset_id)
-        n = data[0].shape[0]
+        arrays = training_arrays(load_dataset(dataset_id))
+        n = arrays["observations"].shape[0]
         rows = np.random.default_rng(args.seed).choice(n, min(args.rows, n), replace=False)
-        obs, act, nxt, rew = (column[rows] for column in data)
+        obs, act, nxt, rew = (arrays[k][rows] for k in ("observations", "actions", "next_observations", "rewards"))
         for path, model in models.items():
             pred = model.predict(obs, act)
             state_mse = float(((np.asarray(pred.next_obs_mean) - nxt) ** 2).mean(axis=0).sum())

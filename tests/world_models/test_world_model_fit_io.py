@@ -62,7 +62,6 @@ def test_early_stopping_stops_without_improvement():
     assert report.epochs < 30
 
 
-
 def test_gradient_step_cap_bounds_the_same_work_for_any_dataset_size():
     # Early stopping cannot fire (no epoch may go without a 1e-9 relative improvement for 1000
     # epochs), so only the step cap ends training, after the epoch in which it is reached.
@@ -76,6 +75,7 @@ def test_gradient_step_cap_bounds_the_same_work_for_any_dataset_size():
     for bad in (0, -3, 2.5, True):
         with pytest.raises(ValueError, match="max_gradient_steps must be a positive integer or None"):
             config(max_gradient_steps=bad)
+
 
 def test_prediction_shapes_and_penalty(fitted):
     model, *_ = fitted

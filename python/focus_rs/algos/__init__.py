@@ -17,6 +17,8 @@ from focus_rs.algos.pipeline import (
     preset_values,
     run_pipeline,
     train,
+    training_arrays,
+    world_model_dir,
 )
 
 __all__ = [
@@ -34,4 +36,6 @@ __all__ = [
     "preset_values",
     "run_pipeline",
     "train",
+    "training_arrays",
+    "world_model_dir",
 ]

@@ -29,6 +29,7 @@ import dataclasses
 import inspect
 import io
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -274,7 +275,8 @@ def _load_dataset(dataset: Any) -> Any:
     return dataset
 
 
-def _dataset_arrays(ds: Any) -> dict[str, np.ndarray]:
+def training_arrays(ds: Any) -> dict[str, np.ndarray]:
+    """The arrays stage 1 and 2 train on: float32, actions 2-D, rows with a non-finite value dropped."""
     arrays = {
         "observations": np.asarray(ds.observations, dtype=np.float32),
         "actions": np.asarray(ds.actions, dtype=np.float32),
@@ -348,13 +350,19 @@ def discover_mask(arrays: dict[str, np.ndarray], settings: StructureSettings, se
     return np.asarray(structure.mask, dtype=bool), structure
 
 
+def world_model_dir(path: str | os.PathLike[str]) -> Path:
+    """A saved world model's directory: ``path`` itself, or a run directory's ``world_model/``."""
+    source = Path(path)
+    if not (source / "model.json").is_file() and (source / "world_model" / "model.json").is_file():
+        return source / "world_model"
+    return source
+
+
 def _reused_world_model(config: TrainConfig, mask: np.ndarray, obs_dim: int, act_dim: int, device: torch.device) -> tuple[EnsembleDynamics, Path]:
     """Load ``config.world_model_from`` and check that it is the model this run would fit."""
     from focus_rs.utils.seeding import derive_seed
 
-    source = Path(str(config.world_model_from))
-    if not (source / "model.json").is_file() and (source / "world_model" / "model.json").is_file():
-        source = source / "world_model"
+    source = world_model_dir(config.world_model_from)
     model = EnsembleDynamics.load(source, device=device)
     where = f"world_model_from {source}"
     if (model.obs_dim, model.act_dim) != (obs_dim, act_dim):
@@ -555,7 +563,7 @@ def _run_pipeline(config: TrainConfig, dataset_obj: Any, resume: bool) -> TrainR
 
     ds = dataset_obj if dataset_obj is not None else _load_dataset(config.dataset)
     meta = _metadata(ds)
-    arrays = _dataset_arrays(ds)
+    arrays = training_arrays(ds)
     if arrays["observations"].shape[0] < 10:
         raise ValueError(f"dataset {config.dataset!r} has {arrays['observations'].shape[0]} usable transitions; need more")
     env_id = resolve_env_id(meta.get("env_id", "car"))

@@ -65,3 +65,47 @@ def test_clear_errors_for_missing_corrupt_and_mismatched_files(tmp_path):
     atomic_save([1, 2], listing)
     with pytest.raises(CheckpointError, match="expected a dict"):
         load_checkpoint(listing)
+
+
+class _RunsACommand:
+    """Unpickling this calls os.system: what a crafted checkpoint in a shared run directory does."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+@pytest.mark.parametrize("name", ["policy.pt", "checkpoints/last.pt", "checkpoint.pt"])
+def test_a_crafted_pickle_is_refused_and_runs_nothing(tmp_path, name):
+    marker = tmp_path / "pwned"
+    path = tmp_path / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"actor": _RunsACommand(marker), "format": 1}, path)  # torch.save pickles the object
+    with pytest.raises(CheckpointError, match="refusing to unpickle"):
+        load_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_numpy_arrays_and_scalars_round_trip_without_pickled_numpy(tmp_path):
+    path = tmp_path / "ck.pt"
+    obj = {
+        "low": np.array([-1.0, -2.0], dtype=np.float32),
+        "buffer": {"obs": np.zeros((3, 2)), "done": np.array([True, False, True])},
+        "curve": [{"ret": np.float64(1.5), "step": np.int64(3)}],
+        "pair": (np.arange(2), 4),
+    }
+    atomic_save(obj, path)
+    back = load_checkpoint(path)
+    assert back["low"].dtype == np.float32 and np.array_equal(back["low"], obj["low"])
+    assert back["buffer"]["done"].dtype == np.bool_ and np.array_equal(back["buffer"]["done"], obj["buffer"]["done"])
+    assert type(back["curve"][0]["ret"]) is float and type(back["curve"][0]["step"]) is int
+    assert isinstance(back["pair"], tuple) and np.array_equal(back["pair"][0], np.arange(2))
+    # The file itself loads under torch's weights-only unpickler with no allow-listed globals.
+    torch.load(path, weights_only=True)
+
+
+def test_object_arrays_are_refused_at_save(tmp_path):
+    with pytest.raises(TypeError, match="dtype object"):
+        atomic_save({"bad": np.array([object()])}, tmp_path / "ck.pt")

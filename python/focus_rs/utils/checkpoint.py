@@ -3,14 +3,20 @@
 `atomic_save` writes to a temporary file in the destination folder, fsyncs it, then renames it
 over the destination (`os.replace` is atomic on POSIX and Windows when both paths are on one file
 system, which the same folder guarantees). A crash at any point leaves either the old file or the
-new one, never a truncated mix. Objects are serialised with `torch.save` (tensors, numpy arrays,
-dicts of plain Python values).
+new one, never a truncated mix.
+
+Checkpoints hold tensors and plain data only, and are read back with torch's weights-only
+unpickler: a run directory is something people hand to each other, and a full unpickler would run
+whatever code a crafted `policy.pt` or `last.pt` names. numpy arrays (replay buffers, action
+bounds) are stored as tensors under a marker key and turned back into arrays on load; numpy
+scalars become Python numbers.
 """
 
 from __future__ import annotations
 
 import io
 import os
+import pickle
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -65,12 +71,48 @@ def _fsync_dir(folder: Path) -> None:
         os.close(dir_fd)
 
 
+_NDARRAY_KEY = "__focus_rs_ndarray__"
+
+
+def _to_plain(obj: Any) -> Any:
+    """`obj` with numpy arrays as marked tensors and numpy scalars as Python numbers."""
+    import numpy as np
+    import torch
+
+    if isinstance(obj, np.ndarray):
+        if obj.dtype == object:
+            raise TypeError("cannot checkpoint a numpy array of dtype object (only numeric arrays are stored)")
+        return {_NDARRAY_KEY: torch.from_numpy(np.ascontiguousarray(obj))}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {key: _to_plain(value) for key, value in obj.items()}
+    if isinstance(obj, list):
+        return [_to_plain(value) for value in obj]
+    if isinstance(obj, tuple):
+        return tuple(_to_plain(value) for value in obj)
+    return obj
+
+
+def _from_plain(obj: Any) -> Any:
+    """Inverse of `_to_plain`."""
+    if isinstance(obj, dict):
+        if len(obj) == 1 and _NDARRAY_KEY in obj:
+            return obj[_NDARRAY_KEY].numpy().copy()
+        return {key: _from_plain(value) for key, value in obj.items()}
+    if isinstance(obj, list):
+        return [_from_plain(value) for value in obj]
+    if isinstance(obj, tuple):
+        return tuple(_from_plain(value) for value in obj)
+    return obj
+
+
 def atomic_save(obj: Any, path: str | os.PathLike[str]) -> Path:
-    """Serialise `obj` with `torch.save` and write it atomically to `path`."""
+    """Serialise `obj` (tensors, numpy arrays, plain Python data) and write it atomically to `path`."""
     import torch
 
     buffer = io.BytesIO()
-    torch.save(obj, buffer)
+    torch.save(_to_plain(obj), buffer)
     return atomic_write_bytes(buffer.getvalue(), path)
 
 
@@ -86,10 +128,17 @@ def load_checkpoint(path: str | os.PathLike[str], expected_keys: Iterable[str] =
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
     try:
-        # weights_only=False: checkpoints hold numpy arrays and RNG states, and are our own files.
-        obj = torch.load(path, map_location="cpu", weights_only=False)
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # The weights-only unpickler refuses any global it does not know: a crafted file, or one
+        # written by a focus-rs that pickled numpy objects. Nothing in the file has run.
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} holds objects other than tensors and plain data; refusing to "
+            f"unpickle it (a crafted file, or one written by an older focus-rs): {exc}"
+        ) from exc
     except Exception as exc:  # torch raises several unrelated types on corruption
         raise CheckpointError(f"checkpoint {str(path)!r} is corrupted or not a torch file: {exc}") from exc
+    obj = _from_plain(obj)
     if not isinstance(obj, dict):
         raise CheckpointError(f"checkpoint {str(path)!r} holds a {type(obj).__name__}, expected a dict")
     missing = [key for key in expected_keys if key not in obj]

@@ -130,11 +130,14 @@ def load_checkpoint(path: str | os.PathLike[str], expected_keys: Iterable[str] =
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        # The weights-only unpickler refuses any global it does not know: a crafted file, or one
-        # written by a focus-rs that pickled numpy objects. Nothing in the file has run.
+        # torch reports both a refused global and plain garbage as UnpicklingError; only the former
+        # names a GLOBAL. Nothing in the file has run either way.
+        named = [line.strip() for line in str(exc).splitlines() if "global" in line.lower()]
+        if not named:
+            raise CheckpointError(f"checkpoint {str(path)!r} is corrupted or not a torch file") from exc
         raise CheckpointError(
             f"checkpoint {str(path)!r} holds objects other than tensors and plain data; refusing to "
-            f"unpickle it (a crafted file, or one written by an older focus-rs): {exc}"
+            f"unpickle it (a crafted file, or one written by an older focus-rs): {named[0]}"
         ) from exc
     except Exception as exc:  # torch raises several unrelated types on corruption
         raise CheckpointError(f"checkpoint {str(path)!r} is corrupted or not a torch file: {exc}") from exc

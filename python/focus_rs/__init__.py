@@ -2,7 +2,8 @@
 
 Structure learning (`discover_structure`, `kci_test`, `CausalStructure`) needs only numpy and the
 compiled core; the offline-RL stack (world models, SAC, MOPO, environments, datasets) lives in
-sub-packages that need the `rl` extra. `focus_rs.train` is imported on first use.
+sub-packages that need the `rl` extra. `focus_rs.train`, `focus_rs.load_policy` and `focus_rs.Policy` are
+imported on first use.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import types
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from focus_rs._core import __version__
 from focus_rs.errors import FocusError, InvalidInputError, InvalidOptionError, NumericalError, TooLargeError
@@ -23,6 +24,9 @@ from focus_rs.structure import (
     kci_test,
     structure_accuracy,
 )
+
+if TYPE_CHECKING:  # type checkers see the real signatures; at run time they stay lazy (torch)
+    from focus_rs.policies.policy import Policy, load_policy
 
 __all__ = [
     "__version__",
@@ -39,14 +43,20 @@ __all__ = [
     "TooLargeError",
     "NumericalError",
     "train",
+    "load_policy",
+    "Policy",
 ]
 
 # Attributes resolved on first access because they import torch: name -> (package, attribute).
-_LAZY_ATTRIBUTES = {"train": ("focus_rs.algos", "train")}
+_LAZY_ATTRIBUTES = {
+    "train": ("focus_rs.algos", "train"),
+    "load_policy": ("focus_rs.policies.policy", "load_policy"),
+    "Policy": ("focus_rs.policies.policy", "Policy"),
+}
 
 
 def __getattr__(name: str) -> Any:
-    """`focus_rs.train` (the offline-RL pipeline, `focus_rs.algos.train`), imported on first use."""
+    """`focus_rs.train`, `focus_rs.load_policy` and `focus_rs.Policy` (they need torch), imported on first use."""
     if name in _LAZY_ATTRIBUTES:
         package, attribute = _LAZY_ATTRIBUTES[name]
         value = getattr(importlib.import_module(package), attribute)
@@ -55,6 +65,11 @@ def __getattr__(name: str) -> Any:
         globals()[name] = value
         return value
     raise AttributeError(f"module 'focus_rs' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    """The module's names, the lazy ones included (so tab completion and `dir` list them)."""
+    return sorted(set(globals()) | set(_LAZY_ATTRIBUTES))
 
 
 def _register_environments() -> None:

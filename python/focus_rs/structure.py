@@ -15,7 +15,7 @@ import json
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -420,20 +420,21 @@ class CausalStructure:
         """Share of the n_x * n_s cells where the mask equals `true_mask` (the paper's accuracy)."""
         return structure_accuracy(self.mask, true_mask)
 
-    def format_matrix(self, *, values: str = "pvalues") -> str:
-        """The p-value (or edge-frequency) matrix as text, an asterisk marking each edge."""
+    def format_matrix(self, *, values: Literal["pvalues", "edge_frequency"] = "pvalues") -> str:
+        """The p-value (or edge-frequency) matrix as text, an asterisk marking each edge.
+
+        Columns are as wide as their widest entry, so rows stay aligned for names of any length.
+        """
+        from focus_rs.graph import format_matrix_text
+
         matrix = {"pvalues": self.pvalues, "edge_frequency": self.edge_frequency}.get(values)
         if matrix is None:
             raise InvalidOptionError(f"values must be 'pvalues' or 'edge_frequency', got {values!r}")
-        row_width = max(len(name) for name in self.input_names)
-        cell = max(10, max(len(name) for name in self.target_names) + 1)
-        lines = [" " * row_width + "".join(name.rjust(cell) for name in self.target_names)]
-        for i, name in enumerate(self.input_names):
-            cells = []
-            for j in range(self.n_states):
-                text = f"{matrix[i, j]:.2e}" if values == "pvalues" else f"{matrix[i, j]:.2f}"
-                cells.append((text + ("*" if self.mask[i, j] else " ")).rjust(cell))
-            lines.append(name.rjust(row_width) + "".join(cells))
+        cells = [
+            [f"{matrix[i, j]:.2e}" if values == "pvalues" else f"{matrix[i, j]:.2f}" for j in range(self.n_states)]
+            for i in range(len(self.input_names))
+        ]
+        lines = format_matrix_text(self.input_names, self.target_names, cells, self.mask)
         lines.append(
             f"* = edge ({self.n_edges} of {self.mask.size}); threshold {self.options.get('threshold')} "
             f"-> p* = {self.threshold:.3g}"
@@ -446,13 +447,21 @@ class CausalStructure:
             f"p* = {self.threshold:.3g}, n = {self.n_samples})"
         )
 
-    def plot(self, path: str | os.PathLike[str], names: Sequence[str] | None = None) -> str:
+    def plot(
+        self, path: str | os.PathLike[str], names: Sequence[str] | None = None, *, true_mask: Any = None
+    ) -> str:
         """Save a figure: -log10 p-value heat map (left) and the mask with edge frequencies (right).
 
         `names` overrides the input names (n_s + n_a of them, states then actions); the targets
-        are then named after the states with a prime. Returns the path written.
+        are then named after the states with a prime. `true_mask` (where the truth is known):
+        the mask panel outlines false edges (learned, not true) in red and missing edges (true,
+        not learned) in orange, and its title counts them. Returns the path written.
         """
         target = check.path(path, "path")
+        truth = None
+        if true_mask is not None:
+            structure_accuracy(self.mask, true_mask)  # validates shape and dtype before drawing
+            truth = np.asarray(true_mask).astype(bool)
         if names is None:
             input_names, target_names = self.input_names, self.target_names
         else:
@@ -480,6 +489,10 @@ class CausalStructure:
                 )
         mask_axes.imshow(self.mask.astype(float), cmap="Greys", vmin=0.0, vmax=1.0, aspect="auto")
         mask_axes.set_title(f"mask ({self.n_edges} edges, p* = {self.threshold:.2g})")
+        if truth is not None:
+            from focus_rs.graph import mark_mask_errors
+
+            mark_mask_errors(mask_axes, self.mask, truth)
         for i in range(n_inputs):
             for j in range(n_targets):
                 mask_axes.text(
@@ -569,6 +582,43 @@ class CausalStructure:
             except json.JSONDecodeError as exc:
                 raise InvalidInputError(f"{source}: not valid JSON ({exc})") from exc
         return cls.from_dict(data, source=source)
+
+    # ---------------------------------------------------------------- exports (focus_rs.graph)
+    def __str__(self) -> str:
+        """The summary line, then one line per edge (strongest first)."""
+        from focus_rs.graph import edge_lines
+
+        return "\n".join([repr(self), *("  " + line for line in edge_lines(self))])
+
+    def with_names(self, names: Sequence[str]) -> CausalStructure:
+        """A copy whose inputs are `names` (n_s + n_a: states then actions); targets get a prime.
+
+        For a shipped env: `structure.with_names(focus_rs.graph.env_variable_names("car"))`.
+        """
+        input_names, target_names = check.variable_names(names, self.n_states, self.n_actions)
+        data = self.to_dict()
+        data.update(input_names=input_names, target_names=target_names)
+        return CausalStructure.from_dict(data, source="with_names")
+
+    def to_pandas(
+        self, values: Literal["pvalues", "mask", "edge_frequency", "statistics", "edges"] = "pvalues"
+    ) -> Any:
+        """A matrix as a pandas DataFrame named by variables, or the long edge table (see focus_rs.graph)."""
+        from focus_rs.graph import to_pandas
+
+        return to_pandas(self, values)
+
+    def to_networkx(self, *, include_non_edges: bool = False) -> Any:
+        """A networkx DiGraph with pvalue/frequency/statistic edge attributes (see focus_rs.graph)."""
+        from focus_rs.graph import to_networkx
+
+        return to_networkx(self, include_non_edges=include_non_edges)
+
+    def to_tigramite(self) -> dict[str, Any]:
+        """Tigramite-style lagged graph arrays (graph, p_matrix, val_matrix, var_names)."""
+        from focus_rs.graph import to_tigramite
+
+        return to_tigramite(self)
 
 
 def _matrix_of_shape(values: Any, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:

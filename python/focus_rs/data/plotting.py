@@ -21,13 +21,17 @@ def density_axes(env_id: str | None) -> tuple[int, int, str, str]:
     return _DENSITY_AXES.get(env_id or "", (0, 1, "observation[0]", "observation[1]"))
 
 
-def plot_density(ds: TransitionDataset, path: str | os.PathLike[str], bins: int = 60, title: str | None = None) -> Path:
-    """2-D histogram (log colour scale) of the dataset's observations, written atomically as an image."""
-    import matplotlib
+def plot_density(
+    ds: TransitionDataset, path: str | os.PathLike[str], bins: int = 60, title: str | None = None
+) -> Path:
+    """2-D histogram (log colour scale) of the dataset's observations, written atomically as an image.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Draws on its own `Figure` with an Agg canvas, so the caller's pyplot state and backend (an
+    interactive session, a notebook) are left as they were.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import LogNorm
+    from matplotlib.figure import Figure
 
     from focus_rs.utils.checkpoint import atomic_write_bytes
 
@@ -37,7 +41,9 @@ def plot_density(ds: TransitionDataset, path: str | os.PathLike[str], bins: int 
     if max(xi, yi) >= ds.obs_dim:
         raise ValueError(f"observations have {ds.obs_dim} columns; the density plot needs columns {xi} and {yi}")
     x, y = ds.observations[:, xi], ds.observations[:, yi]
-    fig, ax = plt.subplots(figsize=(5, 4.2), dpi=100)
+    fig = Figure(figsize=(5, 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     counts, _, _, image = ax.hist2d(x, y, bins=bins, norm=LogNorm(), cmap="viridis")
     fig.colorbar(image, ax=ax, label="transitions")
     env_id = ds.metadata.get("env_id")
@@ -53,5 +59,4 @@ def plot_density(ds: TransitionDataset, path: str | os.PathLike[str], bins: int 
     suffix = out.suffix.lstrip(".").lower() or "png"
     buffer = io.BytesIO()
     fig.savefig(buffer, format=suffix)
-    plt.close(fig)
     return atomic_write_bytes(buffer.getvalue(), out)

@@ -57,12 +57,20 @@ def _optional_import(module: str, export: str) -> Any:
         ) from exc
 
 
-def env_variable_names(env: str | None) -> list[str] | None:
+def env_variable_names(env: str | None, n_inputs: int | None = None) -> list[str] | None:
     """State then action names of a shipped environment ("car", "pendulum" or their ids).
 
-    None for any other environment, or when the environment package (gymnasium) is not installed,
-    so callers fall back to the generic s0.., a0.. names.
+    None for any other environment, when the environment package (gymnasium) is not installed, or
+    when `n_inputs` is given and differs from the env's n_s + n_a (data that only claims to come
+    from the env), so callers fall back to the generic s0.., a0.. names.
     """
+    names = _shipped_env_names(env)
+    if names is None or (n_inputs is not None and len(names) != n_inputs):
+        return None
+    return names
+
+
+def _shipped_env_names(env: str | None) -> list[str] | None:
     if env is None:
         return None
     try:
@@ -229,7 +237,7 @@ def mark_mask_errors(axes: Any, mask: np.ndarray, true_mask: np.ndarray) -> tupl
 
     false_edges = mask & ~true_mask
     missing_edges = ~mask & true_mask
-    styles = {
+    styles: dict[str, tuple[np.ndarray, str, Literal["solid", "dashed"]]] = {
         "false edge": (false_edges, "tab:red", "solid"),
         "missing edge": (missing_edges, "tab:orange", "dashed"),
     }

@@ -148,6 +148,8 @@ def test_env_variable_names_of_the_shipped_envs():
     assert env_variable_names("car") == CAR_NAMES
     assert env_variable_names("focus_rs/CarDriving-v0") == CAR_NAMES
     assert env_variable_names("pendulum") == ["x", "theta", "x_dot", "theta_dot", "a"]
+    assert env_variable_names("car", n_inputs=7) == CAR_NAMES
+    assert env_variable_names("car", n_inputs=4) is None  # data whose shape does not fit the env
     assert env_variable_names("Hopper-v5") is None
     assert env_variable_names(None) is None
 

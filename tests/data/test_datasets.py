@@ -171,7 +171,7 @@ def test_failed_writes_leave_nothing_half_written(tmp_path, minari_root, monkeyp
     old = npz.read_bytes()
     monkeypatch.setattr(np, "savez", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full (simulated)")))
     with pytest.raises(OSError, match="simulated"):
-        save_dataset(make_dataset("car", "random", size=100, seed=1), npz)
+        save_dataset(make_dataset("car", "random", size=100, seed=1), npz, overwrite=True)
     monkeypatch.undo()
     assert npz.read_bytes() == old and sorted(p.name for p in tmp_path.iterdir() if p.is_file()) == ["d.npz"]
 

@@ -120,15 +120,19 @@ def execute(cfg: DatasetCommandConfig) -> int:
                   file=sys.stderr)
         dataset_id = cfg.dataset_id or data.dataset_id_for(short_env_name(env_id), cfg.kind)
         cache = Path(cfg.cache_dir) if cfg.cache_dir else data.datasets_root() / ".focus_rs_cache"
-        ds = data.make_dataset(
-            env_id, cfg.kind, size=cfg.size, seed=cfg.seed,
-            source_config=data.MediumSourceConfig(max_steps=cfg.sac_max_steps),
-            cache_dir=cache, progress=cfg.progress,
-        )
-        written = [str(data.save_dataset(ds, dataset_id, overwrite=cfg.overwrite))]
-        for extra in (cfg.npz, cfg.hdf5):
-            if extra:
-                written.append(str(data.save_dataset(ds, extra)))
+        for extra in (e for e in (cfg.npz, cfg.hdf5) if e and not cfg.overwrite and Path(e).exists()):
+            raise FileExistsError(f"{extra} already exists; pass --overwrite to replace it")
+        # Held while building: a second writer of this id fails at once, naming this process.
+        with data.dataset_writer(dataset_id, overwrite=cfg.overwrite):
+            ds = data.make_dataset(
+                env_id, cfg.kind, size=cfg.size, seed=cfg.seed,
+                source_config=data.MediumSourceConfig(max_steps=cfg.sac_max_steps),
+                cache_dir=cache, progress=cfg.progress,
+            )
+            written = [str(data.save_dataset(ds, dataset_id, overwrite=cfg.overwrite))]
+            for extra in (cfg.npz, cfg.hdf5):
+                if extra:
+                    written.append(str(data.save_dataset(ds, extra, overwrite=cfg.overwrite)))
         print(json.dumps({"id": dataset_id, "written": written, **ds.summary(), "metadata": ds.metadata}, indent=2))
         return 0
     if cfg.action == "list":

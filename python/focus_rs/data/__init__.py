@@ -19,10 +19,12 @@ from focus_rs.data.dataset import (
     DatasetValidationError,
     TransitionDataset,
     concatenate,
+    dataset_fingerprint,
 )
 from focus_rs.data.plotting import plot_density
 from focus_rs.data.storage import (
     dataset_id_for,
+    dataset_writer,
     datasets_root,
     list_datasets,
     load_dataset,
@@ -30,6 +32,7 @@ from focus_rs.data.storage import (
     save_hdf5,
     save_minari,
     save_npz,
+    validate_dataset_id,
 )
 
 
@@ -51,7 +54,9 @@ __all__ = [
     "MediumSourceConfig",
     "TransitionDataset",
     "concatenate",
+    "dataset_fingerprint",
     "dataset_id_for",
+    "dataset_writer",
     "datasets_root",
     "list_datasets",
     "load_dataset",
@@ -65,4 +70,5 @@ __all__ = [
     "save_hdf5",
     "save_minari",
     "save_npz",
+    "validate_dataset_id",
 ]

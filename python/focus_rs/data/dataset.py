@@ -10,7 +10,9 @@ observation of that episode, never the first observation of the next one.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -181,6 +183,15 @@ class TransitionDataset:
             "terminals": torch.as_tensor(self.terminals.astype(np.float32), device=device),
         }
 
+    def save(self, path_or_id: str | os.PathLike[str], overwrite: bool = False) -> Any:
+        """Write to a `.npz` / `.hdf5` / `.h5` file or a local Minari id (see `focus_rs.data.save_dataset`).
+
+        An existing target is refused unless `overwrite`; the write is atomic. Returns the path written.
+        """
+        from focus_rs.data.storage import save_dataset
+
+        return save_dataset(self, path_or_id, overwrite=overwrite)
+
     def content_equal(self, other: TransitionDataset) -> bool:
         """Same arrays (bytes and dtypes) and same metadata."""
         return all(
@@ -205,6 +216,22 @@ class TransitionDataset:
         if returns.size and self.metadata.get("random_return") is not None and self.metadata.get("expert_return") is not None:
             out["normalized_score_mean"] = float(self.normalized_score(returns).mean())
         return out
+
+
+def dataset_fingerprint(ds: TransitionDataset) -> str:
+    """sha256 (hex) of the six arrays: name, dtype, shape and bytes of each, in `ARRAY_KEYS` order.
+
+    Metadata is left out (it holds the package version), so the fingerprint says whether two
+    datasets hold the same transitions, e.g. whether a resumed run sees the data it started with.
+    """
+    if not isinstance(ds, TransitionDataset):
+        raise TypeError(f"dataset_fingerprint needs a TransitionDataset, got {type(ds).__name__}")
+    digest = hashlib.sha256()
+    for key in ARRAY_KEYS:
+        arr = np.ascontiguousarray(getattr(ds, key))
+        digest.update(f"{key}:{arr.dtype.str}:{arr.shape};".encode())
+        digest.update(memoryview(arr).cast("B"))
+    return digest.hexdigest()
 
 
 def concatenate(parts: list[TransitionDataset], metadata: Mapping[str, Any]) -> TransitionDataset:

@@ -22,6 +22,9 @@ MASK_KINDS = ("exact", "effective")
 __all__ = [
     "ENV_IDS",
     "MASK_KINDS",
+    "ResolvedEnv",
+    "check_dataset_matches_env",
+    "resolve_any_env",
     "make_env",
     "reference_returns",
     "register_envs",
@@ -29,6 +32,16 @@ __all__ = [
     "termination_fn",
     "true_mask",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    # resolve_any_env and friends import gymnasium-facing helpers: loaded on first use, so that this
+    # package stays numpy-only at import.
+    if name in ("ResolvedEnv", "check_dataset_matches_env", "resolve_any_env"):
+        from focus_rs.envs import resolve
+
+        return getattr(resolve, name)
+    raise AttributeError(f"module 'focus_rs.envs' has no attribute {name!r}")
 
 
 def resolve_env_id(name_or_id: str) -> str:

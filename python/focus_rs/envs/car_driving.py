@@ -133,6 +133,7 @@ class CarDrivingEnv(gym.Env):
         self._state: np.ndarray | None = None
         self.elapsed_steps = 0
         self._trail: list[np.ndarray] = []
+        self._arrived = False  # the arrival bonus was paid in this episode
 
     # -- state access ------------------------------------------------------------------------
     @property
@@ -154,6 +155,7 @@ class CarDrivingEnv(gym.Env):
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"state must be finite, got {arr.tolist()}")
         self._state = arr.copy()
+        self._arrived = False  # a placed car starts a fresh transition, bonus included
         # The car is placed, not driven there: the trail restarts at the new position.
         self._trail = [self._state[4:6].copy()]
 
@@ -170,6 +172,7 @@ class CarDrivingEnv(gym.Env):
         speed = V_MAX * rng.uniform(0.5, 1.0)
         self._state = np.array([heading, speed, speed * np.cos(heading), speed * np.sin(heading), 0.0, 0.0])
         self.elapsed_steps = 0
+        self._arrived = False
         self._trail = [self._state[4:6].copy()]
         return self._state.copy(), {"distance": float(goal_distance(self._state))}
 
@@ -196,7 +199,11 @@ class CarDrivingEnv(gym.Env):
         dist = math.hypot(p_x - _GOAL_X, p_y - _GOAL_Y)
         next_dist = math.hypot(next_px - _GOAL_X, next_py - _GOAL_Y)
         terminated = next_dist < GOAL_RADIUS
-        step_reward = 10.0 * (dist - next_dist) - 0.5 + (50.0 if terminated else 0.0)
+        # The arrival bonus is paid once per episode: a caller that steps on after termination
+        # (gymnasium leaves that undefined) must not collect it again.
+        bonus = 50.0 if terminated and not self._arrived else 0.0
+        step_reward = 10.0 * (dist - next_dist) - 0.5 + bonus
+        self._arrived = self._arrived or terminated
         self._state = next_state
         self.elapsed_steps += 1
         if self.render_mode is not None:  # the trail is only drawn, so only kept when rendering

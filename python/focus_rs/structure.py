@@ -527,10 +527,11 @@ class CausalStructure:
         target = check.path(path, "path")
         # Floats are written with repr precision, so load(save(s)) reproduces the arrays exactly.
         text = json.dumps(self.to_dict(), indent=1, allow_nan=False)
-        temporary = f"{target}.tmp{os.getpid()}"
-        with open(temporary, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        os.replace(temporary, target)
+        # A hidden temporary file in the same folder, removed on any failure; one left by a killed
+        # process is hidden and never read as a structure.
+        from focus_rs.utils.checkpoint import atomic_write_bytes
+
+        atomic_write_bytes(text.encode("utf-8"), target)
         return target
 
     @classmethod
@@ -568,6 +569,8 @@ class CausalStructure:
                 data = json.load(handle)
             except json.JSONDecodeError as exc:
                 raise InvalidInputError(f"{source}: not valid JSON ({exc})") from exc
+            except UnicodeDecodeError as exc:
+                raise InvalidInputError(f"{source}: not UTF-8 text, so not a structure file ({exc})") from exc
         return cls.from_dict(data, source=source)
 
 

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from focus_rs.data.dataset import ARRAY_KEYS, DatasetValidationError, TransitionDataset
-from focus_rs.utils.locking import exclusive_lock
+from focus_rs.utils.locking import LockedError, exclusive_lock
 
 NAMESPACE = "focus_rs"
 FILE_SUFFIXES = (".npz", ".hdf5", ".h5")
@@ -431,6 +431,8 @@ def _open_minari(dataset_id_or_dir: str | Path) -> tuple[Any, str]:
         if not _VERSIONED_NAME.fullmatch(dataset_id.rsplit("/", 1)[-1]):
             dataset_id = _latest_version(root, dataset_id)
         if not (_dataset_folder(root, dataset_id) / "data").is_dir():
+            _repair_if_idle(root, dataset_id)
+        if not (_dataset_folder(root, dataset_id) / "data").is_dir():
             local = sorted(minari.list_local_datasets())
             close = difflib.get_close_matches(dataset_id, local, n=3, cutoff=0.5)
             hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
@@ -445,6 +447,17 @@ def _open_minari(dataset_id_or_dir: str | Path) -> tuple[Any, str]:
     except Exception as exc:  # Minari raises JSONDecodeError, KeyError, AttributeError, OSError, ...
         raise DatasetValidationError(f"Minari dataset {name} is unreadable (corrupt metadata or data): "
                                      f"{_one_line(exc)}") from None
+
+
+def _repair_if_idle(root: Path, dataset_id: str) -> None:
+    """Put back a dataset whose overwrite was killed mid-swap, unless a writer of the id is at work."""
+    if not any(root.glob(f"{_TMP_ROOT_PREFIX}{_flat_id(dataset_id)}#*/replaced")):
+        return
+    try:
+        with exclusive_lock(root / _LOCKS_FOLDER / _flat_id(dataset_id), "dataset id"):
+            _recover_interrupted_writes(root, dataset_id, _dataset_folder(root, dataset_id))
+    except LockedError:
+        pass  # a live writer: it is between its two renames, and will finish the swap
 
 
 def _latest_version(root: Path, dataset_id: str) -> str:

@@ -216,7 +216,8 @@ def test_corrupt_world_model_dirs(tmp_path, fault_log):
     torch = pytest.importorskip("torch")
     from focus_rs.world_models import EnsembleDynamics, WorldModelConfig
 
-    model = EnsembleDynamics(3, 1, WorldModelConfig(ensemble_size=2, num_elites=1, hidden_dims=(8, 8), weight_decays=(0.0, 0.0, 0.0)), seed=0)
+    config = WorldModelConfig(ensemble_size=2, num_elites=1, hidden_dims=(8, 8), weight_decays=(0.0, 0.0, 0.0))
+    model = EnsembleDynamics(3, 1, config, seed=0)
     good = tmp_path / "good"
     model.save(good)
     marker = tmp_path / "ran"

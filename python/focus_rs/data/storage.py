@@ -426,7 +426,9 @@ def _open_minari(dataset_id_or_dir: str | Path) -> tuple[Any, str]:
         try:
             validate_dataset_id(dataset_id, for_writing=False)
         except ValueError as exc:
-            raise FileNotFoundError(f"no such dataset file or folder {dataset_id!r}, and not a dataset id: {exc}") from None
+            raise FileNotFoundError(
+                f"no such dataset file or folder {dataset_id!r}, and not a dataset id: {exc}"
+            ) from None
         root = datasets_root()
         if not _VERSIONED_NAME.fullmatch(dataset_id.rsplit("/", 1)[-1]):
             dataset_id = _latest_version(root, dataset_id)

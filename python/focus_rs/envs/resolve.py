@@ -111,7 +111,9 @@ def _spaces(env_id: str) -> tuple[int, int]:
 
 def _check_user_rule(rule: Any, env_id: str, obs_dim: int, act_dim: int) -> TerminationFn:
     if not callable(rule):
-        raise TypeError(f"termination_fn must be callable f(obs, act, next_obs) -> bool array, got {type(rule).__name__}")
+        raise TypeError(
+            f"termination_fn must be callable f(obs, act, next_obs) -> bool array, got {type(rule).__name__}"
+        )
     obs = np.zeros((2, obs_dim), dtype=np.float32)
     act = np.zeros((2, act_dim), dtype=np.float32)
     try:

@@ -281,3 +281,39 @@ def test_crafted_checkpoints_run_nothing(tmp_path, fault_log):
             assert str(bad) in str(exc)
         fault_log.probe()
     assert not marker.exists()
+
+
+def test_arrays_declaring_impossible_sizes_are_refused_before_allocation(small, tmp_path, fault_log):
+    """A header claiming 24 TB (a few bytes stored, or compressed) must not make the loader try."""
+    import io
+
+    import h5py
+    from numpy.lib import format as npy_format
+
+    header = io.BytesIO()
+    npy_format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (10**12, 6)})
+    member = header.getvalue() + b"\0" * 64
+    for compression, word in ((zipfile.ZIP_STORED, "only 192 bytes are stored"),
+                              (zipfile.ZIP_DEFLATED, "memory available")):
+        path = tmp_path / f"huge-{compression}.npz"
+        with zipfile.ZipFile(path, "w", compression=compression) as archive:
+            for key, value in small.arrays().items():
+                if key != "observations":
+                    buffer = io.BytesIO()
+                    np.save(buffer, value)
+                    archive.writestr(f"{key}.npy", buffer.getvalue())
+            archive.writestr("observations.npy", member)
+        with pytest.raises(DatasetValidationError, match=f"'observations' declares shape.*{word}") as info:
+            load_dataset(path)
+        one_line_naming(info.value, path)
+        fault_log.probe()
+    path = tmp_path / "huge.hdf5"
+    with h5py.File(path, "w") as handle:
+        for key, value in small.arrays().items():
+            if key != "rewards":
+                handle.create_dataset(key, data=value)
+        handle.create_dataset("rewards", shape=(10**13,), dtype="f4", chunks=(1024,))  # nothing written
+    assert path.stat().st_size < 1_000_000
+    with pytest.raises(DatasetValidationError, match="'rewards' declares shape.*memory available"):
+        load_dataset(path)
+    fault_log.probe()

@@ -229,6 +229,13 @@ def _load_npz(path: Path) -> TransitionDataset:
         arrays: dict[str, np.ndarray] = {}
         for key in (k for k in ARRAY_KEYS + (_METADATA_KEY,) if k in data.files):
             try:
+                shape, dtype, stored = _npz_header(data, key)
+            except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+                raise DatasetValidationError(f"{path}: array {key!r} has no readable .npy header: "
+                                             f"{_one_line(exc)}") from None
+            if not dtype.hasobject:
+                _check_declared_size(path, key, shape, dtype, stored)
+            try:
                 arrays[key] = data[key]
             except ValueError as exc:  # an object array: loading it would unpickle
                 raise DatasetValidationError(
@@ -244,6 +251,54 @@ def _load_npz(path: Path) -> TransitionDataset:
                                      f"of shape {raw.shape}")
     metadata = _parse_metadata(None if raw is None else str(raw), path)
     return _from_file_arrays(arrays, metadata, path)
+
+
+def _available_memory() -> int | None:
+    """Bytes this process may still allocate: MemAvailable, capped by an address-space rlimit."""
+    import resource
+
+    limits = []
+    try:
+        with open("/proc/meminfo", encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    limits.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        limits.append(int(soft))
+    return min(limits) if limits else None
+
+
+def _check_declared_size(path: Path, key: str, shape: tuple[int, ...], dtype: np.dtype, stored: int | None) -> None:
+    """Refuse an array whose declared size cannot be real (more than its stored bytes, uncompressed)
+    or cannot fit in memory, before anything is allocated for it."""
+    nbytes = int(np.prod(shape, dtype=object)) * int(dtype.itemsize)
+    if stored is not None and nbytes > stored:
+        raise DatasetValidationError(
+            f"{path}: array {key!r} declares shape {shape} ({nbytes} bytes) but only {stored} bytes are stored "
+            "(truncated file or crafted header)"
+        )
+    available = _available_memory()
+    if available is not None and nbytes > available:
+        raise DatasetValidationError(
+            f"{path}: array {key!r} declares shape {shape} of {dtype} ({nbytes / 1e9:.1f} GB), more than the "
+            f"{available / 1e9:.1f} GB of memory available (corrupt or crafted file?)"
+        )
+
+
+def _npz_header(data: Any, key: str) -> tuple[tuple[int, ...], np.dtype, int | None]:
+    """(shape, dtype, stored bytes if uncompressed) of an .npz member, from its header only."""
+    from numpy.lib import format as npy_format
+
+    info = data.zip.getinfo(f"{key}.npy")
+    with data.zip.open(info) as handle:
+        version = npy_format.read_magic(handle)
+        reader = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
+        shape, _, dtype = reader(handle, max_header_size=100_000)
+    stored = info.file_size if info.compress_type == zipfile.ZIP_STORED else None
+    return tuple(int(d) for d in shape), np.dtype(dtype), stored
 
 
 def _parse_metadata(raw: str | bytes | None, source: Any) -> dict[str, Any]:
@@ -282,6 +337,7 @@ def _load_hdf5(path: Path) -> TransitionDataset:
             node = handle[key]
             if not isinstance(node, h5py.Dataset):
                 raise DatasetValidationError(f"{path}: {key!r} is an HDF5 {type(node).__name__}, expected an array")
+            _check_declared_size(path, key, tuple(node.shape or ()), node.dtype, None)
             try:
                 arrays[key] = node[()]
             except (OSError, ValueError, TypeError) as exc:

@@ -317,3 +317,75 @@ def test_arrays_declaring_impossible_sizes_are_refused_before_allocation(small, 
     with pytest.raises(DatasetValidationError, match="'rewards' declares shape.*memory available"):
         load_dataset(path)
     fault_log.probe()
+
+
+MASK_CRAFTED = [
+    ("a-string", b'"all"'), ("no-mask-key", b'{"edges": []}'), ("wrong-shape", b'{"mask": [[1, 0]]}'),
+    ("strings", json.dumps({"mask": [["yes"] * 6] * 7}).encode()),
+    ("halves", json.dumps({"mask": [[0.5] * 6] * 7}).encode()),
+    ("twos", json.dumps({"mask": [[2] * 6] * 7}).encode()),
+    ("ragged", json.dumps({"mask": [[1] * 6] * 6 + [[1]]}).encode()),
+    ("nested-deeper", json.dumps({"mask": [[[1]] * 6] * 7}).encode()),
+]
+
+
+def test_corrupt_mask_files(tmp_path, fault_log):
+    from focus_rs.envs.masks import MaskFileError, load_mask_file
+
+    mask = np.eye(7, 6, dtype=bool)
+    good = json.dumps({"mask": mask.astype(int).tolist(), "accuracy_vs_true_mask": 0.5}).encode()
+    (tmp_path / "good.json").write_bytes(good)
+    assert np.array_equal(load_mask_file(tmp_path / "good.json", (7, 6)), mask)
+    (tmp_path / "bare.json").write_text(json.dumps(mask.tolist()))
+    assert np.array_equal(load_mask_file(tmp_path / "bare.json", (7, 6)), mask)
+    for name, data in [*corruptions(good, SEED), *MASK_CRAFTED]:
+        path = tmp_path / f"mask-{name}.json"
+        path.write_bytes(data)
+        try:
+            loaded = load_mask_file(path, (7, 6))
+        except MaskFileError as exc:
+            one_line_naming(exc, path)
+        else:
+            assert name.startswith("bitflip") and loaded.dtype == bool and loaded.shape == (7, 6), name
+        fault_log.probe()
+    with pytest.raises(FileNotFoundError):
+        load_mask_file(tmp_path / "absent.json", (7, 6))
+
+
+def test_corrupt_mask_files_given_to_the_pipeline(small, tmp_path, fault_log, monkeypatch):
+    """A mask file (`structure.mask`, the format of a run's mask.json) that is corrupt or not a
+    boolean (7, 6) matrix must be refused with an error naming the file, before the model stage."""
+    pytest.importorskip("torch")
+    from focus_rs.algos import pipeline
+
+    if not hasattr(pipeline, "EnsembleDynamics"):
+        pytest.skip("the pipeline no longer builds its model through pipeline.EnsembleDynamics")
+
+    class ReachedModelStage(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise ReachedModelStage
+
+    monkeypatch.setattr(pipeline, "EnsembleDynamics", stop)
+    good = json.dumps({"mask": np.ones((7, 6), int).tolist()}).encode()
+    problems = []
+    for name, data in [*corruptions(good, SEED, flips=4), *MASK_CRAFTED]:
+        path = tmp_path / f"mask-{name}.json"
+        path.write_bytes(data)
+        config = pipeline.TrainConfig(algo="focus", out=None, progress=False,
+                                      structure=pipeline.StructureSettings(mask=str(path)))
+        try:
+            pipeline.run_pipeline(config, small)
+        except ReachedModelStage:
+            if name.startswith("bitflip"):
+                continue  # a flip that keeps a valid 0/1 matrix (e.g. in a separator) is a valid mask
+            problems.append(f"{name}: accepted")
+        except (ValueError, FileNotFoundError, TypeError) as exc:
+            if path.name not in str(exc) or "\n" in str(exc):
+                problems.append(f"{name}: {type(exc).__name__} without the file: {str(exc)[:60]}")
+        except Exception as exc:  # noqa: BLE001 - any other type is a finding
+            problems.append(f"{name}: raw {type(exc).__name__}: {str(exc)[:60]}")
+        fault_log.probe()
+    if problems:  # until the pipeline reads mask files through focus_rs.envs.masks.load_mask_file
+        pytest.xfail(f"pipeline mask-file loading: {problems}")

@@ -278,3 +278,64 @@ if __name__ == "__main__":  # python -m focus_rs.envs.masks OUT.json: regenerate
 
     target = sys.argv[1] if len(sys.argv) > 1 else str(resources.files("focus_rs.envs").joinpath(PENDULUM_MASKS_FILE))
     print(_format_json(write_pendulum_masks(target)), end="")
+
+
+class MaskFileError(ValueError):
+    """A mask file is unreadable or does not hold a boolean (n_s + n_a, n_s) matrix; names the file."""
+
+
+def parse_mask(spec: Any, shape: tuple[int, int], source: str = "mask") -> np.ndarray:
+    """A mask given as nested lists / an array of booleans or 0/1 numbers, checked to be `shape`.
+
+    Strings, other numbers (0.5, 2), ragged rows and a wrong shape are refused (MaskFileError naming
+    `source`): silently reading them as True would train a world model on a mask nobody gave.
+    """
+    try:
+        mask = np.asarray(spec)
+    except (TypeError, ValueError) as exc:
+        raise MaskFileError(f"{source}: the mask is not a rectangular matrix ({exc})") from None
+    if mask.dtype == object or mask.dtype.kind not in "biuf":
+        raise MaskFileError(f"{source}: the mask must hold booleans or 0/1, got dtype {mask.dtype}")
+    if mask.shape != tuple(shape):
+        raise MaskFileError(
+            f"{source}: the mask must have shape {tuple(shape)} (n_s + n_a inputs, n_s outputs), got {mask.shape}"
+        )
+    if mask.dtype.kind != "b":
+        bad = ~np.isin(mask, (0, 1))
+        if bad.any():
+            i, j = (int(v) for v in np.argwhere(bad)[0])
+            raise MaskFileError(
+                f"{source}: the mask must hold only 0/1 or booleans, got {mask[i, j]!r} at [{i}][{j}]"
+            )
+    return mask.astype(bool)
+
+
+def load_mask_file(path: Any, shape: tuple[int, int]) -> np.ndarray:
+    """Read a mask JSON file (a run's mask.json, an object with a "mask" key, or a bare list of lists).
+
+    Raises FileNotFoundError for a missing file and MaskFileError (a ValueError), one line naming the
+    file, for anything else: not UTF-8, not JSON, no "mask" key, not a boolean matrix of `shape`.
+    """
+    from pathlib import Path
+
+    source = str(path)
+    if not Path(source).is_file():
+        raise FileNotFoundError(f"mask file {source} not found")
+    try:
+        with open(source, encoding="utf-8") as handle:
+            content = json.load(handle)
+    except UnicodeDecodeError as exc:
+        raise MaskFileError(f"{source}: not UTF-8 text, so not a mask file ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise MaskFileError(f"{source}: not valid JSON ({exc})") from None
+    if isinstance(content, dict):
+        if "mask" not in content:
+            raise MaskFileError(
+                f"{source}: a mask file object needs a \"mask\" key, got keys {sorted(content)[:10]}"
+            )
+        content = content["mask"]
+    if not isinstance(content, list):
+        raise MaskFileError(
+            f"{source}: expected a list of lists (or an object with \"mask\"), got {type(content).__name__}"
+        )
+    return parse_mask(content, shape, source)

@@ -15,6 +15,7 @@ import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -183,7 +184,7 @@ class TransitionDataset:
             "terminals": torch.as_tensor(self.terminals.astype(np.float32), device=device),
         }
 
-    def save(self, path_or_id: str | os.PathLike[str], overwrite: bool = False) -> Any:
+    def save(self, path_or_id: str | os.PathLike[str], overwrite: bool = False) -> Path:
         """Write to a `.npz` / `.hdf5` / `.h5` file or a local Minari id (see `focus_rs.data.save_dataset`).
 
         An existing target is refused unless `overwrite`; the write is atomic. Returns the path written.

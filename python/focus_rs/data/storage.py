@@ -516,6 +516,8 @@ def _repair_if_idle(root: Path, dataset_id: str) -> None:
             _recover_interrupted_writes(root, dataset_id, _dataset_folder(root, dataset_id))
     except LockedError:
         pass  # a live writer: it is between its two renames, and will finish the swap
+    except OSError:
+        pass  # a read-only datasets root: nothing this reader may repair
 
 
 def _latest_version(root: Path, dataset_id: str) -> str:

@@ -11,7 +11,7 @@ import focus_rs
 
 # Each module defines `add_parser(subparsers)` (which sets `func`) and is imported only
 # when the command line is built, so `focus-rs discover` never imports torch.
-COMMAND_MODULES: tuple[str, ...] = ("sac", "dataset", "train", "eval", "demo", "discover")
+COMMAND_MODULES: tuple[str, ...] = ("sac", "dataset", "train", "eval", "demo", "discover", "experiment")
 
 
 def build_parser() -> argparse.ArgumentParser:

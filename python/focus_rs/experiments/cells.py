@@ -91,7 +91,15 @@ def ensure_datasets(spec: ExperimentSpec, log: Any = print) -> None:
 
         make = ref.make
         log(f"building dataset {ref.source} ({make})")
-        ds = data.make_dataset(make["env"], make["kind"], size=int(make.get("size", 100_000)), seed=int(make.get("seed", 0)))
+        # The SAC run behind the medium kinds is cached where `focus-rs dataset make` caches it, so
+        # that the mixed-X datasets of one seed share one run and equal the command's datasets.
+        ds = data.make_dataset(
+            make["env"],
+            make["kind"],
+            size=int(make.get("size", 100_000)),
+            seed=int(make.get("seed", 0)),
+            cache_dir=data.datasets_root() / ".focus_rs_cache",
+        )
         if _is_file(ref.source):
             Path(ref.source).parent.mkdir(parents=True, exist_ok=True)
         data.save_dataset(ds, ref.source)

@@ -205,7 +205,7 @@ def _base_method(method: str) -> str:
 
 def cell_plan(spec: ExperimentSpec, cell: Cell, info: DatasetInfo) -> dict[str, Any]:
     """Everything that decides the cell's result, as plain JSON values (see the module docstring)."""
-    settings = spec.methods[_base_method(cell.method)]
+    settings = spec.methods[cell.method if cell.method in spec.methods else _base_method(cell.method)]
     plan: dict[str, Any] = {
         "experiment_kind": cell.kind,
         "method": cell.method,

@@ -369,7 +369,7 @@ def _check_train_overrides(preset: str, shared: dict[str, Any], own: dict[str, A
     try:
         build_config(preset, deep_merge(shared, own))
     except (TypeError, ValueError) as exc:
-        raise fail(f"overrides (with {prefix}.overrides)", str(exc)) from None
+        raise fail(f"{prefix}.overrides" if own else "overrides", str(exc)) from None
 
 
 def _check_lncm(values: dict[str, Any], field_name: str, fail: Any) -> None:

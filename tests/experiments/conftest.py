@@ -13,8 +13,6 @@ REPO = Path(__file__).resolve().parents[2]
 TINY_SPEC = REPO / "experiments" / "tiny.toml"
 
 
-
-
 @pytest.fixture(scope="session")
 def tiny_spec_path() -> Path:
     return TINY_SPEC

@@ -16,9 +16,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from focus_rs.experiments import load_spec, parse_spec, plan_cells, run_experiment  # noqa: E402
-from focus_rs.experiments.results import VOLATILE_FIELDS, read_result, result_status, write_result  # noqa: E402
-from focus_rs.experiments.worker import execute_cell  # noqa: E402
+from focus_rs.experiments import load_spec, parse_spec, plan_cells, run_experiment
+from focus_rs.experiments.results import VOLATILE_FIELDS, read_result, result_status, write_result
+from focus_rs.experiments.worker import execute_cell
 
 CELLS = ("focus__car-random-1000__s0", "mopo__car-random-1000__s0")
 
@@ -90,8 +90,12 @@ def test_stale_cells_are_detected_and_only_they_rerun(tiny_run, tiny_spec_path, 
     # With the MOPO result gone, --only-stale reruns the focus cell only and leaves MOPO missing.
     mopo_path.unlink()
     summary = run_experiment(
-        load_spec(tiny_spec_path), workers=1, only_stale=True, results_dir=results_root,
-        runs_dir=tmp_path / "runs", log=lambda line: None,
+        load_spec(tiny_spec_path),
+        workers=1,
+        only_stale=True,
+        results_dir=results_root,
+        runs_dir=tmp_path / "runs",
+        log=lambda line: None,
     )
     assert summary.ran == [CELLS[0]] and summary.skipped == [CELLS[1]]
     assert not mopo_path.exists()
@@ -111,8 +115,10 @@ def test_an_interrupted_cell_resumes_from_its_checkpoint(tiny_run, tiny_spec_pat
 
     workdir, _, folder = tiny_run
     monkeypatch.chdir(workdir)
-    planned = {p.cell.cell_id: p for p in plan_cells(load_spec(tiny_spec_path), results_dir=tmp_path / "results",
-                                                      runs_dir=tmp_path / "runs")}
+    planned = {
+        p.cell.cell_id: p
+        for p in plan_cells(load_spec(tiny_spec_path), results_dir=tmp_path / "results", runs_dir=tmp_path / "runs")
+    }
     task = planned[CELLS[1]].task
     original = MOPOTrainer.train_steps
     calls = {"n": 0}
@@ -146,8 +152,9 @@ def test_kill_9_of_the_runner_loses_at_most_the_current_epoch(tiny_spec_path, tm
     spec_path.write_text(_to_toml(values))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     cmd = [sys.executable, "-m", "focus_rs.cli", "experiment", "run", str(spec_path), "--workers", "1"]
-    runner = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              start_new_session=True)
+    runner = subprocess.Popen(
+        cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     run_dir = tmp_path / "runs" / "experiments" / "tiny" / CELLS[1]
     metrics = run_dir / "metrics.csv"
     checkpoint = run_dir / "checkpoints" / "last.pt"
@@ -172,7 +179,7 @@ def test_kill_9_of_the_runner_loses_at_most_the_current_epoch(tiny_spec_path, tm
                 time.sleep(0.1)
     result_path = tmp_path / "results" / "tiny" / f"{CELLS[1]}.json"
     assert not result_path.exists()
-    done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr
     result = read_result(result_path)
     assert result["resumed"] is True and len(result["curve"]) == 8
@@ -208,7 +215,9 @@ def _to_toml(values: dict) -> str:
             return "{ " + ", ".join(f"{k} = {scalar(x)}" for k, x in v.items()) + " }"
         return repr(v)
 
-    lines = [f"{k} = {scalar(v)}" for k, v in values.items() if not (isinstance(v, dict) and k in ("overrides", "method"))]
+    lines = [
+        f"{k} = {scalar(v)}" for k, v in values.items() if not (isinstance(v, dict) and k in ("overrides", "method"))
+    ]
 
     def table(prefix, d):
         flat = {k: v for k, v in d.items() if not isinstance(v, dict) or k == "options"}
@@ -227,19 +236,23 @@ def _to_toml(values: dict) -> str:
 def test_structure_cells_score_the_mask_against_the_truth(tiny_run, tmp_path, monkeypatch):
     workdir, _, _ = tiny_run
     monkeypatch.chdir(workdir)
-    spec = parse_spec({
-        "name": "tiny-structure",
-        "kind": "structure",
-        "datasets": [{"path": "runs/experiments/datasets/car-random-1000.npz", "name": "car-random-1000"}],
-        "methods": ["focus", "lncm"],
-        "sizes": [150],
-        "seeds": [0],
-        "method": {
-            "focus": {"options": {"kernel_width": "empirical"}},
-            "lncm": {"lncm": {"warmup_steps": 20, "rounds": 4, "functional_steps": 5, "structural_steps": 2}},
-        },
-    })
-    summary = run_experiment(spec, workers=1, results_dir=tmp_path / "results", runs_dir=tmp_path / "runs", log=lambda line: None)
+    spec = parse_spec(
+        {
+            "name": "tiny-structure",
+            "kind": "structure",
+            "datasets": [{"path": "runs/experiments/datasets/car-random-1000.npz", "name": "car-random-1000"}],
+            "methods": ["focus", "lncm"],
+            "sizes": [150],
+            "seeds": [0],
+            "method": {
+                "focus": {"options": {"kernel_width": "empirical"}},
+                "lncm": {"lncm": {"warmup_steps": 20, "rounds": 4, "functional_steps": 5, "structural_steps": 2}},
+            },
+        }
+    )
+    summary = run_experiment(
+        spec, workers=1, results_dir=tmp_path / "results", runs_dir=tmp_path / "runs", log=lambda line: None
+    )
     assert not summary.failed, summary.failed
     from focus_rs.envs import true_mask
     from focus_rs.structure import structure_accuracy
@@ -264,8 +277,11 @@ def test_ray_backend_gives_the_local_result_files(tiny_run, tiny_spec_path, tmp_
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         summary = run_experiment(
-            load_spec(tiny_spec_path), backend="ray", results_dir=tmp_path / "results",
-            runs_dir=tmp_path / "runs", log=lambda line: None,
+            load_spec(tiny_spec_path),
+            backend="ray",
+            results_dir=tmp_path / "results",
+            runs_dir=tmp_path / "runs",
+            log=lambda line: None,
         )
     finally:
         ray.shutdown()

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import copy
-import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
-
+import tomllib
 from focus_rs.experiments import SpecError, load_spec, parse_spec
 from focus_rs.experiments.cells import Cell, DatasetInfo, cell_plan, expand_cells, fingerprint
-
-from pathlib import Path
 
 TINY_SPEC = Path(__file__).resolve().parents[2] / "experiments" / "tiny.toml"
 
@@ -58,14 +56,22 @@ def with_(**changes) -> dict:
         (with_(overrides={"mopo": {"epochs": 0}}), "overrides", "mopo.epochs must be >= 1"),
         (with_(overrides={"colour": 1}), "overrides", "unknown train option(s) ['colour']"),
         (with_(method={"mopo": {"overrides": {"seed": 3}}}), "method.mopo.overrides.seed", "set by the method"),
-        (with_(methods=["lncm"], method={"lncm": {"lncm": {"hiden": 3}}}), "method.lncm.lncm.hiden", "unknown LNCM option"),
+        (
+            with_(methods=["lncm"], method={"lncm": {"lncm": {"hiden": 3}}}),
+            "method.lncm.lncm.hiden",
+            "unknown LNCM option",
+        ),
         (with_(methods=["lncm"], method={"lncm": {"lncm": {"rounds": 0}}}), "method.lncm.lncm", "rounds must be >= 1"),
         (with_(method={"focus": {"lncm": {"rounds": 3}}}), "method.focus.lncm", "method 'lncm' only"),
         (with_(sizes=[100]), "sizes", "structure experiments only"),
         (with_(kind="structure", methods=["focus"]), "sizes", "non-empty list"),
         (with_(kind="structure", sizes=[100], methods=["mopo"]), "methods[0]", "unknown structure method 'mopo'"),
         (with_(kind="structure", methods=["focus"], sizes=[5]), "sizes[0]", ">= 10"),
-        (with_(kind="structure", methods=["focus"], sizes=[100], overrides={"mopo": {"epochs": 1}}), "overrides", "trains no policy"),
+        (
+            with_(kind="structure", methods=["focus"], sizes=[100], overrides={"mopo": {"epochs": 1}}),
+            "overrides",
+            "trains no policy",
+        ),
         (with_(model_error_rows=0), "model_error_rows", "positive"),
     ],
 )
@@ -113,7 +119,9 @@ def test_shipped_specs_load_with_the_required_seeds():
 
 
 def test_true_mask_is_one_cell_on_the_car_and_two_on_the_pendulum():
-    spec = parse_spec(with_(methods=["true-mask"], datasets=["focus_rs/car-random-v0", "focus_rs/pendulum-random-v0"], seeds=[0]))
+    spec = parse_spec(
+        with_(methods=["true-mask"], datasets=["focus_rs/car-random-v0", "focus_rs/pendulum-random-v0"], seeds=[0])
+    )
     cells = expand_cells(spec, {"focus_rs/car-random-v0": CAR, "focus_rs/pendulum-random-v0": PENDULUM})
     assert [c.cell_id for c in cells] == [
         "true-mask__car-random-v0__s0",
@@ -125,7 +133,16 @@ def test_true_mask_is_one_cell_on_the_car_and_two_on_the_pendulum():
 def test_methods_map_onto_the_pipeline_settings():
     from focus_rs.envs import true_mask
 
-    methods = ["focus", "mopo", "mopo-shared", "focus-kci", "focus-condition", "lncm", "true-mask-exact", "true-mask-effective"]
+    methods = [
+        "focus",
+        "mopo",
+        "mopo-shared",
+        "focus-kci",
+        "focus-condition",
+        "lncm",
+        "true-mask-exact",
+        "true-mask-effective",
+    ]
     spec = parse_spec(with_(methods=methods, datasets=["focus_rs/pendulum-random-v0"], seeds=[7]))
     ref = spec.datasets[0]
     plans = {m: cell_plan(spec, Cell("t", "policy", m, ref, 7), PENDULUM) for m in methods}

@@ -109,7 +109,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    return report_command(ExperimentReportConfig(results_dir=args.results_dir, out=args.out, reps=args.reps, seed=args.seed))
+    return report_command(
+        ExperimentReportConfig(results_dir=args.results_dir, out=args.out, reps=args.reps, seed=args.seed)
+    )
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -126,18 +128,33 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
     run = actions.add_parser("run", help="run the missing and stale cells of SPEC.toml")
     run.add_argument("spec", metavar="SPEC.toml", help="the experiment spec")
-    run.add_argument("--workers", type=int, default=run_defaults.workers, help="local worker processes (default: %(default)s)")
-    run.add_argument("--backend", choices=("local", "ray"), default=run_defaults.backend, help="where cells run (default: %(default)s)")
-    run.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster address (ray backend; default: a local Ray)")
+    run.add_argument(
+        "--workers", type=int, default=run_defaults.workers, help="local worker processes (default: %(default)s)"
+    )
+    run.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default=run_defaults.backend,
+        help="where cells run (default: %(default)s)",
+    )
+    run.add_argument(
+        "--address", default=None, metavar="ADDR", help="Ray cluster address (ray backend; default: a local Ray)"
+    )
     run.add_argument("--only-stale", action="store_true", help="rerun only cells whose result is stale")
-    run.add_argument("--results", default=run_defaults.results, metavar="DIR", help="results root (default: %(default)s)")
-    run.add_argument("--runs", default=run_defaults.runs, metavar="DIR", help="run directories' root (default: %(default)s)")
+    run.add_argument(
+        "--results", default=run_defaults.results, metavar="DIR", help="results root (default: %(default)s)"
+    )
+    run.add_argument(
+        "--runs", default=run_defaults.runs, metavar="DIR", help="run directories' root (default: %(default)s)"
+    )
     run.set_defaults(func=_run)
 
     report = actions.add_parser("report", help="tables (markdown, CSV) and figures from a results folder")
     report.add_argument("results_dir", metavar="RESULTS_DIR", help="results/<experiment> or results")
     report.add_argument("--out", default=None, metavar="DIR", help="output folder (default: RESULTS_DIR/report)")
-    report.add_argument("--reps", type=int, default=report_defaults.reps, help="bootstrap replications (default: %(default)s)")
+    report.add_argument(
+        "--reps", type=int, default=report_defaults.reps, help="bootstrap replications (default: %(default)s)"
+    )
     report.add_argument("--seed", type=int, default=report_defaults.seed, help="bootstrap seed (default: %(default)s)")
     report.set_defaults(func=_report)
     parser.set_defaults(func=lambda _args: (parser.print_help(), 2)[1])

@@ -10,10 +10,17 @@ Needs the `rl` extra; the report needs the `experiments` extra (rliable), Ray th
 """
 
 from focus_rs.experiments.cells import Cell, cell_plan, expand_cells, fingerprint
-from focus_rs.experiments.results import code_version, read_result, read_results, result_status
 from focus_rs.experiments.report import write_report
+from focus_rs.experiments.results import code_version, read_result, read_results, result_status
 from focus_rs.experiments.runner import RunSummary, plan_cells, run_experiment
-from focus_rs.experiments.spec import POLICY_METHODS, STRUCTURE_METHODS, ExperimentSpec, SpecError, load_spec, parse_spec
+from focus_rs.experiments.spec import (
+    POLICY_METHODS,
+    STRUCTURE_METHODS,
+    ExperimentSpec,
+    SpecError,
+    load_spec,
+    parse_spec,
+)
 
 __all__ = [
     "POLICY_METHODS",

@@ -226,7 +226,9 @@ def cell_plan(spec: ExperimentSpec, cell: Cell, info: DatasetInfo) -> dict[str, 
 
     from focus_rs.algos.pipeline import build_config, config_json, resolve_rollout_settings
 
-    overrides = deep_merge(deep_merge(spec.overrides, settings.overrides), method_train_overrides(cell.method, info.env_id))
+    overrides = deep_merge(
+        deep_merge(spec.overrides, settings.overrides), method_train_overrides(cell.method, info.env_id)
+    )
     overrides.update({"dataset": cell.dataset.source, "seed": cell.seed, "out": None, "progress": False})
     config = build_config(spec.preset, overrides)
     train = config_json(config)

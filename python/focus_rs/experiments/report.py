@@ -4,9 +4,9 @@ Policy experiments: per (dataset, method) the final evaluation over seeds (mean 
 normalised), the interquartile mean (IQM) of the normalised final return with a 95% stratified
 bootstrap interval, the probability of improvement of each method over MOPO with its interval
 (rliable's `aggregate_iqm` and `probability_of_improvement`, resampled per stratum by scipy's
-`bootstrap`), the masks' accuracy; figures: learning curves per dataset (every method, 95% bootstrap band of the mean per
-evaluation), the generalisation curve over mixed-X datasets (return and world-model error against
-X). Structure experiments: Table 1 (accuracy against n, variance, efficiency) and its figure.
+`bootstrap`), the masks' accuracy; figures: learning curves per dataset (every method, 95%
+bootstrap band of the mean per evaluation), the generalisation curve over mixed-X datasets
+(return and world-model error against X). Structure experiments: Table 1 (accuracy against n, variance, efficiency) and its figure.
 
 Cells of one row whose results were made by other settings or other code are flagged, and so are
 results whose code differs from the running checkout's.
@@ -27,11 +27,21 @@ import numpy as np
 
 from focus_rs.experiments.results import code_version, read_results
 
-__all__ = ["ReportFiles", "policy_rows", "probability_of_improvement", "iqm_interval", "write_report"]
+__all__ = ["ReportFiles", "iqm_interval", "policy_rows", "probability_of_improvement", "write_report"]
 
 _MIXED = re.compile(r"^mixed-(\d+(?:\.\d+)?)$")
 # Table order: the paper's methods first, then the reference rows.
-_ORDER = ("focus", "mopo", "lncm", "focus-kci", "focus-condition", "true-mask", "true-mask-exact", "true-mask-effective", "mopo-shared")
+_ORDER = (
+    "focus",
+    "mopo",
+    "lncm",
+    "focus-kci",
+    "focus-condition",
+    "true-mask",
+    "true-mask-exact",
+    "true-mask-effective",
+    "mopo-shared",
+)
 
 
 @dataclass
@@ -100,9 +110,13 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int, seed: in
         raise ValueError(f"x has {tasks} tasks and y {y.shape[1]}; they must be scored on the same tasks")
 
     def statistic(*columns: np.ndarray) -> float:
-        return float(metrics.probability_of_improvement(np.stack(columns[:tasks], axis=1), np.stack(columns[tasks:], axis=1)))
+        return float(
+            metrics.probability_of_improvement(np.stack(columns[:tasks], axis=1), np.stack(columns[tasks:], axis=1))
+        )
 
-    return _stratified_interval([x[:, t] for t in range(tasks)] + [y[:, t] for t in range(tasks)], statistic, reps, seed)
+    return _stratified_interval(
+        [x[:, t] for t in range(tasks)] + [y[:, t] for t in range(tasks)], statistic, reps, seed
+    )
 
 
 def _mean_band(curves: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -119,8 +133,9 @@ def _mean_band(curves: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np
         if np.ptp(column) == 0:
             low[j] = high[j] = column[0]
             continue
-        result = bootstrap((column,), np.mean, n_resamples=reps, vectorized=True, method="percentile",
-                           rng=np.random.default_rng(seed))
+        result = bootstrap(
+            (column,), np.mean, n_resamples=reps, vectorized=True, method="percentile", rng=np.random.default_rng(seed)
+        )
         low[j], high[j] = result.confidence_interval.low, result.confidence_interval.high
     return mean, low, high
 
@@ -166,7 +181,9 @@ def _experiments(results_dir: Path) -> dict[str, Path]:
     return found
 
 
-def write_report(results_dir: str | Path, out: str | Path | None = None, reps: int = 2000, seed: int = 0) -> ReportFiles:
+def write_report(
+    results_dir: str | Path, out: str | Path | None = None, reps: int = 2000, seed: int = 0
+) -> ReportFiles:
     """Tables and figures for the experiment(s) in ``results_dir``.
 
     Args:
@@ -265,31 +282,47 @@ def _overall(results: list[dict[str, Any]], reps: int, seed: int) -> list[dict[s
             rows.append({"method": method, "note": "unequal seeds across datasets or a dataset missing: no aggregate"})
             continue
         iqm, low, high = iqm_interval(scores, reps, seed)
-        row = {"method": method, "runs": scores.shape[0], "tasks": scores.shape[1], "iqm": iqm, "iqm_low": low, "iqm_high": high}
+        row = {
+            "method": method,
+            "runs": scores.shape[0],
+            "tasks": scores.shape[1],
+            "iqm": iqm,
+            "iqm_low": low,
+            "iqm_high": high,
+        }
         if base is not None and method != "mopo":
             row["poi"] = probability_of_improvement(scores, base, reps, seed)
         rows.append(row)
     return rows
 
 
-def _policy_report(name: str, results: list[dict[str, Any]], target: Path, reps: int, seed: int, files: ReportFiles) -> None:
+def _policy_report(
+    name: str, results: list[dict[str, Any]], target: Path, reps: int, seed: int, files: ReportFiles
+) -> None:
     rows = policy_rows(results, reps, seed)
     overall = _overall(results, reps, seed) if len({r["dataset"] for r in results}) > 1 else []
     lines = [
         f"# {name}",
         "",
-        f"{len(results)} result files; final evaluation (10 deterministic episodes unless the spec says otherwise) "
-        "per seed, then mean +- std over seeds; IQM of the normalised score with its 95% stratified bootstrap "
-        f"interval and P(method > MOPO) with its 95% interval (rliable's metrics; percentile bootstrap, "
-        f"{reps} replications, seed {seed}; no interval with one seed).",
+        (
+            f"{len(results)} result files; final evaluation (10 deterministic episodes unless the spec says "
+            "otherwise) per seed, then mean +- std over seeds; IQM of the normalised score with its 95% stratified "
+            "bootstrap interval and P(method > MOPO) with its 95% interval (rliable's metrics; percentile bootstrap, "
+            f"{reps} replications, seed {seed}; no interval with one seed)."
+        ),
         "",
-        "| dataset | method | seeds | H | lambda | return | normalised | IQM normalised [95% CI] "
-        "| P(> MOPO) [95% CI] | mask accuracy (exact / effective) | flags |",
+        (
+            "| dataset | method | seeds | H | lambda | return | normalised | IQM normalised [95% CI] "
+            "| P(> MOPO) [95% CI] | mask accuracy (exact / effective) | flags |"
+        ),
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in rows:
         poi = "" if "poi_vs_mopo" not in row else _interval(row["poi_vs_mopo"], row["poi_low"], row["poi_high"], 2)
-        acc = " / ".join("" if math.isnan(row[f"mask_accuracy_{k}"]) else f"{100 * row[f'mask_accuracy_{k}']:.1f}%" for k in ("exact", "effective"))
+        acc = " / ".join(
+            "" if math.isnan(row[f"mask_accuracy_{k}"]) else f"{100 * row[f'mask_accuracy_{k}']:.1f}%"
+            for k in ("exact", "effective")
+        )
         lines.append(
             f"| {row['dataset']} | {row['method']} | {row['n']} ({row['seeds']}) | {','.join(map(str, row['H']))} "
             f"| {','.join(map(str, row['lambda']))} | {_fmt(row['return_mean'], row['return_std'])} "
@@ -297,8 +330,13 @@ def _policy_report(name: str, results: list[dict[str, Any]], target: Path, reps:
             f"| {_interval(row['iqm'], row['iqm_low'], row['iqm_high'])} | {poi} | {acc} | {row['flags']} |"
         )
     if overall:
-        lines += ["", "All datasets (runs x datasets, bootstrap stratified by dataset):", "",
-                  "| method | IQM normalised [95% CI] | P(> MOPO) [95% CI] |", "| --- | --- | --- |"]
+        lines += [
+            "",
+            "All datasets (runs x datasets, bootstrap stratified by dataset):",
+            "",
+            "| method | IQM normalised [95% CI] | P(> MOPO) [95% CI] |",
+            "| --- | --- | --- |",
+        ]
         for row in overall:
             if "note" in row:
                 lines.append(f"| {row['method']} | {row['note']} | |")
@@ -308,7 +346,9 @@ def _policy_report(name: str, results: list[dict[str, Any]], target: Path, reps:
     flagged = [f"{r['dataset']} / {r['method']}: {r['flags']}" for r in rows if r["flags"]]
     files.flags += [f"{name}: {f}" for f in flagged]
     if flagged:
-        lines += ["", "Flagged rows (rerun with `focus-rs experiment run SPEC --only-stale`):", ""] + [f"- {f}" for f in flagged]
+        lines += ["", "Flagged rows (rerun with `focus-rs experiment run SPEC --only-stale`):", ""] + [
+            f"- {f}" for f in flagged
+        ]
 
     figures = _learning_curves(name, results, target, reps, seed)
     gen = _generalisation_figure(name, results, target, reps, seed)
@@ -317,11 +357,33 @@ def _policy_report(name: str, results: list[dict[str, Any]], target: Path, reps:
     lines += ["", "Figures: " + ", ".join(f"`{p.name}`" for p in figures)]
     md = target / f"{name}.md"
     md.write_text("\n".join(lines) + "\n")
-    columns = ["dataset", "method", "n", "seeds", "H", "lambda", "return_mean", "return_std", "normalized_mean",
-               "normalized_std", "iqm", "iqm_low", "iqm_high", "poi_vs_mopo", "poi_low", "poi_high",
-               "mask_accuracy_exact", "mask_accuracy_effective", "flags"]
+    columns = [
+        "dataset",
+        "method",
+        "n",
+        "seeds",
+        "H",
+        "lambda",
+        "return_mean",
+        "return_std",
+        "normalized_mean",
+        "normalized_std",
+        "iqm",
+        "iqm_low",
+        "iqm_high",
+        "poi_vs_mopo",
+        "poi_low",
+        "poi_high",
+        "mask_accuracy_exact",
+        "mask_accuracy_effective",
+        "flags",
+    ]
     csv_path = target / f"{name}.csv"
-    _write_csv(csv_path, columns, [{**r, "H": " ".join(map(str, r["H"])), "lambda": " ".join(map(str, r["lambda"]))} for r in rows])
+    _write_csv(
+        csv_path,
+        columns,
+        [{**r, "H": " ".join(map(str, r["H"])), "lambda": " ".join(map(str, r["lambda"]))} for r in rows],
+    )
     files.markdown.append(md)
     files.csv.append(csv_path)
     files.figures += figures
@@ -400,7 +462,9 @@ def _generalisation_figure(name: str, results: list[dict[str, Any]], target: Pat
             lows.append(float(low[0]))
             highs.append(float(high[0]))
             for source in error_sets:
-                values = [r["model_error"][source]["next_state_mse"] for r in group if source in (r.get("model_error") or {})]
+                values = [
+                    r["model_error"][source]["next_state_mse"] for r in group if source in (r.get("model_error") or {})
+                ]
                 if values:
                     errors[source].append((x, float(np.mean(values)), float(np.std(values))))
         (line,) = axes[0][0].plot(xs, means, marker="o", label=method)
@@ -429,8 +493,15 @@ def _generalisation_figure(name: str, results: list[dict[str, Any]], target: Pat
 # structure experiments (Table 1)
 def _structure_report(name: str, results: list[dict[str, Any]], target: Path, files: ReportFiles) -> None:
     current = code_version()["source_hash"]
-    lines = [f"# {name}", "", f"{len(results)} result files. Structure accuracy (share of mask cells equal to the "
-             "true mask), mean +- std over seeds; efficiency = the same mask on every seed and accuracy >= 0.95.", ""]
+    lines = [
+        f"# {name}",
+        "",
+        (
+            f"{len(results)} result files. Structure accuracy (share of mask cells equal to the true mask), "
+            "mean +- std over seeds; efficiency = the same mask on every seed and accuracy >= 0.95."
+        ),
+        "",
+    ]
     csv_rows = []
     figures = []
     plt = _pyplot()
@@ -441,17 +512,26 @@ def _structure_report(name: str, results: list[dict[str, Any]], target: Path, fi
         if any(r["mask_accuracy"].get("effective") != r["mask_accuracy"].get("exact") for r in subset):
             kinds.append("effective")
         for kind in kinds:
-            lines += [f"## {dataset}, against the {kind} mask", "",
-                      "| method | " + " | ".join(f"n = {n}" for n in sizes) + f" | variance at {sizes[-1]} | efficient at | flags |",
-                      "| --- | " + " | ".join("---" for _ in sizes) + " | --- | --- | --- |"]
+            lines += [
+                f"## {dataset}, against the {kind} mask",
+                "",
+                "| method | "
+                + " | ".join(f"n = {n}" for n in sizes)
+                + f" | variance at {sizes[-1]} | efficient at | flags |",
+                "| --- | " + " | ".join("---" for _ in sizes) + " | --- | --- | --- |",
+            ]
             fig, ax = plt.subplots(figsize=(6, 4))
             for method in _order({r["method"] for r in subset}):
                 cells, means, stds = [], [], []
                 efficient = []
                 flags: set[str] = set()
                 for n in sizes:
-                    group = sorted((r for r in subset if r["method"] == method and r["size"] == n), key=lambda r: r["seed"])
-                    acc = np.array([r["mask_accuracy"].get(kind) for r in group if r["mask_accuracy"].get(kind) is not None])
+                    group = sorted(
+                        (r for r in subset if r["method"] == method and r["size"] == n), key=lambda r: r["seed"]
+                    )
+                    acc = np.array(
+                        [r["mask_accuracy"].get(kind) for r in group if r["mask_accuracy"].get(kind) is not None]
+                    )
                     if acc.size == 0:
                         cells.append("")
                         means.append(np.nan)
@@ -464,13 +544,26 @@ def _structure_report(name: str, results: list[dict[str, Any]], target: Path, fi
                     same = all(r["mask"] == group[0]["mask"] for r in group)
                     if same and acc.min() >= 0.95:
                         efficient.append(n)
-                    csv_rows.append({"dataset": dataset, "truth": kind, "method": method, "n": n, "seeds": acc.size,
-                                     "accuracy_mean": means[-1], "accuracy_std": stds[-1], "variance": float(acc.var()),
-                                     "same_mask_all_seeds": same, "mean_edges": float(np.mean([r["mask_edges"] for r in group])),
-                                     "mean_seconds": float(np.mean([r["seconds"] for r in group]))})
+                    csv_rows.append(
+                        {
+                            "dataset": dataset,
+                            "truth": kind,
+                            "method": method,
+                            "n": n,
+                            "seeds": acc.size,
+                            "accuracy_mean": means[-1],
+                            "accuracy_std": stds[-1],
+                            "variance": float(acc.var()),
+                            "same_mask_all_seeds": same,
+                            "mean_edges": float(np.mean([r["mask_edges"] for r in group])),
+                            "mean_seconds": float(np.mean([r["seconds"] for r in group])),
+                        }
+                    )
                 variance = "" if np.isnan(stds[-1]) else f"{stds[-1] ** 2:.4f}"
-                lines.append(f"| {method} | " + " | ".join(cells) + f" | {variance} | {efficient[0] if efficient else 'no n'} "
-                             f"| {'; '.join(sorted(flags))} |")
+                lines.append(
+                    f"| {method} | " + " | ".join(cells) + f" | {variance} | {efficient[0] if efficient else 'no n'} "
+                    f"| {'; '.join(sorted(flags))} |"
+                )
                 if flags:
                     files.flags.append(f"{name}: {dataset} / {method}: {'; '.join(sorted(flags))}")
                 ax.errorbar(sizes, means, yerr=stds, marker="o", capsize=3, label=method)
@@ -491,8 +584,23 @@ def _structure_report(name: str, results: list[dict[str, Any]], target: Path, fi
     md = target / f"{name}.md"
     md.write_text("\n".join(lines) + "\n")
     csv_path = target / f"{name}.csv"
-    _write_csv(csv_path, ["dataset", "truth", "method", "n", "seeds", "accuracy_mean", "accuracy_std", "variance",
-                          "same_mask_all_seeds", "mean_edges", "mean_seconds"], csv_rows)
+    _write_csv(
+        csv_path,
+        [
+            "dataset",
+            "truth",
+            "method",
+            "n",
+            "seeds",
+            "accuracy_mean",
+            "accuracy_std",
+            "variance",
+            "same_mask_all_seeds",
+            "mean_edges",
+            "mean_seconds",
+        ],
+        csv_rows,
+    )
     files.markdown.append(md)
     files.csv.append(csv_path)
     files.figures += figures

@@ -246,9 +246,7 @@ def _run_ray(tasks: list[CellTask], workers: int, address: str | None) -> Iterat
     if not ray.is_initialized():
         ray.init(address=address) if address is not None else ray.init(num_cpus=workers)
     # One CPU a cell, a fresh worker process per cell (max_calls=1), threads pinned as locally.
-    remote = ray.remote(num_cpus=1, max_calls=1)(execute_cell).options(
-        runtime_env={"env_vars": worker_environment(1)}
-    )
+    remote = ray.remote(num_cpus=1, max_calls=1)(execute_cell).options(runtime_env={"env_vars": worker_environment(1)})
     pending = {}
     for task in tasks:
         ray_task = CellTask(**{**task.__dict__, "write": False})
@@ -259,7 +257,7 @@ def _run_ray(tasks: list[CellTask], workers: int, address: str | None) -> Iterat
             task = pending.pop(ref)
             try:
                 result = ray.get(ref)
-            except Exception as exc:  # a failed cell is reported; the others go on
+            except ray.exceptions.RayError as exc:  # a failed cell is reported; the others go on
                 yield task.cell_id, exc
                 continue
             write_result(result, task.result_path)

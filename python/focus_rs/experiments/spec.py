@@ -22,10 +22,11 @@ from __future__ import annotations
 
 import copy
 import re
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 __all__ = [
     "POLICY_METHODS",
@@ -234,7 +235,9 @@ def parse_spec(values: dict[str, Any], where: str = "<spec>") -> ExperimentSpec:
         if "lncm" in settings and method != "lncm":
             raise fail(f"{prefix}.lncm", "LNCM options apply to method 'lncm' only")
         if "options" in settings and kind != "structure":
-            raise fail(f"{prefix}.options", "discover_structure options of a policy cell go in overrides.structure.options")
+            raise fail(
+                f"{prefix}.options", "discover_structure options of a policy cell go in overrides.structure.options"
+            )
         if kind == "structure" and settings.get("overrides"):
             raise fail(f"{prefix}.overrides", "a structure experiment trains no policy")
         _check_reserved(settings.get("overrides", {}), f"{prefix}.overrides", fail)

@@ -24,7 +24,7 @@ import numpy as np
 
 from focus_rs.experiments.results import RESULT_FORMAT, write_result
 
-__all__ = ["CellTask", "CellBusyError", "execute_cell"]
+__all__ = ["CellBusyError", "CellTask", "execute_cell"]
 
 MARKER = "experiment_cell.json"
 
@@ -113,8 +113,7 @@ def _cell_lock(run_dir: Path) -> Iterator[None]:
     """An exclusive advisory lock beside the run directory, so an orphaned worker of a killed runner
     and a new runner never write one run directory at once (released by the kernel on exit)."""
     lock_path = run_dir.parent / f".{run_dir.name}.lock"
-    handle = open(lock_path, "a+")
-    try:
+    with open(lock_path, "a+") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -126,13 +125,15 @@ def _cell_lock(run_dir: Path) -> Iterator[None]:
         handle.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
         handle.flush()
         yield
-    finally:
-        handle.close()
 
 
 def _prepare_run_dir(run_dir: Path, task: CellTask) -> None:
     """Keep a run directory of this very cell (to resume it); move any other aside."""
-    marker = {"cell": task.cell_id, "config_fingerprint": task.config_fingerprint, "source_hash": task.code["source_hash"]}
+    marker = {
+        "cell": task.cell_id,
+        "config_fingerprint": task.config_fingerprint,
+        "source_hash": task.code["source_hash"],
+    }
     if run_dir.exists():
         try:
             existing = json.loads((run_dir / MARKER).read_text())
@@ -261,7 +262,7 @@ def _model_errors(run_dir: Path, sources: list[str], rows: int) -> dict[str, dic
         obs, act, nxt, rew = (arrays[k][pick] for k in ("observations", "actions", "next_observations", "rewards"))
         pred = model.predict(obs, act)
         out[source] = {
-            "rows": int(len(pick)),
+            "rows": len(pick),
             "next_state_mse": float(((np.asarray(pred.next_obs_mean) - nxt) ** 2).mean(axis=0).sum()),
             "reward_mse": float(((np.asarray(pred.reward_mean) - rew) ** 2).mean()),
             "mean_penalty": float(np.mean(np.asarray(pred.penalty))),
@@ -291,7 +292,9 @@ def _structure_cell(plan: dict[str, Any]) -> dict[str, Any]:
 
         options = dict(plan["lncm"])
         options["max_samples"] = max(int(options.get("max_samples", size)), size)
-        learned = learn_structure_lncm(states, actions, next_states, config=LNCMConfig(**options), seed=derive_seed(seed, "lncm"))
+        learned = learn_structure_lncm(
+            states, actions, next_states, config=LNCMConfig(**options), seed=derive_seed(seed, "lncm")
+        )
         mask = np.asarray(learned.mask, dtype=bool)
         body["edge_probability"] = np.round(learned.edge_probability, 6).tolist()
     else:

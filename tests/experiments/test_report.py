@@ -225,3 +225,13 @@ def test_report_command_on_the_tiny_run(tiny_run, tmp_path, capsys):
     text = (tmp_path / "report" / "tiny.md").read_text()
     assert "| car-random-1000 | focus | 1 (0) |" in text and "| car-random-1000 | mopo | 1 (0) |" in text
     assert main(["experiment", "report", str(tmp_path / "absent")]) == 2
+
+
+def test_last5_column_is_the_mean_of_the_last_five_evaluations(tmp_path):
+    folder = tmp_path / "last5"
+    for seed, scores in ((0, [0, 10, 20, 30, 40, 50, 60]), (1, [0, 0, 0, 0, 0, 0, 100])):
+        result = policy_result("car-random-v0", "focus", seed, [float(s) for s in scores])
+        write_result(result, folder / f"{result['cell']}.json")
+    files = write_report(folder, reps=50)
+    row = next(csv.DictReader(files.csv[0].open()))
+    assert float(row["last5_normalized_mean"]) == pytest.approx((40 + 20) / 2)

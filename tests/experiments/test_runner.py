@@ -291,3 +291,24 @@ def test_ray_backend_gives_the_local_result_files(tiny_run, tiny_spec_path, tmp_
         local = read_result(folder / f"{cell}.json")
         assert stable(on_ray) == stable(local)
         assert set(on_ray) == set(local)
+
+
+def test_a_failing_cell_is_reported_and_the_command_exits_1(tiny_run, tmp_path, monkeypatch, capsys):
+    from focus_rs.cli import main
+
+    workdir, _, _ = tiny_run
+    monkeypatch.chdir(workdir)
+    spec_path = tmp_path / "fail.toml"
+    spec_path.write_text(
+        'name = "fail"\nkind = "structure"\nmethods = ["focus"]\nsizes = [5000]\nseeds = [0]\n'
+        'datasets = [{ path = "runs/experiments/datasets/car-random-1000.npz" }]\n'
+    )
+    results = tmp_path / "results"
+    assert main(["experiment", "run", str(spec_path), "--results", str(results), "--runs", str(tmp_path / "r")]) == 1
+    out = capsys.readouterr().out
+    assert "focus__car-random-1000__n5000__s0: FAILED" in out and "has 1000 usable transitions" in out
+    assert not (results / "fail").exists() or not any((results / "fail").glob("*.json"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\nmethods = ["focus"]\nseeds = [0]\ndatasets = ["x.npz"]\nworkers = 2\n')
+    assert main(["experiment", "run", str(bad)]) == 2
+    assert "bad.toml: workers: unknown field" in capsys.readouterr().err

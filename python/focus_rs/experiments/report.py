@@ -6,7 +6,8 @@ bootstrap interval, the probability of improvement of each method over MOPO with
 (rliable's `aggregate_iqm` and `probability_of_improvement`, resampled per stratum by scipy's
 `bootstrap`), the masks' accuracy; figures: learning curves per dataset (every method, 95%
 bootstrap band of the mean per evaluation), the generalisation curve over mixed-X datasets
-(return and world-model error against X). Structure experiments: Table 1 (accuracy against n, variance, efficiency) and its figure.
+(return and world-model error against X). Structure experiments: Table 1 (accuracy against n,
+variance, efficiency) and its figure.
 
 Cells of one row whose results were made by other settings or other code are flagged, and so are
 results whose code differs from the running checkout's.
@@ -241,6 +242,11 @@ def policy_rows(results: list[dict[str, Any]], reps: int = 2000, seed: int = 0) 
                 "return_std": float(raw.std(ddof=1)) if len(raw) > 1 else float("nan"),
                 "normalized_mean": float(norm.mean()),
                 "normalized_std": float(norm.std(ddof=1)) if len(norm) > 1 else float("nan"),
+                # The README's selection score: the mean of the last 5 evaluations (one evaluation
+                # swings by up to 100 normalised points between epochs on the car).
+                "last5_normalized_mean": float(
+                    np.mean([np.mean([p["normalized_mean"] for p in r["curve"][-5:]]) for r in group])
+                ),
                 "iqm": iqm,
                 "iqm_low": low,
                 "iqm_high": high,
@@ -312,10 +318,10 @@ def _policy_report(
         ),
         "",
         (
-            "| dataset | method | seeds | H | lambda | return | normalised | IQM normalised [95% CI] "
-            "| P(> MOPO) [95% CI] | mask accuracy (exact / effective) | flags |"
+            "| dataset | method | seeds | H | lambda | return | normalised | last-5 normalised "
+            "| IQM normalised [95% CI] | P(> MOPO) [95% CI] | mask accuracy (exact / effective) | flags |"
         ),
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in rows:
         poi = "" if "poi_vs_mopo" not in row else _interval(row["poi_vs_mopo"], row["poi_low"], row["poi_high"], 2)
@@ -326,7 +332,7 @@ def _policy_report(
         lines.append(
             f"| {row['dataset']} | {row['method']} | {row['n']} ({row['seeds']}) | {','.join(map(str, row['H']))} "
             f"| {','.join(map(str, row['lambda']))} | {_fmt(row['return_mean'], row['return_std'])} "
-            f"| {_fmt(row['normalized_mean'], row['normalized_std'])} "
+            f"| {_fmt(row['normalized_mean'], row['normalized_std'])} | {_fmt(row['last5_normalized_mean'])} "
             f"| {_interval(row['iqm'], row['iqm_low'], row['iqm_high'])} | {poi} | {acc} | {row['flags']} |"
         )
     if overall:
@@ -368,6 +374,7 @@ def _policy_report(
         "return_std",
         "normalized_mean",
         "normalized_std",
+        "last5_normalized_mean",
         "iqm",
         "iqm_low",
         "iqm_high",

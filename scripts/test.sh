@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 # Two cores: one BLAS/torch thread per process; rayon gets the cores (oversubscription costs 2-10x).
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}" OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
 python3 -m pip install --quiet --upgrade pip maturin
-python3 -m pip install --quiet ".[rl,test]"
+python3 -m pip install --quiet ".[rl,test,graph,experiments,distributed]"
 cargo test --release
 # Run from a folder without the source tree so the installed package (with its compiled core) is tested.
 cd tests && python3 -m pytest -q -p no:cacheprovider --rootdir=.. "$@"

@@ -2,13 +2,15 @@
 
 Structure learning (`discover_structure`, `kci_test`, `CausalStructure`) needs only numpy and the
 compiled core; the offline-RL stack (world models, SAC, MOPO, environments, datasets) lives in
-sub-packages that need the `rl` extra. `focus_rs.train` is imported on first use.
+sub-packages that need the `rl` extra. `focus_rs.train` is imported on first use, and
+``focus_rs/CarDriving-v0`` is registered with gymnasium when `focus_rs.envs` is first imported
+(``import focus_rs.envs`` before ``gymnasium.make("focus_rs/CarDriving-v0")``, or
+``gymnasium.make("focus_rs.envs:focus_rs/CarDriving-v0")``), so ``import focus_rs`` never imports gymnasium.
 """
 
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import types
 from typing import Any
 
@@ -55,18 +57,3 @@ def __getattr__(name: str) -> Any:
         globals()[name] = value
         return value
     raise AttributeError(f"module 'focus_rs' has no attribute {name!r}")
-
-
-def _register_environments() -> None:
-    """Register focus_rs/CarDriving-v0 with gymnasium when both are installed (rl extra)."""
-    if importlib.util.find_spec("gymnasium") is None:
-        return
-    # find_spec of a submodule imports its parent, so check the parent package exists first.
-    if importlib.util.find_spec("focus_rs.envs") is None:
-        return
-    if importlib.util.find_spec("focus_rs.envs.registration") is None:
-        return
-    importlib.import_module("focus_rs.envs.registration").register_envs()
-
-
-_register_environments()

@@ -1,39 +1,211 @@
-"""The `focus-rs` command line: one sub-command per module in `focus_rs.commands`."""
+"""The `focus-rs` command line: one sub-command per module in `focus_rs.commands`.
+
+A command module takes one of two forms:
+
+- generated (preferred): it defines ``COMMAND = GeneratedCommand(name, help, configs, execute)``.
+  ``configs`` is the command's config dataclass, or a dict of one dataclass per sub-command
+  (``{"run": RunConfig, "report": ReportConfig}`` gives ``focus-rs NAME run ...`` and
+  ``focus-rs NAME report ...``); tyro turns every field into a flag, nested dataclasses into
+  ``--section.field`` flags, and the class docstrings into the help, so names, defaults and help are
+  written once, in the dataclass. ``execute(config)`` runs the parsed config and returns the exit
+  code. ``configs`` may also be a function returning them, so that listing the commands imports no
+  torch (`train`'s dataclasses import it). An optional ``defaults(argv)`` builds the default instance from the raw arguments (``train``
+  layers its preset and ``--config`` file under the flags this way).
+- hand-written: it defines ``add_parser(subparsers)`` (argparse; the parser sets ``func``).
+
+Modules are imported only when the command line is built, so `focus-rs discover` never imports
+torch. A user mistake (a bad value, a missing file, a run that exists) ends in one line on stderr
+that says what to change, exit code 2; anything else is a bug and shows its traceback. ``--debug``
+(anywhere on the line) shows the traceback of user mistakes too, and debug logging.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import sys
-from collections.abc import Sequence
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
 
 import focus_rs
 
-# Each module defines `add_parser(subparsers)` (which sets `func`) and is imported only
-# when the command line is built, so `focus-rs discover` never imports torch.
 COMMAND_MODULES: tuple[str, ...] = ("sac", "dataset", "train", "eval", "demo", "discover")
 
 
-def build_parser() -> argparse.ArgumentParser:
+class UsageError(Exception):
+    """A mistake in how a command was called; the message says what to pass instead."""
+
+
+@dataclass(frozen=True)
+class GeneratedCommand:
+    """A sub-command whose flags tyro generates from config dataclasses (see the module docstring)."""
+
+    name: str
+    help: str
+    configs: type | Mapping[str, type] | Callable[[], type | Mapping[str, type]]
+    execute: Callable[[Any], int | None]
+    defaults: Callable[[list[str]], Any] | None = None
+    description: str | None = None
+
+
+def _load(name: str) -> ModuleType:
+    return importlib.import_module(f"focus_rs.commands.{name}")
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The top-level parser; generated commands appear in its help and are parsed by tyro.
+
+    ``only`` registers that one command module (so that a command's run imports no other's).
+    """
     parser = argparse.ArgumentParser(
         prog="focus-rs",
         description="FOCUS: causal structure discovery and causal world models for offline RL.",
+        epilog="Add --debug to see the traceback of an error. `focus-rs COMMAND --help` lists a command's flags.",
     )
     parser.add_argument("--version", action="version", version=f"focus-rs {focus_rs.__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(f"focus_rs.commands.{name}").add_parser(subparsers)
+    for name in COMMAND_MODULES if only is None else (only,):
+        module = _load(name)
+        command = getattr(module, "COMMAND", None)
+        if isinstance(command, GeneratedCommand):
+            sub = subparsers.add_parser(command.name, help=command.help, add_help=False)
+            sub.add_argument("arguments", nargs=argparse.REMAINDER)
+            sub.set_defaults(func=lambda args, command=command: run_generated(command, list(args.arguments)))
+        else:
+            module.add_parser(subparsers)
     return parser
 
 
+def parse_generated(command: GeneratedCommand, argv: Sequence[str]) -> Any:
+    """The config instance tyro parses from `argv` for a generated command."""
+    import tyro
+
+    prog = f"focus-rs {command.name}"
+    configs = command.configs
+    if not isinstance(configs, (type, Mapping)):
+        configs = configs()
+    if isinstance(configs, Mapping):
+        return tyro.extras.subcommand_cli_from_dict(
+            dict(configs), prog=prog, description=command.description or command.help, args=list(argv)
+        )
+    default = command.defaults(list(argv)) if command.defaults is not None else None
+    return tyro.cli(configs, args=list(argv), default=default, prog=prog, description=command.description)
+
+
+def run_generated(command: GeneratedCommand, argv: Sequence[str]) -> int:
+    return int(command.execute(parse_generated(command, argv)) or 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# schema sections: a config field stored as a dict of only the given values (TrainConfig.sac) gets
+# flags from its dataclass on the command line
+def with_schema_sections(cls: type, name: str | None = None) -> type:
+    """A subclass of `cls` whose dict fields with a ``schema`` (``module:Class``) are typed as that class."""
+    from focus_rs.algos.config import schema_class
+
+    swapped = []
+    for f in dataclasses.fields(cls):
+        if "schema" in f.metadata:
+            schema = schema_class(f.metadata["schema"])
+            swapped.append((f.name, schema, dataclasses.field(default_factory=schema)))
+    if not swapped:
+        return cls
+    return dataclasses.make_dataclass(name or cls.__name__, swapped, bases=(cls,), kw_only=True)
+
+
+def schema_sections_to_dicts(cls: type, parsed: Any, base: Mapping[str, Any]) -> dict[str, Any]:
+    """`parsed`'s field values for `cls`, schema sections back as dicts of the values given.
+
+    A section keeps the keys `base` already had and any value that differs from the schema's
+    default, so a config written by a run compares equal to the one it came from.
+    """
+    values = {f.name: getattr(parsed, f.name) for f in dataclasses.fields(cls)}
+    for f in dataclasses.fields(cls):
+        if "schema" not in f.metadata:
+            continue
+        section = getattr(parsed, f.name)
+        if not dataclasses.is_dataclass(section):
+            continue
+        given = dict(base.get(f.name) or {})
+        default = type(section)()
+        out = {}
+        for g in dataclasses.fields(section):
+            value = getattr(section, g.name)
+            if g.name in given and _same(given[g.name], value):
+                out[g.name] = given[g.name]
+            elif g.name in given or not _same(value, getattr(default, g.name)):
+                out[g.name] = list(value) if isinstance(value, tuple) else value
+        values[f.name] = out
+    return values
+
+
+def _same(a: Any, b: Any) -> bool:
+    norm = lambda v: list(v) if isinstance(v, (list, tuple)) else v  # noqa: E731
+    return bool(norm(a) == norm(b))
+
+
+# ---------------------------------------------------------------------------------------------
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from focus_rs.errors import FocusError
+
+    errors: list[type[BaseException]] = [UsageError, FocusError, ValueError, OSError]
+    try:
+        from focus_rs.utils.checkpoint import CheckpointError
+
+        errors.append(CheckpointError)
+    except ImportError:
+        pass
+    try:
+        from focus_rs.utils.locking import LockedError
+
+        errors.append(LockedError)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+def _command_name(argv: Sequence[str]) -> str | None:
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "func", None) is None:
-        parser.print_help()
+    from focus_rs.utils.logs import configure_cli_logging
+
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args_list
+    args_list = [a for a in args_list if a != "--debug"]
+    configure_cli_logging(debug)
+    name = _command_name(args_list)
+    try:
+        # The module of the command named first is the only one imported.
+        known = name in COMMAND_MODULES and args_list[0] == name
+        command = getattr(_load(name), "COMMAND", None) if known else None
+        if isinstance(command, GeneratedCommand):
+            return run_generated(command, args_list[1:])
+        parser = build_parser(only=name if known else None)
+        args = parser.parse_args(args_list)
+        if getattr(args, "func", None) is None:
+            parser.print_help()
+            return 2
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"focus-rs {name}: interrupted", file=sys.stderr)
+        return 130
+    except _user_errors() as exc:
+        if debug:
+            traceback.print_exc()
+        message = str(exc) or type(exc).__name__
+        print(f"focus-rs {name}: error: {message}", file=sys.stderr)
         return 2
-    return int(args.func(args) or 0)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run as `python -m focus_rs.cli`, this file is `__main__`; the command modules import
+    # `focus_rs.cli`, so dispatch through that module for one GeneratedCommand class.
+    from focus_rs.cli import main as package_main
+
+    sys.exit(package_main())

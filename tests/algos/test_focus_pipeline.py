@@ -164,11 +164,10 @@ def test_reused_world_model_gives_the_run_that_fitting_gives(car_random, tmp_pat
         run_pipeline(build_config("cpu", {**small, "world_model_from": str(tmp_path / "nowhere")}), dataset_obj=data)
 
     # The command line's flag sets the same field.
-    from focus_rs.cli import build_parser
-    from focus_rs.commands.train import config_from_args
+    from focus_rs.commands.train import config_from_argv
 
-    args = build_parser().parse_args(["train", "--out", str(tmp_path / "x"), "--world-model-from", source])
-    assert config_from_args(args).world_model_from == source
+    config, resume = config_from_argv(["--out", str(tmp_path / "x"), "--world-model-from", source])
+    assert config.world_model_from == source and not resume
 
 
 def test_config_presets_and_errors(tmp_path):
@@ -206,3 +205,79 @@ def test_config_presets_and_errors(tmp_path):
     out = subprocess.run([sys.executable, "-m", "focus_rs.cli", "train", "--config", str(bad), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True)
     assert out.returncode != 0 and "not valid TOML" in out.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# reliability: one writer per run directory, the data a resume sees, refusals that name the field
+TINY = {"algo": "mopo", "progress": False,
+        "world_model": {"per_output_hidden_dim": 8, "hidden_dims": [16, 16, 16, 16], "max_epochs": 1},
+        "mopo": {"epochs": 1, "steps_per_epoch": 5, "rollout_freq": 5, "rollout_batch_size": 50, "eval_episodes": 1},
+        "sac": {"hidden_sizes": [16, 16]}}
+
+
+def test_a_second_writer_of_a_run_directory_fails_at_once(car_random, tmp_path):
+    from focus_rs.algos.pipeline import run_pipeline
+    from focus_rs.utils.locking import LockedError
+
+    run = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c",
+         "import sys, time; from focus_rs.utils.locking import exclusive_lock\n"
+         f"with exclusive_lock({str(run)!r}, 'run directory'):\n    print('held', flush=True); time.sleep(120)"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        started = time.perf_counter()
+        with pytest.raises(LockedError, match=f"pid {holder.pid}"):
+            run_pipeline(build_config("cpu", {**TINY, "out": str(run)}), dataset_obj=car_random.select(np.arange(300)))
+        assert time.perf_counter() - started < 5  # at once, before any stage
+        assert not (run / "config.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_resume_refuses_changed_data_and_keeps_the_record(car_random, tmp_path):
+    from focus_rs.algos.pipeline import run_pipeline
+
+    data_path = tmp_path / "car.npz"
+    save_dataset(car_random.select(np.arange(400)), data_path)
+    config = build_config("cpu", {**TINY, "dataset": str(data_path), "out": str(tmp_path / "run")})
+    run_pipeline(config)
+    resolved = (tmp_path / "run" / "resolved.json").read_bytes()
+    assert len(json.loads(resolved)["dataset_sha256"]) == 64
+    save_dataset(car_random.select(np.arange(400, 800)), data_path)  # same id, other transitions
+    with pytest.raises(ValueError, match="has changed since the run started"):
+        run_pipeline(config, resume=True)
+    assert (tmp_path / "run" / "resolved.json").read_bytes() == resolved
+
+
+def test_resume_refusal_names_the_field_and_a_fresh_run_does_not_overwrite(car_random, tmp_path):
+    from focus_rs.algos.config import ConfigError
+    from focus_rs.algos.pipeline import run_pipeline
+
+    data = car_random.select(np.arange(300))
+    config = build_config("cpu", {**TINY, "out": str(tmp_path / "run")})
+    run_pipeline(config, dataset_obj=data)
+    changed = build_config("cpu", {**TINY, "out": str(tmp_path / "run"), "mopo": {**TINY["mopo"], "steps_per_epoch": 6}})
+    with pytest.raises(ConfigError, match=r"mopo\.steps_per_epoch = 5 in the run, 6 requested"):
+        run_pipeline(changed, dataset_obj=data, resume=True)
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_pipeline(config, dataset_obj=data)
+
+
+def test_widths_that_do_not_fit_the_env_are_refused_before_the_model_fit(car_random, tmp_path, monkeypatch):
+    from focus_rs.algos.pipeline import run_pipeline
+    from focus_rs.data import TransitionDataset
+    from focus_rs.world_models.ensemble import EnsembleDynamics
+
+    part = car_random.select(np.arange(300))
+    narrow = TransitionDataset(part.observations[:, :3], part.actions, part.rewards, part.next_observations[:, :3],
+                               part.terminals, part.timeouts, metadata=dict(part.metadata))
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("the world model was fitted before the widths were checked")
+
+    monkeypatch.setattr(EnsembleDynamics, "fit", no_fit)
+    with pytest.raises(ValueError, match="observations of width 3 .* env focus_rs/CarDriving-v0 has 6"):
+        run_pipeline(build_config("cpu", {**TINY, "out": str(tmp_path / "run")}), dataset_obj=narrow)

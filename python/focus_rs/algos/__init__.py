@@ -1,7 +1,8 @@
 """Offline model-based RL: MOPO and FOCUS (MOPO with a causal world model).
 
 `train(algo="focus" | "mopo", dataset=..., seed=..., **config)` runs the whole pipeline; see
-`focus_rs.algos.pipeline` for the run directory it writes.
+`focus_rs.algos.pipeline` (composition), `focus_rs.algos.config` (settings) and
+`focus_rs.algos.run_dir` (the run directory it writes).
 """
 
 from focus_rs.algos.mopo import MOPOConfig, MOPOTrainer, penalized_reward

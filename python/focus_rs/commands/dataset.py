@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
+
+from focus_rs.utils.logs import get_logger
+
+_log = get_logger("focus_rs.dataset")
 
 
 @dataclass
@@ -107,6 +110,23 @@ def short_env_name(env_id: str) -> str:
     return env_id.replace("/", "-").lower()
 
 
+def check_make_targets(cfg: DatasetCommandConfig, dataset_id: str) -> None:
+    """Refuse a bad id or an existing target before anything is built (building can take an hour)."""
+    from focus_rs import data
+
+    parts = Path(dataset_id).parts
+    if Path(dataset_id).is_absolute() or ".." in parts or not dataset_id.strip():
+        raise ValueError(f"--id {dataset_id!r} must be a relative Minari id such as focus_rs/car-random-v0 "
+                         "(no absolute path, no '..')")
+    if not cfg.overwrite:
+        existing = data.datasets_root() / dataset_id
+        if existing.exists():
+            raise FileExistsError(f"dataset {dataset_id!r} already exists at {existing}; pass --overwrite to replace it")
+        for extra in (cfg.npz, cfg.hdf5):
+            if extra and Path(extra).exists():
+                raise FileExistsError(f"{extra} already exists; pass --overwrite to replace it")
+
+
 def execute(cfg: DatasetCommandConfig) -> int:
     """Run one dataset action."""
     from focus_rs import data
@@ -116,9 +136,9 @@ def execute(cfg: DatasetCommandConfig) -> int:
 
         env_id = resolve_any_env_id(cfg.env)
         if data.parse_kind(cfg.kind)[0] == "medium-replay":
-            print("note: medium-replay is the SAC replay buffer up to the medium moment; --size does not apply",
-                  file=sys.stderr)
+            _log.info("medium-replay is the SAC replay buffer up to the medium moment; --size does not apply")
         dataset_id = cfg.dataset_id or data.dataset_id_for(short_env_name(env_id), cfg.kind)
+        check_make_targets(cfg, dataset_id)
         cache = Path(cfg.cache_dir) if cfg.cache_dir else data.datasets_root() / ".focus_rs_cache"
         ds = data.make_dataset(
             env_id, cfg.kind, size=cfg.size, seed=cfg.seed,

@@ -8,8 +8,6 @@
 
 from __future__ import annotations
 
-import argparse
-import json
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -17,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from focus_rs.cli import GeneratedCommand
 
 
 @dataclass
@@ -92,7 +92,11 @@ def random_policy_returns(env_id: str, episodes: int, seed: int) -> np.ndarray:
 def run_demo(config: DemoConfig) -> dict[str, Any]:
     """Run the demo; returns the summary written to ``out/summary.json``."""
     import focus_rs
-    from focus_rs.algos.pipeline import _references, build_config, mask_accuracy, plot_learning_curves, run_pipeline
+    from focus_rs.algos.pipeline import build_config, mask_accuracy, run_pipeline
+    from focus_rs.algos.stages import reference_returns_for
+    from focus_rs.utils.curves import plot_learning_curves
+    from focus_rs.utils.io import atomic_write_json
+    from focus_rs.utils.scores import normalized_score
     from focus_rs.data import make_dataset
     from focus_rs.envs import resolve_env_id, true_mask
     from focus_rs.utils.seeding import derive_seed
@@ -154,10 +158,11 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
         print(f"      {algo.upper()}: final return {r.final_return_mean:.1f} +- {r.final_return_std:.1f} (normalised {r.final_normalized_mean:.1f})")
 
     random_returns = random_policy_returns(env_id, config.eval_episodes, derive_seed(config.seed, "demo", "random_eval"))
-    references = _references(env_id, dict(getattr(ds, "metadata", {}) or {}))
+    references = reference_returns_for(env_id, dict(getattr(ds, "metadata", {}) or {}))
     plot_learning_curves(
         {"FOCUS": results["focus"].metrics, "MOPO": results["mopo"].metrics},
         out / "learning_curves.png", "FOCUS vs MOPO on car-random (demo budget)", references,
+        eval_episodes=config.eval_episodes,
     )
     summary = {
         "structure_accuracy": accuracy,
@@ -174,11 +179,11 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
         "wall_seconds": time.perf_counter() - start,
         "config": asdict(config),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_json(summary, out / "summary.json")
     print()
-    print(f"{'policy':<8}{'return (10 episodes)':>24}{'normalised':>12}")
+    print(f"{'policy':<8}{f'return ({config.eval_episodes} episodes)':>24}{'normalised':>12}")
     for name, mean, std, norm in (
-        ("random", random_returns.mean(), random_returns.std(), float(np.mean(100 * (random_returns - references[0]) / (references[1] - references[0])))),
+        ("random", random_returns.mean(), random_returns.std(), float(np.mean(normalized_score(random_returns, references)))),
         ("FOCUS", results["focus"].final_return_mean, results["focus"].final_return_std, results["focus"].final_normalized_mean),
         ("MOPO", results["mopo"].final_return_mean, results["mopo"].final_return_std, results["mopo"].final_normalized_mean),
     ):
@@ -192,15 +197,15 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     return summary
 
 
-def run(args: argparse.Namespace) -> int:
-    config = DemoConfig(out=args.out, seed=args.seed, progress=not args.no_progress)
+def execute(config: DemoConfig) -> int:
     run_demo(config)
     return 0
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("demo", help="the FOCUS demo on the toy car (under 10 minutes on 2 cores)", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="focus-demo", help="output folder (default ./focus-demo)")
-    parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.set_defaults(func=run)
+COMMAND = GeneratedCommand(
+    name="demo",
+    help="the FOCUS demo on the toy car (under 10 minutes on 2 cores)",
+    configs=DemoConfig,
+    execute=execute,
+    description=__doc__,
+)

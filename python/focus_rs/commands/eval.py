@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+import tyro
+
+from focus_rs.cli import GeneratedCommand
 
 
 @dataclass
@@ -20,38 +23,55 @@ class EvalConfig:
         deterministic: use the policy's mean action (True) or sample (False).
     """
 
-    run_dir: str
+    run_dir: tyro.conf.Positional[str]
     episodes: int = 10
     seed: int = 12345
     deterministic: bool = True
 
     def __post_init__(self) -> None:
-        if self.episodes < 1:
+        if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) or self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+
+
+def _policy_act(run_dir: Path, policy_path: Path) -> Any:
+    """The run's policy as ``act(obs, deterministic)``: `focus_rs.load_policy` where available, else the SAC agent."""
+    try:
+        from focus_rs import load_policy  # type: ignore[attr-defined]
+    except ImportError:
+        load_policy = None
+    if load_policy is not None:
+        policy = load_policy(run_dir)
+        return lambda obs, deterministic=True: policy.predict(obs, deterministic=deterministic)
+    from focus_rs.policies.sac import SACAgent
+    from focus_rs.utils.checkpoint import load_checkpoint
+
+    state = load_checkpoint(policy_path, ("actor", "critic", "obs_dim", "act_dim", "config"))
+    return SACAgent.from_state_dict(state).act
 
 
 def evaluate_run(config: EvalConfig) -> dict[str, Any]:
     """Load the run's policy and return raw and normalised returns."""
     import numpy as np
 
-    from focus_rs.algos.pipeline import _references, normalized
+    from focus_rs.algos.stages import reference_returns_for
     from focus_rs.envs import make_env
     from focus_rs.policies.evaluation import evaluate_policy
-    from focus_rs.policies.sac import SACAgent
-    from focus_rs.utils.checkpoint import load_checkpoint
+    from focus_rs.utils.io import read_json
+    from focus_rs.utils.scores import normalized_score
 
     run_dir = Path(config.run_dir)
     resolved_path, policy_path = run_dir / "resolved.json", run_dir / "policy.pt"
     for path in (resolved_path, policy_path):
         if not path.is_file():
             raise FileNotFoundError(f"{path} not found: is {run_dir} a finished `focus-rs train` run?")
-    resolved = json.loads(resolved_path.read_text())
-    env_id = resolved["env_id"]
-    state = load_checkpoint(policy_path, ("actor", "critic", "obs_dim", "act_dim", "config"))
-    agent = SACAgent.from_state_dict(state)
-    returns = evaluate_policy(make_env(env_id), agent.act, config.episodes, seed=config.seed, deterministic=config.deterministic)
-    references = _references(env_id, resolved.get("dataset_metadata") or {})
-    norm = normalized(returns, references)
+    resolved = read_json(resolved_path, "the run's")
+    env_id = resolved.get("env_id") if isinstance(resolved, dict) else None
+    if not isinstance(env_id, str):
+        raise ValueError(f"{resolved_path} names no env_id; the file is not a focus-rs train record")
+    act = _policy_act(run_dir, policy_path)
+    returns = evaluate_policy(make_env(env_id), act, config.episodes, seed=config.seed, deterministic=config.deterministic)
+    references = reference_returns_for(env_id, resolved.get("dataset_metadata") or {})
+    norm = normalized_score(returns, references)
     return {
         "run_dir": str(run_dir),
         "env_id": env_id,
@@ -65,24 +85,39 @@ def evaluate_run(config: EvalConfig) -> dict[str, Any]:
     }
 
 
-def run(args: argparse.Namespace) -> int:
-    config = EvalConfig(run_dir=args.run_dir, episodes=args.episodes, seed=args.seed, deterministic=not args.stochastic)
+@dataclass
+class EvalCommandConfig(EvalConfig):
+    """Evaluate a trained run's policy in the real environment.
+
+    Attributes:
+        stochastic: sample actions instead of the deterministic mean.
+        json: print the result as JSON.
+    """
+
+    deterministic: tyro.conf.Suppress[bool] = True
+    stochastic: bool = False
+    json: bool = False
+
+
+def execute(parsed: EvalCommandConfig) -> int:
+    config = EvalConfig(run_dir=parsed.run_dir, episodes=parsed.episodes, seed=parsed.seed,
+                        deterministic=not parsed.stochastic)
     out = evaluate_run(config)
-    if args.json:
+    if parsed.json:
         print(json.dumps(out, indent=2))
     else:
         print(
             f"{out['run_dir']} on {out['env_id']}, {out['episodes']} episodes: return "
-            f"{out['return_mean']:.1f} +- {out['return_std']:.1f}, normalised {out['normalized_mean']:.1f} +- {out['normalized_std']:.1f}"
+            f"{out['return_mean']:.1f} +- {out['return_std']:.1f}, normalised {out['normalized_mean']:.1f} "
+            f"+- {out['normalized_std']:.1f}"
         )
     return 0
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("eval", help="evaluate a trained run's policy in the real environment", description=__doc__)
-    parser.add_argument("run_dir", help="run directory written by focus-rs train")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10)")
-    parser.add_argument("--seed", type=int, default=12345, help="seed of the episode resets")
-    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic mean")
-    parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    parser.set_defaults(func=run)
+COMMAND = GeneratedCommand(
+    name="eval",
+    help="evaluate a trained run's policy in the real environment",
+    configs=EvalCommandConfig,
+    execute=execute,
+    description=__doc__,
+)

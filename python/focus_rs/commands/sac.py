@@ -1,69 +1,72 @@
-"""`focus-rs sac`: train SAC online with periodic evaluation, checkpoints and a learning curve."""
+"""`focus-rs sac`: online SAC with periodic deterministic evaluation.
+
+Writes OUT/checkpoint.pt (atomic, at episode ends), OUT/learning_curve.csv/png and OUT/run.log.
+Every SACTrainConfig field is a flag (``--steps``, ``--eval-every``, ``--sac.batch-size``, ...).
+"""
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
+import functools
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from focus_rs.cli import GeneratedCommand
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    """Register the `sac` sub-command.
+@functools.cache
+def cli_class() -> type:
+    """The flags' dataclass: SACTrainConfig plus --out and --resume (imported on use: it needs torch)."""
+    from focus_rs.policies.training import SACTrainConfig
 
-    Defaults live in `SACTrainConfig` alone; options left out stay None here and take the
-    dataclass default in `run`, so building the parser never imports torch.
-    """
-    p = subparsers.add_parser(
-        "sac",
-        help="train SAC online (writes checkpoint.pt, learning_curve.csv/png)",
-        description="Online SAC with periodic deterministic evaluation. Writes OUT/checkpoint.pt "
-        "(atomic, at episode ends), OUT/learning_curve.csv and OUT/learning_curve.png.",
-    )
-    p.add_argument("--env", default=None, help="car, pendulum, or a registered Gymnasium id (default: SACTrainConfig.env)")
-    p.add_argument("--steps", type=int, default=None, help="total environment steps (default: SACTrainConfig.steps)")
-    p.add_argument("--seed", type=int, default=None, help="root seed (default: SACTrainConfig.seed)")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--eval-every", type=int, default=None, help="steps between evaluations (default: SACTrainConfig.eval_every)")
-    p.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: SACTrainConfig.eval_episodes)")
-    p.add_argument("--start-steps", type=int, default=None, help="uniform random warm-up steps (default: SACTrainConfig.start_steps)")
-    p.add_argument("--update-after", type=int, default=None, help="first gradient update once the buffer holds this many transitions (default: SACTrainConfig.update_after)")
-    p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints, 0: final only (default: SACTrainConfig.checkpoint_every)")
-    p.add_argument("--stop-return", type=float, default=None, help="stop once a mean eval return reaches this")
-    p.add_argument("--stop-score", type=float, default=None, help="stop once a mean normalised eval score reaches this")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: SACTrainConfig.torch_threads)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.set_defaults(func=run)
+    @dataclass(kw_only=True)
+    class SacCommandConfig(SACTrainConfig):
+        """Train SAC online into --out (checkpoint.pt, learning_curve.csv/png, run.log).
+
+        Attributes:
+            out: output folder; one that holds a run is continued only with --resume.
+            resume: continue from OUT/checkpoint.pt (trajectory settings must agree with it).
+            torch_threads: `torch.set_num_threads` for the run (1 on shared 2-core machines).
+        """
+
+        out: str
+        resume: bool = False
+        torch_threads: Annotated[int, tyro.conf.arg(aliases=("--threads",))] = 1
+
+    return SacCommandConfig
 
 
-def run(args: argparse.Namespace) -> int:
-    """Build the `SACTrainConfig` from the arguments and train."""
-    from focus_rs.policies.training import SACTrainConfig, train_sac
+def to_train_config(parsed: Any) -> Any:
+    from focus_rs.policies.training import SACTrainConfig
 
-    given = {
-        "env": args.env,
-        "steps": args.steps,
-        "seed": args.seed,
-        "eval_every": args.eval_every,
-        "eval_episodes": args.eval_episodes,
-        "start_steps": args.start_steps,
-        "update_after": args.update_after,
-        "checkpoint_every": args.checkpoint_every,
-        "stop_return": args.stop_return,
-        "stop_score": args.stop_score,
-        "torch_threads": args.threads,
-    }
-    config = SACTrainConfig(
-        **{name: value for name, value in given.items() if value is not None}, progress=not args.no_progress
-    )
-    result = train_sac(config, args.out, resume=args.resume)
+    return SACTrainConfig(**{f.name: getattr(parsed, f.name) for f in dataclasses.fields(SACTrainConfig)})
+
+
+def execute(parsed: Any) -> int:
+    """Train and print a JSON summary."""
+    from focus_rs.policies.training import train_sac
+
+    result = train_sac(to_train_config(parsed), parsed.out, resume=parsed.resume)
     last = result.curve[-1] if result.curve else None
-    summary = {
+    summary: dict[str, Any] = {
         "env_id": result.env_id,
         "steps": result.step,
         "stopped_by": result.stopped_by,
         "last_eval": last,
-        "out": str(Path(args.out).resolve()),
+        "out": str(Path(parsed.out).resolve()),
     }
     print(json.dumps(summary, indent=2))
     return 0
+
+
+COMMAND = GeneratedCommand(
+    name="sac",
+    help="train SAC online (writes checkpoint.pt, learning_curve.csv/png)",
+    configs=cli_class,
+    execute=execute,
+    description=__doc__,
+)

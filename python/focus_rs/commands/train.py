@@ -1,68 +1,119 @@
 """`focus-rs train`: FOCUS or plain MOPO on an offline dataset, into a run directory.
 
-The command's config dataclass is `focus_rs.algos.pipeline.TrainConfig` (documented fields);
-precedence: preset < ``--config FILE.toml`` < command-line flags. With ``--resume`` the run's own
-config.json is the base and flags must agree with it.
+Every TrainConfig field is a flag (``--seed 3``, ``--mopo.epochs 5``, ``--world-model.max-epochs 10``,
+``--sac.hidden-sizes 64 64``); precedence: preset < ``--config FILE`` (TOML, or a run's
+config.json) < flags. With ``--resume`` the run's own config.json is the base and flags must agree
+with it. ``structure.options`` (discover_structure's keyword arguments) is set in a TOML file.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import tomllib
+import dataclasses
+import functools
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import tyro
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML override file (top-level TrainConfig fields, tables [structure], [world_model], [mopo], [sac])."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--config file {path} not found")
-    try:
-        with path.open("rb") as handle:
-            return tomllib.load(handle)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"--config file {path} is not valid TOML: {exc}") from exc
+from focus_rs.cli import GeneratedCommand, UsageError, schema_sections_to_dicts, with_schema_sections
 
 
-def config_from_args(args: argparse.Namespace):
-    """Resolve the TrainConfig from preset, TOML file and flags (or the run's config.json on --resume)."""
-    from focus_rs.algos.pipeline import build_config, config_from_dict
+@functools.cache
+def cli_class() -> type:
+    """The flags' dataclass: TrainConfig plus --config and --resume, `sac` typed as SACConfig."""
+    from focus_rs.algos.config import TrainConfig
 
-    flags: dict[str, Any] = {}
-    for name in ("algo", "dataset", "seed", "preset"):
-        if getattr(args, name) is not None:
-            flags[name] = getattr(args, name)
-    if args.world_model_from is not None:
-        flags["world_model_from"] = args.world_model_from
-    flags["out"] = args.out
-    flags["progress"] = not args.no_progress
-    if args.resume:
-        saved_path = Path(args.out) / "config.json"
-        if not saved_path.is_file():
-            raise FileNotFoundError(f"--resume: {saved_path} not found (no run was started in {args.out})")
-        base = json.loads(saved_path.read_text())
-        if args.config is not None:
-            base = _deep_update(base, load_toml(args.config))
-        return config_from_dict(_deep_update(base, flags))
-    overrides = load_toml(args.config) if args.config is not None else {}
-    preset = flags.pop("preset", overrides.pop("preset", "cpu"))
-    return build_config(preset, _deep_update(overrides, flags))
+    @dataclass(kw_only=True)
+    class TrainCommandConfig(TrainConfig):
+        """Train FOCUS or MOPO offline (structure -> causal world model -> MOPO) into the run directory --out.
 
+        Settings: the preset, then --config FILE (TOML tables [structure], [world_model], [mopo], [sac],
+        or a run's config.json), then these flags. With --resume the run's config.json is the base.
 
-def _deep_update(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in extra.items():
-        out[key] = _deep_update(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
+        Attributes:
+            config: a TOML file of TrainConfig fields and tables, or a run's config.json.
+            resume: continue the run in --out from its last checkpoint (flags must agree with the run).
+        """
+
+        config: str | None = None
+        resume: bool = False
+        # The values under the flags, for the schema sections (see cli.schema_sections_to_dicts); no flag.
+        base_values: tyro.conf.Suppress[dict[str, Any]] = dataclasses.field(default_factory=dict)
+
+    return with_schema_sections(TrainCommandConfig, "TrainCommandConfig")
 
 
-def run(args: argparse.Namespace) -> int:
+def _base_values(argv: list[str]) -> tuple[dict[str, Any], argparse.Namespace]:
+    """The nested values under the flags: preset + config file, or the run's config.json on --resume."""
+    from focus_rs.algos.config import load_config_file, merge_dicts, preset_values
+    from focus_rs.utils.io import read_json
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default=None)
+    pre.add_argument("--config", default=None)
+    pre.add_argument("--resume", action="store_true")
+    pre.add_argument("--out", default=None)
+    known, _ = pre.parse_known_args(argv)
+    if known.resume:
+        if known.out is None:
+            raise UsageError("--resume needs --out DIR (the run directory to continue)")
+        saved = Path(known.out) / "config.json"
+        if not saved.is_file():
+            raise UsageError(f"--resume: {saved} not found (no run was started in {known.out}); drop --resume to start one")
+        base = read_json(saved, "the run's config")
+        if known.config is not None:
+            base = merge_dicts(base, load_config_file(known.config))
+        return base, known
+    values = load_config_file(known.config) if known.config is not None else {}
+    preset = known.preset or values.pop("preset", "cpu")
+    return merge_dicts(preset_values(preset), values), known
+
+
+def defaults(argv: list[str]) -> Any:
+    """The default instance tyro parses the flags onto (type-checked here, before any work)."""
+    from focus_rs.algos.config import TrainConfig, config_from_dict, preset_values
+
+    cls = cli_class()
+    if any(a in ("-h", "--help") for a in argv):
+        values: dict[str, Any] = preset_values("cpu")
+        known = argparse.Namespace(config=None, resume=False)
+    else:
+        values, known = _base_values(argv)
+    base = config_from_dict(values)
+    schemas = {f.name: f.type for f in dataclasses.fields(cls)}
+    kwargs = {f.name: getattr(base, f.name) for f in dataclasses.fields(TrainConfig)}
+    for f in dataclasses.fields(TrainConfig):
+        if "schema" in f.metadata:
+            kwargs[f.name] = schemas[f.name](**getattr(base, f.name))
+    return cls(**kwargs, config=known.config, resume=known.resume, base_values=base.to_dict())
+
+
+def to_train_config(parsed: Any) -> tuple[Any, bool]:
+    """The TrainConfig and resume flag of a parsed command line."""
+    from focus_rs.algos.config import TrainConfig, config_from_dict
+
+    values = schema_sections_to_dicts(TrainConfig, parsed, parsed.base_values)
+    values = {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v for k, v in values.items()}
+    config = config_from_dict(values)
+    if config.out is None:
+        raise UsageError("pass --out DIR (the run directory: config, structure, model, metrics, checkpoints, policy)")
+    return config, bool(parsed.resume)
+
+
+def config_from_argv(argv: list[str]) -> tuple[Any, bool]:
+    """The TrainConfig (and resume flag) that `focus-rs train ARGV` would run."""
+    from focus_rs.cli import parse_generated
+
+    return to_train_config(parse_generated(COMMAND, argv))
+
+
+def execute(parsed: Any) -> int:
     from focus_rs.algos.pipeline import run_pipeline
 
-    config = config_from_args(args)
-    result = run_pipeline(config, resume=args.resume)
+    config, resume = to_train_config(parsed)
+    result = run_pipeline(config, resume=resume)
     acc = "" if result.mask_accuracy is None else f", mask accuracy {100 * result.mask_accuracy:.1f}%"
     print(
         f"{config.algo} on {config.dataset} (seed {config.seed}{acc}): final return "
@@ -72,20 +123,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "train",
-        help="train FOCUS or MOPO offline (structure -> causal world model -> MOPO)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--algo", choices=("focus", "mopo"), default=None, help="focus (learned mask) or mopo (all-ones mask); default focus")
-    parser.add_argument("--dataset", default=None, help="dataset id or path, e.g. focus_rs/car-random-v0")
-    parser.add_argument("--seed", type=int, default=None, help="root seed (default 0)")
-    parser.add_argument("--out", required=True, help="run directory (config, structure, model, metrics, checkpoints, policy)")
-    parser.add_argument("--config", default=None, help="TOML file overriding TrainConfig fields and its [structure]/[world_model]/[mopo]/[sac] tables")
-    parser.add_argument("--preset", choices=("cpu", "paper"), default=None, help="cpu: a 2-core machine, well under an hour; paper: the full budget (GPU)")
-    parser.add_argument("--world-model-from", default=None, metavar="DIR", help="use the world model of this run directory (same seed, mask and world_model settings) instead of fitting one")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.set_defaults(func=run)
+COMMAND = GeneratedCommand(
+    name="train",
+    help="train FOCUS or MOPO offline (structure -> causal world model -> MOPO)",
+    configs=cli_class,
+    execute=execute,
+    defaults=defaults,
+    description=__doc__,
+)

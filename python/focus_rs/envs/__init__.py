@@ -1,8 +1,8 @@
 """Environments of the FOCUS experiments: Toy Car Driving (spec car-v0) and InvertedPendulum-v5.
 
-This module stays light (numpy only at import): ``focus_rs/__init__.py`` imports
-``focus_rs.envs.registration``, which runs this file. Gymnasium, MuJoCo and torch are imported by
-the functions that need them.
+Importing this package registers ``focus_rs/CarDriving-v0`` with gymnasium (when installed), so
+``import focus_rs.envs`` makes ``gymnasium.make("focus_rs/CarDriving-v0")`` work; ``import focus_rs``
+alone does not import gymnasium. MuJoCo and torch are imported by the functions that need them.
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ PENDULUM_ENV_ID = "InvertedPendulum-v5"
 #: Short names accepted everywhere an env is named, and the gymnasium ids they stand for.
 ENV_IDS: dict[str, str] = {"car": CAR_ENV_ID, "pendulum": PENDULUM_ENV_ID}
 MASK_KINDS = ("exact", "effective")
+
+register_envs()
 
 __all__ = [
     "ENV_IDS",

@@ -1,8 +1,8 @@
 """Gymnasium registration of this package's environments.
 
-Imports nothing heavy at module level: `focus_rs/__init__.py` calls :func:`register_envs` whenever
-gymnasium is installed, and the environment module itself is only imported by `gymnasium.make`
-through the string entry point.
+Imports nothing heavy at module level: `focus_rs.envs` calls :func:`register_envs` when it is first
+imported, and the environment module itself is only imported by `gymnasium.make` through the
+string entry point.
 """
 
 from __future__ import annotations

@@ -10,8 +10,6 @@ episode, so such a continuation is reproducible but not identical to a longer un
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 import time
@@ -26,15 +24,19 @@ import torch
 from focus_rs.policies.evaluation import evaluate_policy
 from focus_rs.policies.replay_buffer import ReplayBuffer
 from focus_rs.policies.sac import SACAgent, SACConfig
-from focus_rs.utils.checkpoint import atomic_save, atomic_write_bytes, load_checkpoint
+from focus_rs.utils.checkpoint import atomic_save, load_checkpoint
+from focus_rs.utils.curves import plot_learning_curves, write_curve_csv
 from focus_rs.utils.gym_helpers import (
     make_any_env,
     normalized_score,
     reference_returns_or_none,
     resolve_any_env_id,
 )
+from focus_rs.utils.logs import get_logger, progress_bar, run_log
 from focus_rs.utils.seeding import derive_seed, numpy_generator
 from focus_rs.utils.threads import pinned_torch_threads
+
+_log = get_logger("focus_rs.sac")
 
 CHECKPOINT_NAME = "checkpoint.pt"
 CURVE_CSV = "learning_curve.csv"
@@ -51,24 +53,25 @@ _FORMAT = "focus_rs.sac_run.v1"
 class SACTrainConfig:
     """Configuration of `focus-rs sac` / `train_sac` (online SAC with periodic evaluation).
 
-    env: "car", "pendulum", this project's Gymnasium id, or any registered Gymnasium id.
-    steps: total environment steps of the run (a resumed run continues up to this number).
-    seed: root seed of every random stream of the run.
-    eval_every: evaluate the deterministic policy every this many environment steps.
-    eval_episodes: episodes per evaluation.
-    start_steps: the first this many steps take uniform random actions (exploration warm-up).
-    update_after: no gradient update before the buffer holds this many transitions.
-    updates_per_step: gradient updates per environment step once updating.
-    buffer_capacity: replay capacity; None keeps every transition of the run (capacity = steps,
-        grown on a resume with more steps).
-    checkpoint_every: write a checkpoint at the first episode end after this many steps since the
-        last one (0 disables periodic checkpoints; the final checkpoint is always written).
-    stop_return: stop early once an evaluation's mean return reaches this (None: never).
-    stop_score: stop early once an evaluation's mean normalised score reaches this (None: never;
-        needs reference returns, i.e. one of this project's envs).
-    torch_threads: `torch.set_num_threads` for the run (1 on shared 2-core machines).
-    progress: show a tqdm progress bar.
-    sac: the agent's hyper-parameters.
+    Attributes:
+        env: "car", "pendulum", this project's Gymnasium id, or any registered Gymnasium id.
+        steps: total environment steps of the run (a resumed run continues up to this number).
+        seed: root seed of every random stream of the run.
+        eval_every: evaluate the deterministic policy every this many environment steps.
+        eval_episodes: episodes per evaluation.
+        start_steps: the first this many steps take uniform random actions (exploration warm-up).
+        update_after: no gradient update before the buffer holds this many transitions.
+        updates_per_step: gradient updates per environment step once updating.
+        buffer_capacity: replay capacity; None keeps every transition of the run (capacity = steps,
+            grown on a resume with more steps).
+        checkpoint_every: write a checkpoint at the first episode end after this many steps since the
+            last one (0 disables periodic checkpoints; the final checkpoint is always written).
+        stop_return: stop early once an evaluation's mean return reaches this (None: never).
+        stop_score: stop early once an evaluation's mean normalised score reaches this (None: never;
+            needs reference returns, i.e. one of this project's envs).
+        torch_threads: `torch.set_num_threads` for the run (1 on shared 2-core machines).
+        progress: show a tqdm progress bar.
+        sac: the agent's hyper-parameters.
     """
 
     env: str = "pendulum"
@@ -127,15 +130,10 @@ _TRAJECTORY_FIELDS = ("env", "seed", "eval_every", "eval_episodes", "start_steps
 
 
 def _write_curve(out_dir: Path, curve: list[dict[str, float]], title: str,
-                 references: tuple[float, float] | None = None) -> None:
+                 references: tuple[float, float] | None = None, eval_episodes: int | None = None) -> None:
     """learning_curve.csv and learning_curve.png, both written atomically."""
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=CURVE_FIELDS, lineterminator="\n")
-    writer.writeheader()
-    for row in curve:
-        writer.writerow({k: row.get(k, "") for k in CURVE_FIELDS})
-    atomic_write_bytes(text.getvalue().encode(), out_dir / CURVE_CSV)
-    plot_learning_curve(curve, out_dir / CURVE_PNG, title, references)
+    write_curve_csv(curve, out_dir / CURVE_CSV, CURVE_FIELDS)
+    plot_learning_curve(curve, out_dir / CURVE_PNG, title, references, eval_episodes=eval_episodes)
 
 
 def plot_learning_curve(
@@ -143,41 +141,27 @@ def plot_learning_curve(
     path: str | os.PathLike[str],
     title: str,
     references: tuple[float, float] | None = None,
+    eval_episodes: int | None = None,
 ) -> None:
-    """Mean evaluation return (+- std) against environment steps, as a PNG (matplotlib Agg).
+    """Mean evaluation return (+- std) against environment steps, as a PNG.
 
     With `references` (random, expert) the right axis shows the normalised score and dashed lines
     mark the two reference returns.
     """
-    import matplotlib
+    plot_learning_curves({"mean eval return": curve}, path, title, references, x_key="step",
+                         x_label="environment steps", eval_episodes=eval_episodes)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    steps = np.array([r["step"] for r in curve], dtype=float)
-    mean = np.array([r["eval_return_mean"] for r in curve], dtype=float)
-    std = np.array([r["eval_return_std"] for r in curve], dtype=float)
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
-    ax.plot(steps, mean, marker="o", ms=3, label="mean eval return")
-    ax.fill_between(steps, mean - std, mean + std, alpha=0.25, label="+- std")
-    if references is not None:
-        low, high = references
-        ax.axhline(low, color="grey", ls="--", lw=0.8)
-        ax.axhline(high, color="green", ls="--", lw=0.8)
-        ax.secondary_yaxis(
-            "right",
-            functions=(lambda r: 100.0 * (r - low) / (high - low), lambda s: low + s * (high - low) / 100.0),
-        ).set_ylabel("normalised score")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("return")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    plt.close(fig)
-    atomic_write_bytes(buffer.getvalue(), path)
+def _changed_settings(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """The trajectory settings that differ, a section's by field (``sac.batch_size``)."""
+    changed: list[str] = []
+    for key in _TRAJECTORY_FIELDS:
+        a, b = saved.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            changed += [f"{key}.{k}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif a != b:
+            changed.append(key)
+    return changed
 
 
 def _policy_act(agent: SACAgent) -> Callable[[np.ndarray, bool], np.ndarray]:
@@ -199,7 +183,18 @@ def run_sac(
         evaluation (the agent and buffer are returned as they were at that moment).
     torch runs on `config.torch_threads` threads for the run; the caller's count is restored.
     """
-    with pinned_torch_threads(config.torch_threads):
+    if out_dir is None:
+        with pinned_torch_threads(config.torch_threads):
+            return _run_sac(config, None, resume, stop_when)
+    from focus_rs.utils.locking import exclusive_lock
+
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    with exclusive_lock(out_dir, "run directory"), pinned_torch_threads(config.torch_threads), run_log(out_dir):
+        if not resume and (Path(out_dir) / CHECKPOINT_NAME).exists():
+            raise FileExistsError(
+                f"{out_dir} already holds a SAC run ({CHECKPOINT_NAME}); pass resume=True (--resume) to continue "
+                "it, or choose another out"
+            )
         return _run_sac(config, out_dir, resume, stop_when)
 
 
@@ -209,8 +204,6 @@ def _run_sac(
     resume: bool,
     stop_when: Callable[[dict[str, float]], bool] | None,
 ) -> SACRunResult:
-    from tqdm.auto import tqdm
-
     env_id = resolve_any_env_id(config.env)
     references = reference_returns_or_none(env_id)
     env = make_any_env(env_id)
@@ -236,11 +229,11 @@ def _run_sac(
                 raise ValueError(f"checkpoint {ckpt_path} has format {ckpt['format']!r}, expected {_FORMAT!r}")
             saved = ckpt["config"]
             current = config.to_dict()
-            changed = [k for k in _TRAJECTORY_FIELDS if saved.get(k) != current.get(k)]
+            changed = _changed_settings(saved, current)
             if changed:
                 raise ValueError(
                     f"cannot resume {ckpt_path}: settings {changed} differ from the checkpoint "
-                    f"({ {k: saved.get(k) for k in changed} })"
+                    f"({ {k: saved.get(k.split('.')[0]) for k in changed} })"
                 )
             if config.buffer_capacity is None and int(ckpt["buffer"]["capacity"]) > capacity:
                 capacity = int(ckpt["buffer"]["capacity"])  # capacity follows the largest step budget
@@ -276,8 +269,7 @@ def _run_sac(
         last_ckpt_step = step
         last_info: dict[str, float] = {}
         title = f"SAC on {env_id} (seed {config.seed})"
-        bar = tqdm(total=config.steps, initial=min(step, config.steps), disable=not config.progress,
-                   desc=f"sac {config.env}", unit="step", dynamic_ncols=True)
+        bar = progress_bar(config.steps, f"sac {config.env}", enabled=config.progress, initial=min(step, config.steps))
         t_start = time.perf_counter() - wall_time
         obs, _ = env.reset(seed=derive_seed(config.seed, "train_episode", episode_index))
         episode_done = True  # no step taken yet in this call
@@ -317,7 +309,8 @@ def _run_sac(
                 curve.append(row)
                 bar.set_postfix(ret=f"{mean:.1f}", **({} if score is None else {"score": f"{float(score):.1f}"}))
                 if out_path is not None:
-                    _write_curve(out_path, curve, title, references)
+                    _write_curve(out_path, curve, title, references, config.eval_episodes)
+                _log.info("step %d: eval return %.1f +- %.1f", step, mean, row["eval_return_std"])
                 if stop_when is not None and stop_when(row):
                     stopped_by = "stop_when"
                 if config.stop_return is not None and mean >= config.stop_return:
@@ -342,7 +335,7 @@ def _run_sac(
             episode_index += 1
         save_checkpoint()
         if out_path is not None and curve:
-            _write_curve(out_path, curve, title, references)
+            _write_curve(out_path, curve, title, references, config.eval_episodes)
         return SACRunResult(agent, buffer, curve, step, stopped_by, env_id)
     finally:
         env.close()

@@ -1,9 +1,8 @@
 """Atomic checkpoint files.
 
-`atomic_save` writes to a temporary file in the destination folder, fsyncs it, then renames it
-over the destination (`os.replace` is atomic on POSIX and Windows when both paths are on one file
-system, which the same folder guarantees). A crash at any point leaves either the old file or the
-new one, never a truncated mix.
+`atomic_save` serialises with torch and writes through `focus_rs.utils.io.atomic_write_bytes`
+(temporary file in the destination folder, fsync, rename): a crash at any point leaves either the
+old file or the new one, never a truncated mix.
 
 Checkpoints hold tensors and plain data only, and are read back with torch's weights-only
 unpickler: a run directory is something people hand to each other, and a full unpickler would run
@@ -17,58 +16,17 @@ from __future__ import annotations
 import io
 import os
 import pickle
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from focus_rs.utils.io import atomic_write_bytes
+
+__all__ = ["CheckpointError", "atomic_save", "atomic_write_bytes", "load_checkpoint"]
+
 
 class CheckpointError(RuntimeError):
     """A checkpoint file is missing, unreadable, corrupted or lacks expected keys."""
-
-
-def atomic_write_bytes(data: bytes, path: str | os.PathLike[str]) -> Path:
-    """Write `data` to `path` atomically (temporary file in the same folder, fsync, rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        # mkstemp creates 0600 files; give the result the permissions a plain open() would.
-        os.chmod(tmp_name, 0o666 & ~_current_umask())
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        # Any failure (including KeyboardInterrupt) removes the partial temporary file.
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Persist the rename itself (POSIX); silently skipped where folders cannot be opened."""
-    try:
-        dir_fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
 
 
 _NDARRAY_KEY = "__focus_rs_ndarray__"

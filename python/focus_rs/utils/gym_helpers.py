@@ -51,9 +51,8 @@ def reference_returns_or_none(env_id: str) -> tuple[float, float] | None:
 
 def normalized_score(returns: Any, references: tuple[float, float] | None) -> Any:
     """100 * (R - R_random) / (R_expert - R_random); None without references."""
-    import numpy as np
+    from focus_rs.utils.scores import normalized_score as score
 
     if references is None:
         return None
-    low, high = references
-    return 100.0 * (np.asarray(returns, dtype=np.float64) - low) / (high - low)
+    return score(returns, references)

@@ -1,0 +1,156 @@
+"""A training run's directory: its JSON records, metrics CSV, checkpoint, TensorBoard events and lock.
+
+Layout (``TrainConfig.out``)::
+
+    config.json            the TrainConfig as given (the run's identity; a resume must agree with it)
+    resolved.json          the config with H and lambda filled in, the env, the dataset's metadata and
+                           content hash (written once, at the start; a resume checks the hash)
+    run.log                the run's text log
+    mask.json              the mask used (+ accuracy against the env's true mask when known)
+    structure.json / .png  the learned CausalStructure (FOCUS only)
+    world_model/           weights.pt + model.json (EnsembleDynamics.save)
+    fit_report.json        world-model training summary
+    metrics.csv            one row per epoch (the same scalars as TensorBoard events in tensorboard/)
+    checkpoints/last.pt    atomic, every epoch: agent, MOPO loop state, metrics so far
+    policy.pt              the final policy (tensors and JSON-able data only)
+    learning_curve.png     evaluation return against gradient steps
+    result.json            final evaluation (raw and normalised return)
+
+Every file is written atomically, and the whole directory is held under an exclusive lock while a
+run writes it, so two processes never mix their files in one directory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from focus_rs.utils.curves import write_curve_csv
+from focus_rs.utils.io import atomic_write_json, read_json
+from focus_rs.utils.logs import get_logger
+
+CHECKPOINT_FORMAT = 1
+CHECKPOINT_KEYS = ("format", "config", "epoch", "agent", "trainer", "metrics", "wall_seconds")
+
+_log = get_logger("focus_rs.run")
+
+
+def dataset_content_hash(ds: Any) -> str:
+    """sha256 of the dataset's arrays (`focus_rs.data.dataset_fingerprint` where the dataset is one)."""
+    try:
+        from focus_rs.data import TransitionDataset, dataset_fingerprint
+
+        if isinstance(ds, TransitionDataset):
+            return str(dataset_fingerprint(ds))
+    except ImportError:
+        pass
+    # The same digest for any object with the arrays: name, dtype, shape and bytes, in a fixed order.
+    digest = hashlib.sha256()
+    for key in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts"):
+        if not hasattr(ds, key):
+            continue
+        arr = np.ascontiguousarray(getattr(ds, key))
+        digest.update(f"{key}:{arr.dtype.str}:{arr.shape};".encode())
+        digest.update(memoryview(arr).cast("B"))
+    return digest.hexdigest()
+
+
+class TensorBoardLog:
+    """Epoch scalars as TensorBoard events (``tensorboard/``); on by default, the `rl` extra installs it.
+
+    Without the tensorboard package the run goes on and says once, in the log, how to get the events.
+    """
+
+    def __init__(self, folder: Path | None):
+        self.writer = None
+        if folder is None:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            _log.warning("tensorboard is not installed: no TensorBoard events (pip install 'focus-rs[rl]')")
+            return
+        self.writer = SummaryWriter(str(folder))
+
+    def log(self, row: dict[str, float]) -> None:
+        if self.writer is None:
+            return
+        for key, value in row.items():
+            if key != "steps" and np.isfinite(value):
+                self.writer.add_scalar(key, value, int(row["steps"]))
+        self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+class RunDirectory:
+    """The files of one run; with ``path=None`` (a run without files) every write is a no-op."""
+
+    def __init__(self, path: str | Path | None):
+        self.path = None if path is None else Path(path)
+
+    @property
+    def enabled(self) -> bool:
+        return self.path is not None
+
+    def file(self, name: str) -> Path:
+        assert self.path is not None, "a run without a directory has no files"
+        return self.path / name
+
+    def has(self, name: str) -> bool:
+        return self.path is not None and (self.path / name).is_file()
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold the run directory's exclusive lock meanwhile (a second writer fails at once, naming the holder)."""
+        if self.path is None:
+            yield
+            return
+        from focus_rs.utils.locking import exclusive_lock
+
+        with exclusive_lock(self.path, "run directory"):
+            yield
+
+    def write_json(self, name: str, obj: Any) -> None:
+        if self.path is not None:
+            atomic_write_json(obj, self.path / name)
+
+    def read_json(self, name: str) -> Any:
+        return read_json(self.file(name), f"the run's {name}")
+
+    def write_metrics(self, rows: list[dict[str, float]]) -> None:
+        if self.path is not None:
+            write_curve_csv(rows, self.path / "metrics.csv")
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.file("checkpoints/last.pt")
+
+    def has_checkpoint(self) -> bool:
+        return self.path is not None and self.checkpoint_path.exists()
+
+    def save_checkpoint(self, state: dict[str, Any]) -> None:
+        if self.path is not None:
+            from focus_rs.utils.checkpoint import atomic_save
+
+            atomic_save({"format": CHECKPOINT_FORMAT, **state}, self.checkpoint_path)
+
+    def load_checkpoint(self) -> dict[str, Any]:
+        from focus_rs.utils.checkpoint import CheckpointError, load_checkpoint
+
+        state = load_checkpoint(self.checkpoint_path, CHECKPOINT_KEYS)
+        if state["format"] != CHECKPOINT_FORMAT:
+            raise CheckpointError(
+                f"checkpoint {self.checkpoint_path} has format {state['format']}, expected {CHECKPOINT_FORMAT}"
+            )
+        return state
+
+    def tensorboard(self) -> TensorBoardLog:
+        return TensorBoardLog(None if self.path is None else self.path / "tensorboard")

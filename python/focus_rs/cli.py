@@ -9,8 +9,9 @@ A command module takes one of two forms:
   ``--section.field`` flags, and the class docstrings into the help, so names, defaults and help are
   written once, in the dataclass. ``execute(config)`` runs the parsed config and returns the exit
   code. ``configs`` may also be a function returning them, so that listing the commands imports no
-  torch (`train`'s dataclasses import it). An optional ``defaults(argv)`` builds the default instance from the raw arguments (``train``
-  layers its preset and ``--config`` file under the flags this way).
+  torch (`train`'s dataclasses import it). An optional ``defaults(argv)`` builds the default
+  instance from the raw arguments (``train`` layers its preset and ``--config`` file under the
+  flags this way).
 - hand-written: it defines ``add_parser(subparsers)`` (argparse; the parser sets ``func``).
 
 Modules are imported only when the command line is built, so `focus-rs discover` never imports
@@ -26,6 +27,7 @@ import dataclasses
 import importlib
 import sys
 import traceback
+import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import ModuleType
@@ -131,7 +133,7 @@ def schema_sections_to_dicts(cls: type, parsed: Any, base: Mapping[str, Any]) ->
         if not dataclasses.is_dataclass(section):
             continue
         given = dict(base.get(f.name) or {})
-        default = type(section)()
+        default = typing.cast(Any, type(section))()
         out = {}
         for g in dataclasses.fields(section):
             value = getattr(section, g.name)
@@ -182,8 +184,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     name = _command_name(args_list)
     try:
         # The module of the command named first is the only one imported.
-        known = name in COMMAND_MODULES and args_list[0] == name
-        command = getattr(_load(name), "COMMAND", None) if known else None
+        known = name is not None and name in COMMAND_MODULES and args_list[0] == name
+        command = getattr(_load(name), "COMMAND", None) if known and name is not None else None
         if isinstance(command, GeneratedCommand):
             return run_generated(command, args_list[1:])
         parser = build_parser(only=name if known else None)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import focus_rs
 from focus_rs.algos import build_config, config_from_dict, preset_values
@@ -46,7 +47,8 @@ def test_focus_end_to_end_beats_random_policy(car_random, tmp_path):
     # Measured (seeds 0 and 1): the random policy scores about -230 to -280, FOCUS about -55 after
     # 3 x 800 steps on this budget (and near the expert's +119 with a longer one).
     assert result.final_return_mean > random_returns.mean() + 100, (result.final_return_mean, random_returns.mean())
-    assert result.mask_accuracy is not None and result.mask_accuracy > 0.75
+    # Measured 0.929 (3 of 42 cells wrong); an all-False mask scores 0.667 and an all-True one 0.333.
+    assert result.mask_accuracy is not None and result.mask_accuracy > 0.9
     run = Path(result.run_dir)
     for name in ("config.json", "mask.json", "structure.json", "structure.png", "metrics.csv", "policy.pt",
                  "learning_curve.png", "result.json", "world_model/model.json", "checkpoints/last.pt"):
@@ -63,10 +65,35 @@ def test_focus_end_to_end_beats_random_policy(car_random, tmp_path):
     logged = events.Scalars("eval_return_mean")
     assert [e.step for e in logged] == [int(float(r["steps"])) for r in rows]
     assert np.allclose([e.value for e in logged], [float(r["eval_return_mean"]) for r in rows], rtol=1e-5)
-    # The saved policy evaluates the same through `focus-rs eval`.
-    out = subprocess.run([sys.executable, "-m", "focus_rs.cli", "eval", str(run), "--episodes", "3", "--json"],
-                         capture_output=True, text=True, check=True)
-    assert json.loads(out.stdout)["episodes"] == 3
+    # `focus-rs eval` of the saved policy, on the episodes of the run's last evaluation (epoch index 2),
+    # gives that evaluation's returns: the policy file round-trips and eval measures what training did.
+    from focus_rs.utils.seeding import derive_seed
+
+    last_eval_seed = derive_seed(0, "eval", 2)
+    out = subprocess.run([sys.executable, "-m", "focus_rs.cli", "eval", str(run), "--episodes", "10",
+                          "--seed", str(last_eval_seed), "--json"], capture_output=True, text=True, check=True)
+    evaluated = json.loads(out.stdout)
+    assert evaluated["episodes"] == 10
+    assert np.isclose(evaluated["return_mean"], result.final_return_mean, rtol=1e-9, atol=1e-9)
+    assert np.isclose(evaluated["return_std"], result.final_return_std, rtol=1e-9, atol=1e-9)
+
+
+def assert_same_state(a, b, where="state"):
+    """Equal nested checkpoint content: tensors and arrays bit for bit, everything else by ==."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for key in a:
+            assert_same_state(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_state(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and np.array_equal(a, b), where
+    else:
+        assert a == b, (where, a, b)
 
 
 def _write_small_toml(path: Path, dataset: Path) -> None:
@@ -110,9 +137,22 @@ def test_resume_after_sigkill(car_random, tmp_path):
     assert after[: len(before)] == before
     assert json.loads((run / "result.json").read_text())["algo"] == "mopo"
 
+    # The killed and resumed run is the uninterrupted run: the same metrics and the same weights.
+    straight = tmp_path / "straight"
+    uninterrupted = subprocess.run(cmd[:-1] + [str(straight)], env=env, capture_output=True, text=True)
+    assert uninterrupted.returncode == 0, uninterrupted.stderr
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    assert strip(after) == strip(list(csv.DictReader((straight / "metrics.csv").open())))
+    from focus_rs.utils.checkpoint import load_checkpoint
+
+    assert_same_state(load_checkpoint(run / "policy.pt"), load_checkpoint(straight / "policy.pt"))
+    resumed_ckpt, straight_ckpt = load_checkpoint(ckpt), load_checkpoint(straight / "checkpoints" / "last.pt")
+    assert_same_state(resumed_ckpt["trainer"], straight_ckpt["trainer"])  # model buffer, RNG states
+    assert_same_state(resumed_ckpt["agent"], straight_ckpt["agent"])  # weights and optimiser moments
+
     # A resume with another option is refused, naming the option.
     other = subprocess.run(cmd + ["--resume", "--algo", "focus"], env=env, capture_output=True, text=True)
-    assert other.returncode != 0 and "algo" in other.stderr
+    assert other.returncode != 0 and "algo = 'mopo' in the run, 'focus' requested" in other.stderr
 
     # A corrupted checkpoint gives a clear error.
     ckpt.write_bytes(ckpt.read_bytes()[:100])

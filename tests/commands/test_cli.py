@@ -113,3 +113,35 @@ def test_dataset_make_refuses_an_existing_id_before_building(tmp_path, monkeypat
     assert "pass --overwrite" in capsys.readouterr().err
     assert main(["dataset", "make", "--env", "car", "--id", "../escape-random-v0"]) == 2
     assert "no '..'" in capsys.readouterr().err
+
+
+def test_sac_into_an_existing_run_without_resume_refuses(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["sac", "--env", "car", "--steps", "40", "--seed", "1", "--out", str(out), "--eval-every", "40",
+            "--eval-episodes", "1", "--start-steps", "20", "--update-after", "20", "--sac.hidden-sizes", "16", "16",
+            "--no-progress"]
+    assert main(args) == 0
+    before = (out / "checkpoint.pt").read_bytes()
+    capsys.readouterr()
+    assert main([*args[:4], "80", *args[5:]]) == 2
+    err = capsys.readouterr().err
+    assert "already holds a SAC run" in err and "--resume" in err
+    assert (out / "checkpoint.pt").read_bytes() == before
+    assert (out / "run.log").is_file()
+
+
+def test_progress_off_a_terminal_is_a_log_line_now_and_then(caplog):
+    import logging
+
+    from focus_rs.utils.logs import LoggedProgress, progress_bar
+
+    bar = progress_bar(1000, "steps", interval_s=3600.0)
+    assert isinstance(bar, LoggedProgress)  # pytest's stderr is not a terminal
+    with caplog.at_level(logging.INFO, logger="focus_rs"):
+        for _ in range(1000):
+            bar.update(1)
+        bar.set_postfix(ret="1.0")
+        bar.close()
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == ["steps: 1000/1000 step (100%), ret=1.0"]
+    assert not any("\r" in line for line in lines)

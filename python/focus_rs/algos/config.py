@@ -13,12 +13,13 @@ import dataclasses
 import difflib
 import importlib
 import json
-import tomllib
 import types
 import typing
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
+
+import tomllib
 
 from focus_rs.algos.mopo import MOPOConfig
 from focus_rs.utils.io import json_default, read_json
@@ -158,8 +159,13 @@ def preset_values(preset: str) -> dict[str, Any]:
             "preset": "smoke",
             "structure": {"max_samples": 300},
             "world_model": {"per_output_hidden_dim": 16, "hidden_dims": [32, 32, 32, 32], "max_epochs": 3},
-            "mopo": {"epochs": 2, "steps_per_epoch": 200, "rollout_freq": 100, "rollout_batch_size": 500,
-                     "eval_episodes": 2},
+            "mopo": {
+                "epochs": 2,
+                "steps_per_epoch": 200,
+                "rollout_freq": 100,
+                "rollout_batch_size": 500,
+                "eval_episodes": 2,
+            },
             "sac": {"hidden_sizes": [64, 64]},
         }
     raise ConfigError(f"preset must be one of {PRESETS}, got {preset!r}")
@@ -231,7 +237,7 @@ def _matches(value: Any, hint: Any) -> bool:
     if origin is dict:
         return isinstance(value, dict)
     if dataclasses.is_dataclass(hint):
-        return isinstance(value, (dict, hint))
+        return isinstance(value, dict) or isinstance(value, typing.cast(type, hint))
     if hint is bool:
         return isinstance(value, bool)
     if hint is int:
@@ -272,7 +278,7 @@ def from_dict(cls: type, values: dict[str, Any] | Any, where: str) -> Any:
         label = f.name if where == "train" else f"{where}.{f.name}"
         hint = hints[f.name]
         if dataclasses.is_dataclass(hint) and isinstance(kwargs[f.name], dict):
-            kwargs[f.name] = from_dict(hint, kwargs[f.name], label)
+            kwargs[f.name] = from_dict(typing.cast(type, hint), kwargs[f.name], label)
         elif "schema" in f.metadata:
             # A section stored as a plain dict of only the given fields, checked against its dataclass.
             section = kwargs[f.name]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import typing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -155,7 +156,7 @@ def train(
         preset = overrides.pop("preset", "cpu")
         config = build_config(preset, {"algo": algo, "dataset": dataset_name, "seed": seed, **overrides})
     else:
-        config = dataclasses.replace(config, algo=algo, dataset=dataset_name, seed=seed)
+        config = dataclasses.replace(config, algo=typing.cast(Any, algo), dataset=dataset_name, seed=seed)
     return run_pipeline(config, dataset_obj=dataset_obj, resume=resume)
 
 
@@ -208,12 +209,15 @@ def _record_start(config: TrainConfig, data: PreparedData, run: RunDirectory, re
         run.write_json("config.json", config_json(config))
     resolved = config.to_dict()
     resolved["mopo"] = asdict(data.mopo)
-    run.write_json("resolved.json", {
-        "config": resolved,
-        "env_id": data.env_id,
-        "dataset_metadata": data.metadata,
-        "dataset_sha256": data.content_hash,
-    })
+    run.write_json(
+        "resolved.json",
+        {
+            "config": resolved,
+            "env_id": data.env_id,
+            "dataset_metadata": data.metadata,
+            "dataset_sha256": data.content_hash,
+        },
+    )
 
 
 def _trained_policy(agent: Any) -> Any:
@@ -238,8 +242,14 @@ def _run_stages(config: TrainConfig, dataset_obj: Any, resume: bool, run: RunDir
     _check_run_directory(config, run, resume)
     data = prepare(config, dataset_obj)
     _record_start(config, data, run, resume)
-    _log.info("%s on %s (env %s, seed %d, %d transitions)", config.algo, config.dataset, data.env_id, config.seed,
-              len(data.arrays["observations"]))
+    _log.info(
+        "%s on %s (env %s, seed %d, %d transitions)",
+        config.algo,
+        config.dataset,
+        data.env_id,
+        config.seed,
+        len(data.arrays["observations"]),
+    )
     device = torch.device(config.device)
     mask, accuracy = stage_mask(config, data, run, resume)
     model = stage_world_model(config, data, mask, run, resume, device)
@@ -262,14 +272,28 @@ def _run_stages(config: TrainConfig, dataset_obj: Any, resume: bool, run: RunDir
     )
     if run.enabled:
         _save_policy(policy, trained.agent, run.file("policy.pt"))
-        plot_learning_curves({config.algo.upper(): trained.metrics}, run.file("learning_curve.png"),
-                             f"{config.algo.upper()} on {config.dataset}", data.references,
-                             eval_episodes=data.mopo.eval_episodes)
-        summary = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)
-                   if f.name not in ("metrics", "mask", "policy")}
-        summary.update({"random_return": data.references[0], "expert_return": data.references[1],
-                        "mask": mask.astype(int)})
+        plot_learning_curves(
+            {config.algo.upper(): trained.metrics},
+            run.file("learning_curve.png"),
+            f"{config.algo.upper()} on {config.dataset}",
+            data.references,
+            eval_episodes=data.mopo.eval_episodes,
+        )
+        summary = {
+            f.name: getattr(result, f.name)
+            for f in dataclasses.fields(result)
+            if f.name not in ("metrics", "mask", "policy")
+        }
+        summary.update(
+            {"random_return": data.references[0], "expert_return": data.references[1], "mask": mask.astype(int)}
+        )
         run.write_json("result.json", summary)
-    _log.info("%s: final return %.1f +- %.1f (normalised %.1f) in %.0f s", config.algo, result.final_return_mean,
-              result.final_return_std, result.final_normalized_mean, result.wall_seconds)
+    _log.info(
+        "%s: final return %.1f +- %.1f (normalised %.1f) in %.0f s",
+        config.algo,
+        result.final_return_mean,
+        result.final_return_std,
+        result.final_normalized_mean,
+        result.wall_seconds,
+    )
     return result

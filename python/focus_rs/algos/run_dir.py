@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -42,13 +43,10 @@ _log = get_logger("focus_rs.run")
 
 def dataset_content_hash(ds: Any) -> str:
     """sha256 of the dataset's arrays (`focus_rs.data.dataset_fingerprint` where the dataset is one)."""
-    try:
-        from focus_rs.data import TransitionDataset, dataset_fingerprint
-
-        if isinstance(ds, TransitionDataset):
-            return str(dataset_fingerprint(ds))
-    except ImportError:
-        pass
+    data = importlib.import_module("focus_rs.data")
+    fingerprint = getattr(data, "dataset_fingerprint", None)
+    if fingerprint is not None and isinstance(ds, data.TransitionDataset):
+        return str(fingerprint(ds))
     # The same digest for any object with the arrays: name, dtype, shape and bytes, in a fixed order.
     digest = hashlib.sha256()
     for key in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts"):
@@ -56,7 +54,7 @@ def dataset_content_hash(ds: Any) -> str:
             continue
         arr = np.ascontiguousarray(getattr(ds, key))
         digest.update(f"{key}:{arr.dtype.str}:{arr.shape};".encode())
-        digest.update(memoryview(arr).cast("B"))
+        digest.update(arr.tobytes())
     return digest.hexdigest()
 
 

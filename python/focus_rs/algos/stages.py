@@ -108,7 +108,9 @@ def prepare(config: TrainConfig, dataset_obj: Any) -> PreparedData:
     meta = dict(getattr(ds, "metadata", None) or {})
     arrays = training_arrays(ds)
     if arrays["observations"].shape[0] < 10:
-        raise ValueError(f"dataset {config.dataset!r} has {arrays['observations'].shape[0]} usable transitions; need more")
+        raise ValueError(
+            f"dataset {config.dataset!r} has {arrays['observations'].shape[0]} usable transitions; need more"
+        )
     env_id = resolve_env_id(meta.get("env_id", "car"))
     obs_dim, act_dim = arrays["observations"].shape[1], arrays["actions"].shape[1]
     check_env_widths(env_id, obs_dim, act_dim, config.dataset)
@@ -185,7 +187,9 @@ def discover_mask(arrays: dict[str, np.ndarray], settings: StructureSettings, se
     return np.asarray(structure.mask, dtype=bool), structure
 
 
-def stage_mask(config: TrainConfig, data: PreparedData, run: RunDirectory, resume: bool) -> tuple[np.ndarray, float | None]:
+def stage_mask(
+    config: TrainConfig, data: PreparedData, run: RunDirectory, resume: bool
+) -> tuple[np.ndarray, float | None]:
     """The mask: the run's own on a resume, a given one, all ones (MOPO) or discovered (FOCUS)."""
     from focus_rs.utils.seeding import derive_seed
 
@@ -201,7 +205,10 @@ def stage_mask(config: TrainConfig, data: PreparedData, run: RunDirectory, resum
         elif config.algo == "mopo":
             mask = np.ones(shape, dtype=bool)
         else:
-            _log.info("stage 1: structure discovery on %d transitions", min(config.structure.max_samples, len(data.arrays["observations"])))
+            _log.info(
+                "stage 1: structure discovery on %d transitions",
+                min(config.structure.max_samples, len(data.arrays["observations"])),
+            )
             mask, structure = discover_mask(data.arrays, config.structure, derive_seed(config.seed, "structure"))
         if run.enabled:
             if structure is not None:
@@ -211,10 +218,16 @@ def stage_mask(config: TrainConfig, data: PreparedData, run: RunDirectory, resum
                 except Exception as exc:  # a figure must not lose a finished stage
                     _log.warning("structure plot failed (the structure is saved): %s", exc)
             accuracy = None if truth is None or truth.shape != mask.shape else mask_accuracy(mask, truth)
-            run.write_json("mask.json", {"mask": mask.astype(int), "accuracy_vs_true_mask": accuracy, "algo": config.algo})
+            run.write_json(
+                "mask.json", {"mask": mask.astype(int), "accuracy_vs_true_mask": accuracy, "algo": config.algo}
+            )
     accuracy = None if truth is None or truth.shape != mask.shape else mask_accuracy(mask, truth)
-    _log.info("stage 1: %d of %d edges%s", int(mask.sum()), mask.size,
-              "" if accuracy is None else f", accuracy {100 * accuracy:.1f}% against the true mask")
+    _log.info(
+        "stage 1: %d of %d edges%s",
+        int(mask.sum()),
+        mask.size,
+        "" if accuracy is None else f", accuracy {100 * accuracy:.1f}% against the true mask",
+    )
     return mask, accuracy
 
 
@@ -240,7 +253,8 @@ def reused_world_model(
     where = f"world_model_from {source}"
     if (model.obs_dim, model.act_dim) != (obs_dim, act_dim):
         raise ValueError(
-            f"{where} has (obs_dim, act_dim) = ({model.obs_dim}, {model.act_dim}); the dataset has ({obs_dim}, {act_dim})"
+            f"{where} has (obs_dim, act_dim) = ({model.obs_dim}, {model.act_dim}); "
+            f"the dataset has ({obs_dim}, {act_dim})"
         )
     if model.architecture != config.world_model_architecture:
         raise ValueError(
@@ -275,7 +289,10 @@ def stage_world_model(
     if resume and run.has("world_model/model.json"):
         model = EnsembleDynamics.load(run.file("world_model"), device=device)
         if model.mask is not None and not np.array_equal(model.mask, mask):
-            raise ValueError(f"{run.file('world_model')} was trained with another mask than {run.file('mask.json')}; the run is inconsistent")
+            raise ValueError(
+                f"{run.file('world_model')} was trained with another mask than {run.file('mask.json')}; "
+                "the run is inconsistent"
+            )
         _log.info("stage 2a: world model from %s", run.file("world_model"))
         return model
     if config.world_model_from is not None:
@@ -285,16 +302,29 @@ def stage_world_model(
             model.save(run.file("world_model"))
             # The fit report lives beside world_model/ in a run directory; a bare saved model has none.
             report_path = source.parent / "fit_report.json"
-            report = json.loads(report_path.read_text()) if source.name == "world_model" and report_path.is_file() else {}
+            report = (
+                json.loads(report_path.read_text()) if source.name == "world_model" and report_path.is_file() else {}
+            )
             run.write_json("fit_report.json", {**report, "reused_from": str(source)})
         return model
     use_mask = None if config.world_model_architecture == "shared" else mask
-    model = EnsembleDynamics(data.obs_dim, data.act_dim, config.world_model, mask=use_mask,
-                             seed=derive_seed(config.seed, "world_model"), device=device)
+    model = EnsembleDynamics(
+        data.obs_dim,
+        data.act_dim,
+        config.world_model,
+        mask=use_mask,
+        seed=derive_seed(config.seed, "world_model"),
+        device=device,
+    )
     _log.info("stage 2a: fitting the world model (%s)", config.world_model_architecture)
     arrays = data.arrays
-    fit = model.fit(arrays["observations"], arrays["actions"], arrays["next_observations"], arrays["rewards"],
-                    progress=config.progress)
+    fit = model.fit(
+        arrays["observations"],
+        arrays["actions"],
+        arrays["next_observations"],
+        arrays["rewards"],
+        progress=config.progress,
+    )
     if run.enabled:
         model.save(run.file("world_model"))
         run.write_json("fit_report.json", asdict(fit))
@@ -311,8 +341,13 @@ class PolicyStageResult:
 
 
 def stage_policy(
-    config: TrainConfig, data: PreparedData, model: EnsembleDynamics, run: RunDirectory, resume: bool,
-    device: torch.device, start: float,
+    config: TrainConfig,
+    data: PreparedData,
+    model: EnsembleDynamics,
+    run: RunDirectory,
+    resume: bool,
+    device: torch.device,
+    start: float,
 ) -> PolicyStageResult:
     """SAC on real + model rollouts, one evaluation, metrics row and checkpoint per epoch."""
     from focus_rs.envs import make_env, termination_fn
@@ -325,19 +360,31 @@ def stage_policy(
     arrays, mopo_cfg = data.arrays, data.mopo
     obs_dim, act_dim = data.obs_dim, data.act_dim
     env = make_env(data.env_id)
-    agent = SACAgent(obs_dim, act_dim, env.action_space.low, env.action_space.high, SACConfig(**config.sac),
-                     seed=derive_seed(config.seed, "sac"), device=device)
+    agent = SACAgent(
+        obs_dim,
+        act_dim,
+        env.action_space.low,
+        env.action_space.high,
+        SACConfig(**config.sac),
+        seed=derive_seed(config.seed, "sac"),
+        device=device,
+    )
     real = ReplayBuffer(obs_dim, act_dim, arrays["observations"].shape[0], seed=derive_seed(config.seed, "real_buffer"))
-    real.add_batch(arrays["observations"], arrays["actions"], arrays["rewards"], arrays["next_observations"],
-                   arrays["terminals"])
-    trainer = MOPOTrainer(agent, model, real, termination_fn(data.env_id), mopo_cfg, seed=derive_seed(config.seed, "mopo"))
+    real.add_batch(
+        arrays["observations"], arrays["actions"], arrays["rewards"], arrays["next_observations"], arrays["terminals"]
+    )
+    trainer = MOPOTrainer(
+        agent, model, real, termination_fn(data.env_id), mopo_cfg, seed=derive_seed(config.seed, "mopo")
+    )
     metrics: list[dict[str, float]] = []
     first_epoch, prior_wall = 0, 0.0
     if resume and run.has_checkpoint():
         state = run.load_checkpoint()
         differences = describe_differences(state["config"], config_json(config))
         if differences:
-            raise CheckpointError(f"checkpoint {run.checkpoint_path} was written by a run with another config: {differences}")
+            raise CheckpointError(
+                f"checkpoint {run.checkpoint_path} was written by a run with another config: {differences}"
+            )
         try:
             agent.load_state_dict(state["agent"])
             trainer.load_state_dict(state["trainer"])
@@ -346,14 +393,23 @@ def stage_policy(
         first_epoch, metrics, prior_wall = int(state["epoch"]), list(state["metrics"]), float(state["wall_seconds"])
         _log.info("stage 2b: resuming after epoch %d of %d", first_epoch, mopo_cfg.epochs)
     tensorboard = run.tensorboard()
-    bar = progress_bar(mopo_cfg.epochs * mopo_cfg.steps_per_epoch, f"{config.algo} SAC steps", enabled=config.progress,
-                       initial=first_epoch * mopo_cfg.steps_per_epoch)
+    bar = progress_bar(
+        mopo_cfg.epochs * mopo_cfg.steps_per_epoch,
+        f"{config.algo} SAC steps",
+        enabled=config.progress,
+        initial=first_epoch * mopo_cfg.steps_per_epoch,
+    )
     eval_env = make_env(data.env_id)
     try:
         for epoch in range(first_epoch, mopo_cfg.epochs):
             info = trainer.train_steps(mopo_cfg.steps_per_epoch, on_step=bar.update if config.progress else None)
-            returns = evaluate_policy(eval_env, agent.act, mopo_cfg.eval_episodes,
-                                      seed=derive_seed(config.seed, "eval", epoch), deterministic=True)
+            returns = evaluate_policy(
+                eval_env,
+                agent.act,
+                mopo_cfg.eval_episodes,
+                seed=derive_seed(config.seed, "eval", epoch),
+                deterministic=True,
+            )
             norm = normalized_score(returns, data.references)
             row = {
                 "epoch": epoch + 1,
@@ -368,18 +424,26 @@ def stage_policy(
             metrics.append(row)
             tensorboard.log(row)
             bar.set_postfix(ret=f"{row['eval_return_mean']:.1f}")
-            _log.info("epoch %d/%d: eval return %.1f +- %.1f (normalised %.1f)", epoch + 1, mopo_cfg.epochs,
-                      row["eval_return_mean"], row["eval_return_std"], row["eval_normalized_mean"])
+            _log.info(
+                "epoch %d/%d: eval return %.1f +- %.1f (normalised %.1f)",
+                epoch + 1,
+                mopo_cfg.epochs,
+                row["eval_return_mean"],
+                row["eval_return_std"],
+                row["eval_normalized_mean"],
+            )
             if run.enabled:
                 run.write_metrics(metrics)
-                run.save_checkpoint({
-                    "config": config_json(config),
-                    "epoch": epoch + 1,
-                    "agent": agent.state_dict(),
-                    "trainer": trainer.state_dict(),
-                    "metrics": metrics,
-                    "wall_seconds": row["wall_s"],
-                })
+                run.save_checkpoint(
+                    {
+                        "config": config_json(config),
+                        "epoch": epoch + 1,
+                        "agent": agent.state_dict(),
+                        "trainer": trainer.state_dict(),
+                        "metrics": metrics,
+                        "wall_seconds": row["wall_s"],
+                    }
+                )
     finally:
         bar.close()
         tensorboard.close()

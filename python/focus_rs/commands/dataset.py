@@ -62,8 +62,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     make.add_argument("--npz", default=None, help="also write this .npz file")
     make.add_argument("--hdf5", default=None, help="also write this .hdf5 file")
     make.add_argument("--overwrite", action="store_true", help="replace an existing dataset of the same id")
-    make.add_argument("--cache-dir", default=None, help="cache of the medium SAC run (default: <datasets root>/.focus_rs_cache)")
-    make.add_argument("--sac-max-steps", type=int, default=d.sac_max_steps, help="SAC step budget for medium kinds (default: %(default)s)")
+    make.add_argument(
+        "--cache-dir", default=None, help="cache of the medium SAC run (default: <datasets root>/.focus_rs_cache)"
+    )
+    make.add_argument(
+        "--sac-max-steps",
+        type=int,
+        default=d.sac_max_steps,
+        help="SAC step budget for medium kinds (default: %(default)s)",
+    )
     make.add_argument("--no-progress", action="store_true", help="hide progress bars")
     make.set_defaults(func=run, dataset_action="make")
 
@@ -101,7 +108,7 @@ def _config_from_args(args: argparse.Namespace) -> DatasetCommandConfig:
 
 
 def short_env_name(env_id: str) -> str:
-    """"car" / "pendulum" for this project's envs, else the id with "/" replaced."""
+    """ "car" / "pendulum" for this project's envs, else the id with "/" replaced."""
     from focus_rs.envs import ENV_IDS
 
     for short, full in ENV_IDS.items():
@@ -116,12 +123,16 @@ def check_make_targets(cfg: DatasetCommandConfig, dataset_id: str) -> None:
 
     parts = Path(dataset_id).parts
     if Path(dataset_id).is_absolute() or ".." in parts or not dataset_id.strip():
-        raise ValueError(f"--id {dataset_id!r} must be a relative Minari id such as focus_rs/car-random-v0 "
-                         "(no absolute path, no '..')")
+        raise ValueError(
+            f"--id {dataset_id!r} must be a relative Minari id such as focus_rs/car-random-v0 "
+            "(no absolute path, no '..')"
+        )
     if not cfg.overwrite:
         existing = data.datasets_root() / dataset_id
         if existing.exists():
-            raise FileExistsError(f"dataset {dataset_id!r} already exists at {existing}; pass --overwrite to replace it")
+            raise FileExistsError(
+                f"dataset {dataset_id!r} already exists at {existing}; pass --overwrite to replace it"
+            )
         for extra in (cfg.npz, cfg.hdf5):
             if extra and Path(extra).exists():
                 raise FileExistsError(f"{extra} already exists; pass --overwrite to replace it")
@@ -141,9 +152,13 @@ def execute(cfg: DatasetCommandConfig) -> int:
         check_make_targets(cfg, dataset_id)
         cache = Path(cfg.cache_dir) if cfg.cache_dir else data.datasets_root() / ".focus_rs_cache"
         ds = data.make_dataset(
-            env_id, cfg.kind, size=cfg.size, seed=cfg.seed,
+            env_id,
+            cfg.kind,
+            size=cfg.size,
+            seed=cfg.seed,
             source_config=data.MediumSourceConfig(max_steps=cfg.sac_max_steps),
-            cache_dir=cache, progress=cfg.progress,
+            cache_dir=cache,
+            progress=cfg.progress,
         )
         written = [str(data.save_dataset(ds, dataset_id, overwrite=cfg.overwrite))]
         for extra in (cfg.npz, cfg.hdf5):
@@ -160,12 +175,14 @@ def execute(cfg: DatasetCommandConfig) -> int:
             tag = f"{info['kind']} of {info['env_id']}" if info["focus_rs"] else "external"
             print(f"{dataset_id:40s} {info['total_steps']:>9} steps {info['total_episodes']:>6} episodes  {tag}")
         return 0
+    if cfg.action in ("info", "plot") and cfg.target is None:
+        raise ValueError(f"dataset {cfg.action} needs ID_OR_PATH (a Minari id, dataset folder, .npz or .hdf5 file)")
     if cfg.action == "info":
-        ds = data.load_dataset(cfg.target)
+        ds = data.load_dataset(str(cfg.target))
         print(json.dumps({"target": cfg.target, **ds.summary(), "metadata": ds.metadata}, indent=2))
         return 0
     if cfg.action == "plot":
-        ds = data.load_dataset(cfg.target)
+        ds = data.load_dataset(str(cfg.target))
         path = data.plot_density(ds, cfg.out)
         print(f"wrote {path}")
         return 0

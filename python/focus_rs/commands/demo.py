@@ -56,7 +56,14 @@ class DemoConfig:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in ("dataset_size", "structure_samples", "epochs", "steps_per_epoch", "rollout_batch_size", "eval_episodes"):
+        for name in (
+            "dataset_size",
+            "structure_samples",
+            "epochs",
+            "steps_per_epoch",
+            "rollout_batch_size",
+            "eval_episodes",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"demo {name} must be >= 1, got {getattr(self, name)}")
 
@@ -72,7 +79,10 @@ def format_masks(learned: np.ndarray, truth: np.ndarray, input_names: list[str],
     lines = [f"{'learned':<{6 + width * len(output_names)}}   true", head + "   " + head.strip()]
     for i, name in enumerate(input_names):
         left = "".join(("1" if learned[i, j] else ".").rjust(width) for j in range(len(output_names)))
-        right = " ".join(("1" if truth[i, j] else ".") + ("!" if learned[i, j] != truth[i, j] else " ") for j in range(len(output_names)))
+        right = " ".join(
+            ("1" if truth[i, j] else ".") + ("!" if learned[i, j] != truth[i, j] else " ")
+            for j in range(len(output_names))
+        )
         lines.append(f"{name:<6}{left}   {right}")
     return "\n".join(lines)
 
@@ -94,11 +104,11 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     import focus_rs
     from focus_rs.algos.pipeline import build_config, mask_accuracy, run_pipeline
     from focus_rs.algos.stages import reference_returns_for
+    from focus_rs.data import make_dataset
+    from focus_rs.envs import resolve_env_id, true_mask
     from focus_rs.utils.curves import plot_learning_curves
     from focus_rs.utils.io import atomic_write_json
     from focus_rs.utils.scores import normalized_score
-    from focus_rs.data import make_dataset
-    from focus_rs.envs import resolve_env_id, true_mask
     from focus_rs.utils.seeding import derive_seed
 
     start = time.perf_counter()
@@ -113,8 +123,12 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     rng = np.random.default_rng(derive_seed(config.seed, "demo", "structure_rows"))
     rows = rng.choice(len(ds), size=min(config.structure_samples, len(ds)), replace=False)
     structure = focus_rs.discover_structure(
-        np.asarray(ds.observations)[rows], np.asarray(ds.actions)[rows], np.asarray(ds.next_observations)[rows],
-        seed=derive_seed(config.seed, "structure"), progress=config.progress, names=CAR_VARIABLES,
+        np.asarray(ds.observations)[rows],
+        np.asarray(ds.actions)[rows],
+        np.asarray(ds.next_observations)[rows],
+        seed=derive_seed(config.seed, "structure"),
+        progress=config.progress,
+        names=CAR_VARIABLES,
     )
     structure_seconds = time.perf_counter() - t0
     learned = np.asarray(structure.mask, dtype=bool)
@@ -125,7 +139,10 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     names_in = list(getattr(structure, "input_names", [f"x{i}" for i in range(learned.shape[0])]))
     names_out = list(getattr(structure, "target_names", [f"y{j}" for j in range(learned.shape[1])]))
     print(format_masks(learned, truth, names_in, names_out))
-    print(f"structure accuracy {100 * accuracy:.1f}% ({int(learned.sum())} edges learned, {int(truth.sum())} true) in {structure_seconds:.0f} s")
+    print(
+        f"structure accuracy {100 * accuracy:.1f}% ({int(learned.sum())} edges learned, {int(truth.sum())} true) "
+        f"in {structure_seconds:.0f} s"
+    )
 
     overrides = {
         "seed": config.seed,
@@ -155,13 +172,20 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
         shutil.rmtree(out / algo, ignore_errors=True)
         results[algo] = run_pipeline(run_config, dataset_obj=ds)
         r = results[algo]
-        print(f"      {algo.upper()}: final return {r.final_return_mean:.1f} +- {r.final_return_std:.1f} (normalised {r.final_normalized_mean:.1f})")
+        print(
+            f"      {algo.upper()}: final return {r.final_return_mean:.1f} +- {r.final_return_std:.1f} "
+            f"(normalised {r.final_normalized_mean:.1f})"
+        )
 
-    random_returns = random_policy_returns(env_id, config.eval_episodes, derive_seed(config.seed, "demo", "random_eval"))
+    random_returns = random_policy_returns(
+        env_id, config.eval_episodes, derive_seed(config.seed, "demo", "random_eval")
+    )
     references = reference_returns_for(env_id, dict(getattr(ds, "metadata", {}) or {}))
     plot_learning_curves(
         {"FOCUS": results["focus"].metrics, "MOPO": results["mopo"].metrics},
-        out / "learning_curves.png", "FOCUS vs MOPO on car-random (demo budget)", references,
+        out / "learning_curves.png",
+        "FOCUS vs MOPO on car-random (demo budget)",
+        references,
         eval_episodes=config.eval_episodes,
     )
     summary = {
@@ -183,15 +207,33 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     print()
     print(f"{'policy':<8}{f'return ({config.eval_episodes} episodes)':>24}{'normalised':>12}")
     for name, mean, std, norm in (
-        ("random", random_returns.mean(), random_returns.std(), float(np.mean(normalized_score(random_returns, references)))),
-        ("FOCUS", results["focus"].final_return_mean, results["focus"].final_return_std, results["focus"].final_normalized_mean),
-        ("MOPO", results["mopo"].final_return_mean, results["mopo"].final_return_std, results["mopo"].final_normalized_mean),
+        (
+            "random",
+            random_returns.mean(),
+            random_returns.std(),
+            float(np.mean(normalized_score(random_returns, references))),
+        ),
+        (
+            "FOCUS",
+            results["focus"].final_return_mean,
+            results["focus"].final_return_std,
+            results["focus"].final_normalized_mean,
+        ),
+        (
+            "MOPO",
+            results["mopo"].final_return_mean,
+            results["mopo"].final_return_std,
+            results["mopo"].final_normalized_mean,
+        ),
     ):
         print(f"{name:<8}{f'{mean:.1f} +- {std:.1f}':>24}{norm:>12.1f}")
-    print(f"\nplots: {out / 'structure.png'}, {out / 'learning_curves.png'}; runs: {out / 'focus'}, {out / 'mopo'} ({summary['wall_seconds']:.0f} s)")
     print(
-        "next: focus-rs train --algo focus --dataset focus_rs/car-random-v0 --seed 0 --out runs/car-focus-s0 --preset cpu\n"
-        "      focus-rs train --algo mopo  --dataset focus_rs/car-random-v0 --seed 0 --out runs/car-mopo-s0 --preset cpu\n"
+        f"\nplots: {out / 'structure.png'}, {out / 'learning_curves.png'}; runs: {out / 'focus'}, {out / 'mopo'} "
+        f"({summary['wall_seconds']:.0f} s)"
+    )
+    print(
+        "next: focus-rs train --algo focus --dataset focus_rs/car-random-v0 --seed 0 --out runs/car-focus-s0\n"
+        "      focus-rs train --algo mopo  --dataset focus_rs/car-random-v0 --seed 0 --out runs/car-mopo-s0\n"
         "      focus-rs eval runs/car-focus-s0 --episodes 10"
     )
     return summary

@@ -88,9 +88,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "(* marks an edge).",
     )
     parser.add_argument("data", help="the .npz file")
-    parser.add_argument("--test", default=defaults.test, choices=["kci", "fisherz"], help="CI test (default: %(default)s)")
     parser.add_argument(
-        "--rule", default=defaults.rule, choices=["temporal", "all", "none"], help="conditioning rule (default: %(default)s)"
+        "--test", default=defaults.test, choices=["kci", "fisherz"], help="CI test (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--rule",
+        default=defaults.rule,
+        choices=["temporal", "all", "none"],
+        help="conditioning rule (default: %(default)s)",
     )
     parser.add_argument(
         "--threshold",
@@ -98,14 +103,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         type=parse_threshold,
         help="auto, gap, fdr, alpha, a level (0.01) or fdr:Q / alpha:A (default: %(default)s)",
     )
-    parser.add_argument("--target", default=defaults.target, choices=["next", "delta"], help="t+1 quantity (default: %(default)s)")
+    parser.add_argument(
+        "--target", default=defaults.target, choices=["next", "delta"], help="t+1 quantity (default: %(default)s)"
+    )
     parser.add_argument(
         "--kernel-width",
         default=defaults.kernel_width,
         type=parse_kernel_width,
         help="auto, empirical, median, gp or a positive number (default: %(default)s)",
     )
-    parser.add_argument("--max-samples", type=int, default=defaults.max_samples, help="rows per sweep (default: %(default)s)")
+    parser.add_argument(
+        "--max-samples", type=int, default=defaults.max_samples, help="rows per sweep (default: %(default)s)"
+    )
     parser.add_argument("--repeats", type=int, default=defaults.repeats, help="subsample sweeps (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed (default: %(default)s)")
     parser.add_argument("--n-jobs", type=int, default=defaults.n_jobs, help="worker threads (default: all cores)")
@@ -113,9 +122,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default=None, help="write the structure as JSON here")
     parser.add_argument("--plot", default=None, help="write the heat map (png, pdf, ...) here")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    parser.add_argument(
-        "--subtract-own-state", action="store_true", help="test s'_j - s_j for inputs other than s_j"
-    )
+    parser.add_argument("--subtract-own-state", action="store_true", help="test s'_j - s_j for inputs other than s_j")
     parser.set_defaults(func=run)
 
 
@@ -203,9 +210,11 @@ def run(args: argparse.Namespace) -> int:
     except (FocusError, TypeError, ValueError, OSError) as exc:
         print(f"focus-rs discover: error: {exc}", file=sys.stderr)
         return 2
-    print(f"{structure.n_samples} transitions, {structure.sweeps} sweep(s) of {structure.samples_per_sweep} rows; "
-          f"test {structure.options['test']}, rule {structure.options['rule']}, "
-          f"kernel width {structure.options['kernel_width']}")
+    print(
+        f"{structure.n_samples} transitions, {structure.sweeps} sweep(s) of {structure.samples_per_sweep} rows; "
+        f"test {structure.options['test']}, rule {structure.options['rule']}, "
+        f"kernel width {structure.options['kernel_width']}"
+    )
     print(structure.format_matrix())
     if structure.sweeps > 1:
         print("\nedge frequency over sweeps:")

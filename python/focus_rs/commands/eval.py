@@ -36,7 +36,7 @@ class EvalConfig:
 def _policy_act(run_dir: Path, policy_path: Path) -> Any:
     """The run's policy as ``act(obs, deterministic)``: `focus_rs.load_policy` where available, else the SAC agent."""
     try:
-        from focus_rs import load_policy  # type: ignore[attr-defined]
+        from focus_rs import load_policy
     except ImportError:
         load_policy = None
     if load_policy is not None:
@@ -69,7 +69,9 @@ def evaluate_run(config: EvalConfig) -> dict[str, Any]:
     if not isinstance(env_id, str):
         raise ValueError(f"{resolved_path} names no env_id; the file is not a focus-rs train record")
     act = _policy_act(run_dir, policy_path)
-    returns = evaluate_policy(make_env(env_id), act, config.episodes, seed=config.seed, deterministic=config.deterministic)
+    returns = evaluate_policy(
+        make_env(env_id), act, config.episodes, seed=config.seed, deterministic=config.deterministic
+    )
     references = reference_returns_for(env_id, resolved.get("dataset_metadata") or {})
     norm = normalized_score(returns, references)
     return {
@@ -100,8 +102,9 @@ class EvalCommandConfig(EvalConfig):
 
 
 def execute(parsed: EvalCommandConfig) -> int:
-    config = EvalConfig(run_dir=parsed.run_dir, episodes=parsed.episodes, seed=parsed.seed,
-                        deterministic=not parsed.stochastic)
+    config = EvalConfig(
+        run_dir=parsed.run_dir, episodes=parsed.episodes, seed=parsed.seed, deterministic=not parsed.stochastic
+    )
     out = evaluate_run(config)
     if parsed.json:
         print(json.dumps(out, indent=2))

@@ -61,7 +61,9 @@ def _base_values(argv: list[str]) -> tuple[dict[str, Any], argparse.Namespace]:
             raise UsageError("--resume needs --out DIR (the run directory to continue)")
         saved = Path(known.out) / "config.json"
         if not saved.is_file():
-            raise UsageError(f"--resume: {saved} not found (no run was started in {known.out}); drop --resume to start one")
+            raise UsageError(
+                f"--resume: {saved} not found (no run was started in {known.out}); drop --resume to start one"
+            )
         base = read_json(saved, "the run's config")
         if known.config is not None:
             base = merge_dicts(base, load_config_file(known.config))
@@ -86,8 +88,15 @@ def defaults(argv: list[str]) -> Any:
     kwargs = {f.name: getattr(base, f.name) for f in dataclasses.fields(TrainConfig)}
     for f in dataclasses.fields(TrainConfig):
         if "schema" in f.metadata:
-            kwargs[f.name] = schemas[f.name](**getattr(base, f.name))
+            schema: Any = schemas[f.name]
+            kwargs[f.name] = schema(**getattr(base, f.name))
     return cls(**kwargs, config=known.config, resume=known.resume, base_values=base.to_dict())
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    return value
 
 
 def to_train_config(parsed: Any) -> tuple[Any, bool]:
@@ -95,7 +104,7 @@ def to_train_config(parsed: Any) -> tuple[Any, bool]:
     from focus_rs.algos.config import TrainConfig, config_from_dict
 
     values = schema_sections_to_dicts(TrainConfig, parsed, parsed.base_values)
-    values = {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v for k, v in values.items()}
+    values = {k: _plain(v) for k, v in values.items()}
     config = config_from_dict(values)
     if config.out is None:
         raise UsageError("pass --out DIR (the run directory: config, structure, model, metrics, checkpoints, policy)")

@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from focus_rs.policies.evaluation import evaluate_policy
 from focus_rs.policies.replay_buffer import ReplayBuffer
@@ -42,8 +41,15 @@ CHECKPOINT_NAME = "checkpoint.pt"
 CURVE_CSV = "learning_curve.csv"
 CURVE_PNG = "learning_curve.png"
 CURVE_FIELDS = (
-    "step", "episodes", "updates", "wall_time_s", "eval_return_mean", "eval_return_std",
-    "normalized_score", "alpha", "critic_loss",
+    "step",
+    "episodes",
+    "updates",
+    "wall_time_s",
+    "eval_return_mean",
+    "eval_return_std",
+    "normalized_score",
+    "alpha",
+    "critic_loss",
 )
 _CHECKPOINT_KEYS = ("format", "config", "agent", "buffer", "step", "episode_index", "curve", "warmup_rng")
 _FORMAT = "focus_rs.sac_run.v1"
@@ -125,12 +131,25 @@ class SACRunResult:
 
 
 # Settings that change the trajectory of a run; a resume must not change them.
-_TRAJECTORY_FIELDS = ("env", "seed", "eval_every", "eval_episodes", "start_steps", "update_after",
-                      "updates_per_step", "sac")
+_TRAJECTORY_FIELDS = (
+    "env",
+    "seed",
+    "eval_every",
+    "eval_episodes",
+    "start_steps",
+    "update_after",
+    "updates_per_step",
+    "sac",
+)
 
 
-def _write_curve(out_dir: Path, curve: list[dict[str, float]], title: str,
-                 references: tuple[float, float] | None = None, eval_episodes: int | None = None) -> None:
+def _write_curve(
+    out_dir: Path,
+    curve: list[dict[str, float]],
+    title: str,
+    references: tuple[float, float] | None = None,
+    eval_episodes: int | None = None,
+) -> None:
     """learning_curve.csv and learning_curve.png, both written atomically."""
     write_curve_csv(curve, out_dir / CURVE_CSV, CURVE_FIELDS)
     plot_learning_curve(curve, out_dir / CURVE_PNG, title, references, eval_episodes=eval_episodes)
@@ -148,8 +167,15 @@ def plot_learning_curve(
     With `references` (random, expert) the right axis shows the normalised score and dashed lines
     mark the two reference returns.
     """
-    plot_learning_curves({"mean eval return": curve}, path, title, references, x_key="step",
-                         x_label="environment steps", eval_episodes=eval_episodes)
+    plot_learning_curves(
+        {"mean eval return": curve},
+        path,
+        title,
+        references,
+        x_key="step",
+        x_label="environment steps",
+        eval_episodes=eval_episodes,
+    )
 
 
 def _changed_settings(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
@@ -212,7 +238,9 @@ def _run_sac(
         obs_dim = int(np.prod(env.observation_space.shape))
         act_space = env.action_space
         act_dim = int(np.prod(act_space.shape))
-        agent = SACAgent(obs_dim, act_dim, act_space.low, act_space.high, config.sac, seed=derive_seed(config.seed, "agent"))
+        agent = SACAgent(
+            obs_dim, act_dim, act_space.low, act_space.high, config.sac, seed=derive_seed(config.seed, "agent")
+        )
         capacity = int(config.buffer_capacity or config.steps)
         buffer = ReplayBuffer(obs_dim, act_dim, capacity, seed=derive_seed(config.seed, "buffer"))
         warmup_rng = numpy_generator(config.seed, "warmup_actions")
@@ -290,8 +318,13 @@ def _run_sac(
 
             if step % config.eval_every == 0:
                 eval_index = step // config.eval_every
-                returns = evaluate_policy(eval_env, _policy_act(agent), config.eval_episodes,
-                                          seed=derive_seed(config.seed, "eval", eval_index), deterministic=True)
+                returns = evaluate_policy(
+                    eval_env,
+                    _policy_act(agent),
+                    config.eval_episodes,
+                    seed=derive_seed(config.seed, "eval", eval_index),
+                    deterministic=True,
+                )
                 mean = float(returns.mean())
                 score = normalized_score(mean, references)
                 wall_time = time.perf_counter() - t_start

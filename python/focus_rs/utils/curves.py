@@ -9,7 +9,8 @@ from __future__ import annotations
 import csv
 import io
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -31,6 +32,14 @@ def write_curve_csv(
     for row in rows:
         writer.writerow({key: row.get(key, "") for key in columns})
     atomic_write_bytes(text.getvalue().encode(), path)
+
+
+def _to_score(low: float, high: float) -> Callable[[Any], Any]:
+    return lambda returns: 100.0 * (returns - low) / (high - low)
+
+
+def _from_score(low: float, high: float) -> Callable[[Any], Any]:
+    return lambda score: low + score * (high - low) / 100.0
 
 
 def plot_learning_curves(
@@ -66,7 +75,7 @@ def plot_learning_curves(
         ax.axhline(high, color="k", ls=":", lw=1, label="expert")
         ax.secondary_yaxis(
             "right",
-            functions=(lambda r: 100.0 * (r - low) / (high - low), lambda s: low + s * (high - low) / 100.0),
+            functions=(_to_score(low, high), _from_score(low, high)),
         ).set_ylabel("normalised score")
     episodes = "" if eval_episodes is None else f"{eval_episodes} episodes, "
     ax.set_xlabel(x_label)

@@ -17,11 +17,31 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 
 
 def test_every_section_field_is_a_flag(tmp_path):
-    config, resume = config_from_argv([
-        "--out", str(tmp_path / "r"), "--mopo.epochs", "3", "--world-model.max-epochs", "7",
-        "--world_model.hidden_dims", "8", "8", "--world_model.weight_decays", "0", "0", "0",
-        "--sac.batch-size", "64", "--structure.max-samples", "500", "--structure.mask", "m.json", "--seed", "4",
-    ])
+    config, resume = config_from_argv(
+        [
+            "--out",
+            str(tmp_path / "r"),
+            "--mopo.epochs",
+            "3",
+            "--world-model.max-epochs",
+            "7",
+            "--world_model.hidden_dims",
+            "8",
+            "8",
+            "--world_model.weight_decays",
+            "0",
+            "0",
+            "0",
+            "--sac.batch-size",
+            "64",
+            "--structure.max-samples",
+            "500",
+            "--structure.mask",
+            "m.json",
+            "--seed",
+            "4",
+        ]
+    )
     assert not resume and config.seed == 4 and config.out == str(tmp_path / "r")
     assert config.mopo.epochs == 3 and config.mopo.steps_per_epoch == build_config("cpu").mopo.steps_per_epoch
     assert config.world_model.max_epochs == 7 and tuple(config.world_model.hidden_dims) == (8, 8)
@@ -117,9 +137,29 @@ def test_dataset_make_refuses_an_existing_id_before_building(tmp_path, monkeypat
 
 def test_sac_into_an_existing_run_without_resume_refuses(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["sac", "--env", "car", "--steps", "40", "--seed", "1", "--out", str(out), "--eval-every", "40",
-            "--eval-episodes", "1", "--start-steps", "20", "--update-after", "20", "--sac.hidden-sizes", "16", "16",
-            "--no-progress"]
+    args = [
+        "sac",
+        "--env",
+        "car",
+        "--steps",
+        "40",
+        "--seed",
+        "1",
+        "--out",
+        str(out),
+        "--eval-every",
+        "40",
+        "--eval-episodes",
+        "1",
+        "--start-steps",
+        "20",
+        "--update-after",
+        "20",
+        "--sac.hidden-sizes",
+        "16",
+        "16",
+        "--no-progress",
+    ]
     assert main(args) == 0
     before = (out / "checkpoint.pt").read_bytes()
     capsys.readouterr()

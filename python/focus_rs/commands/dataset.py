@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Any
 
+import tyro
+
+from focus_rs.cli import GeneratedCommand
 from focus_rs.utils.logs import get_logger
 
 _log = get_logger("focus_rs.dataset")
@@ -14,7 +18,8 @@ _log = get_logger("focus_rs.dataset")
 
 @dataclass
 class DatasetCommandConfig:
-    """Configuration of `focus-rs dataset` (one dataclass for all four actions).
+    """What `execute` runs: one of the four actions with its settings (the command's flags come from
+    DatasetMakeConfig, DatasetInfoConfig, DatasetPlotConfig; this record is their union).
 
     action: "make", "list", "info" or "plot".
     env: (make) "car", "pendulum" or a registered Gymnasium id.
@@ -47,64 +52,92 @@ class DatasetCommandConfig:
     progress: bool = True
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    """Register `dataset` and its four actions."""
-    d = DatasetCommandConfig()
-    p = subparsers.add_parser("dataset", help="build, list, inspect and plot offline datasets")
-    actions = p.add_subparsers(dest="dataset_action", metavar="ACTION")
+@dataclass
+class DatasetMakeConfig:
+    """Build a dataset and store it as a local Minari dataset.
 
-    make = actions.add_parser("make", help="build a dataset and store it as a local Minari dataset")
-    make.add_argument("--env", default=d.env, help="car, pendulum or a Gymnasium id (default: %(default)s)")
-    make.add_argument("--kind", default=d.kind, help="random, medium, medium-replay or mixed-X (default: %(default)s)")
-    make.add_argument("--size", type=int, default=d.size, help="transitions (default: %(default)s)")
-    make.add_argument("--seed", type=int, default=d.seed, help="root seed (default: %(default)s)")
-    make.add_argument("--id", dest="dataset_id", default=None, help="Minari id (default: focus_rs/<env>-<kind>-v0)")
-    make.add_argument("--npz", default=None, help="also write this .npz file")
-    make.add_argument("--hdf5", default=None, help="also write this .hdf5 file")
-    make.add_argument("--overwrite", action="store_true", help="replace an existing dataset of the same id")
-    make.add_argument(
-        "--cache-dir", default=None, help="cache of the medium SAC run (default: <datasets root>/.focus_rs_cache)"
-    )
-    make.add_argument(
-        "--sac-max-steps",
-        type=int,
-        default=d.sac_max_steps,
-        help="SAC step budget for medium kinds (default: %(default)s)",
-    )
-    make.add_argument("--no-progress", action="store_true", help="hide progress bars")
-    make.set_defaults(func=run, dataset_action="make")
+    Attributes:
+        env: "car", "pendulum" or a registered Gymnasium id.
+        kind: "random", "medium", "medium-replay" or "mixed-X".
+        size: transitions (medium-replay: the replay buffer's length instead).
+        seed: root seed.
+        dataset_id: Minari id to write; None: focus_rs/<env>-<kind>-v0.
+        npz: also write this .npz file.
+        hdf5: also write this .hdf5 file.
+        overwrite: replace an existing dataset of the same id (and the --npz / --hdf5 files).
+        cache_dir: cache of the medium SAC run; None: <datasets root>/.focus_rs_cache.
+        sac_max_steps: SAC step budget for medium kinds.
+        progress: show progress bars.
+    """
 
-    lst = actions.add_parser("list", help="list local Minari datasets")
-    lst.set_defaults(func=run, dataset_action="list")
-
-    info = actions.add_parser("info", help="metadata and statistics of a dataset")
-    info.add_argument("target", metavar="ID_OR_PATH")
-    info.set_defaults(func=run, dataset_action="info")
-
-    plot = actions.add_parser("plot", help="data-density heat map (car: positions; pendulum: cart vs pole angle)")
-    plot.add_argument("target", metavar="ID_OR_PATH")
-    plot.add_argument("--out", default=d.out, help="image path (default: %(default)s)")
-    plot.set_defaults(func=run, dataset_action="plot")
-    p.set_defaults(func=lambda _args: (p.print_help(), 2)[1])
+    env: str = "car"
+    kind: str = "random"
+    size: int = 100_000
+    seed: int = 0
+    dataset_id: Annotated[str | None, tyro.conf.arg(name="id")] = None
+    npz: str | None = None
+    hdf5: str | None = None
+    overwrite: bool = False
+    cache_dir: str | None = None
+    sac_max_steps: int = 100_000
+    progress: bool = True
 
 
-def _config_from_args(args: argparse.Namespace) -> DatasetCommandConfig:
-    return DatasetCommandConfig(
-        action=args.dataset_action,
-        env=getattr(args, "env", "car"),
-        kind=getattr(args, "kind", "random"),
-        size=getattr(args, "size", 100_000),
-        seed=getattr(args, "seed", 0),
-        dataset_id=getattr(args, "dataset_id", None),
-        npz=getattr(args, "npz", None),
-        hdf5=getattr(args, "hdf5", None),
-        overwrite=getattr(args, "overwrite", False),
-        cache_dir=getattr(args, "cache_dir", None),
-        sac_max_steps=getattr(args, "sac_max_steps", 100_000),
-        target=getattr(args, "target", None),
-        out=getattr(args, "out", "density.png"),
-        progress=not getattr(args, "no_progress", False),
-    )
+@dataclass
+class DatasetListConfig:
+    """List local Minari datasets."""
+
+
+@dataclass
+class DatasetInfoConfig:
+    """Metadata and statistics of a dataset.
+
+    Attributes:
+        target: a Minari id, a Minari dataset folder, or a .npz / .hdf5 file.
+    """
+
+    target: tyro.conf.Positional[str]
+
+
+@dataclass
+class DatasetPlotConfig:
+    """Data-density heat map (car: positions; pendulum: cart vs pole angle).
+
+    Attributes:
+        target: a Minari id, a Minari dataset folder, or a .npz / .hdf5 file.
+        out: image path.
+    """
+
+    target: tyro.conf.Positional[str]
+    out: str = "density.png"
+
+
+ACTIONS: dict[str, type] = {
+    "make": DatasetMakeConfig,
+    "list": DatasetListConfig,
+    "info": DatasetInfoConfig,
+    "plot": DatasetPlotConfig,
+}
+
+
+def _command_config(parsed: Any) -> DatasetCommandConfig:
+    """The one DatasetCommandConfig `execute` takes, from an action's parsed dataclass."""
+    action = next(name for name, cls in ACTIONS.items() if isinstance(parsed, cls))
+    return DatasetCommandConfig(action=action, **dataclasses.asdict(parsed))
+
+
+def run_action(parsed: Any) -> int:
+    """Entry point of `focus-rs dataset ACTION ...`."""
+    return execute(_command_config(parsed))
+
+
+COMMAND = GeneratedCommand(
+    name="dataset",
+    help="build, list, inspect and plot offline datasets",
+    configs=ACTIONS,
+    execute=run_action,
+    description=__doc__,
+)
 
 
 def short_env_name(env_id: str) -> str:
@@ -187,8 +220,3 @@ def execute(cfg: DatasetCommandConfig) -> int:
         print(f"wrote {path}")
         return 0
     raise ValueError(f"unknown dataset action {cfg.action!r}; expected make, list, info or plot")
-
-
-def run(args: argparse.Namespace) -> int:
-    """Entry point of `focus-rs dataset ...`."""
-    return execute(_config_from_args(args))

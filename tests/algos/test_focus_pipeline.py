@@ -50,11 +50,25 @@ def test_focus_end_to_end_beats_random_policy(car_random, tmp_path):
     # Measured 0.929 (3 of 42 cells wrong); an all-False mask scores 0.667 and an all-True one 0.333.
     assert result.mask_accuracy is not None and result.mask_accuracy > 0.9
     run = Path(result.run_dir)
-    for name in ("config.json", "mask.json", "structure.json", "structure.png", "metrics.csv", "policy.pt",
-                 "learning_curve.png", "result.json", "world_model/model.json", "checkpoints/last.pt"):
+    for name in (
+        "config.json",
+        "mask.json",
+        "structure.json",
+        "structure.png",
+        "metrics.csv",
+        "policy.pt",
+        "learning_curve.png",
+        "result.json",
+        "world_model/model.json",
+        "checkpoints/last.pt",
+        "run.log",
+        "resolved.json",
+    ):
         assert (run / name).is_file(), name
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
+    log = (run / "run.log").read_text()
+    assert "stage 2a: fitting the world model" in log and "epoch 3/3: eval return" in log
     assert {"eval_return_mean", "eval_normalized_mean", "rollout_penalty_mean"} <= set(rows[0])
     # TensorBoard scalars mirror metrics.csv (tensorboard is in the test extra).
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -70,8 +84,23 @@ def test_focus_end_to_end_beats_random_policy(car_random, tmp_path):
     from focus_rs.utils.seeding import derive_seed
 
     last_eval_seed = derive_seed(0, "eval", 2)
-    out = subprocess.run([sys.executable, "-m", "focus_rs.cli", "eval", str(run), "--episodes", "10",
-                          "--seed", str(last_eval_seed), "--json"], capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "focus_rs.cli",
+            "eval",
+            str(run),
+            "--episodes",
+            "10",
+            "--seed",
+            str(last_eval_seed),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     evaluated = json.loads(out.stdout)
     assert evaluated["episodes"] == 10
     assert np.isclose(evaluated["return_mean"], result.final_return_mean, rtol=1e-9, atol=1e-9)
@@ -86,7 +115,7 @@ def assert_same_state(a, b, where="state"):
             assert_same_state(a[key], b[key], f"{where}.{key}")
     elif isinstance(a, (list, tuple)):
         assert isinstance(b, (list, tuple)) and len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b)):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
             assert_same_state(x, y, f"{where}[{i}]")
     elif isinstance(a, torch.Tensor):
         assert isinstance(b, torch.Tensor) and torch.equal(a, b), where
@@ -163,9 +192,16 @@ def test_resume_after_sigkill(car_random, tmp_path):
 def test_corrupted_checkpoint_error_in_process(car_random, tmp_path):
     from focus_rs.algos.pipeline import run_pipeline
 
-    config = build_config("cpu", {"algo": "mopo", "out": str(tmp_path / "r"), "progress": False,
-                                  "world_model": {"per_output_hidden_dim": 8, "max_epochs": 1},
-                                  "mopo": {"epochs": 1, "steps_per_epoch": 5, "rollout_batch_size": 50, "eval_episodes": 1}})
+    config = build_config(
+        "cpu",
+        {
+            "algo": "mopo",
+            "out": str(tmp_path / "r"),
+            "progress": False,
+            "world_model": {"per_output_hidden_dim": 8, "max_epochs": 1},
+            "mopo": {"epochs": 1, "steps_per_epoch": 5, "rollout_batch_size": 50, "eval_episodes": 1},
+        },
+    )
     run_pipeline(config, dataset_obj=car_random.select(np.arange(500)))
     (tmp_path / "r" / "checkpoints" / "last.pt").write_bytes(b"garbage")
     with pytest.raises(CheckpointError, match="corrupted"):
@@ -176,13 +212,19 @@ def test_reused_world_model_gives_the_run_that_fitting_gives(car_random, tmp_pat
     from focus_rs.algos.pipeline import run_pipeline
 
     data = car_random.select(np.arange(800))
-    small = {"algo": "mopo", "seed": 3, "progress": False,
-             "world_model": {"per_output_hidden_dim": 8, "hidden_dims": [16, 16, 16, 16], "max_epochs": 2},
-             "mopo": {"epochs": 2, "steps_per_epoch": 60, "rollout_freq": 30, "rollout_batch_size": 100, "eval_episodes": 2},
-             "sac": {"hidden_sizes": [16, 16]}}
+    small = {
+        "algo": "mopo",
+        "seed": 3,
+        "progress": False,
+        "world_model": {"per_output_hidden_dim": 8, "hidden_dims": [16, 16, 16, 16], "max_epochs": 2},
+        "mopo": {"epochs": 2, "steps_per_epoch": 60, "rollout_freq": 30, "rollout_batch_size": 100, "eval_episodes": 2},
+        "sac": {"hidden_sizes": [16, 16]},
+    }
     fitted = run_pipeline(build_config("cpu", {**small, "out": str(tmp_path / "fitted")}), dataset_obj=data)
-    reused = run_pipeline(build_config("cpu", {**small, "out": str(tmp_path / "reused"), "world_model_from": str(tmp_path / "fitted")}),
-                          dataset_obj=data)
+    reused = run_pipeline(
+        build_config("cpu", {**small, "out": str(tmp_path / "reused"), "world_model_from": str(tmp_path / "fitted")}),
+        dataset_obj=data,
+    )
     # Same seed, same model: the policy-learning stage is the same run, epoch by epoch.
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
     assert strip(reused.metrics) == strip(fitted.metrics)
@@ -193,13 +235,21 @@ def test_reused_world_model_gives_the_run_that_fitting_gives(car_random, tmp_pat
     with pytest.raises(ValueError, match="model seed"):
         run_pipeline(build_config("cpu", {**small, "seed": 4, "world_model_from": source}), dataset_obj=data)
     with pytest.raises(ValueError, match="max_epochs = 2 \\(this run: 3\\)"):
-        run_pipeline(build_config("cpu", {**small, "world_model": {**small["world_model"], "max_epochs": 3}, "world_model_from": source}),
-                     dataset_obj=data)
-    one_edge_off = np.ones((car_random.observations.shape[1] + car_random.actions.shape[1], car_random.observations.shape[1]), dtype=int)
+        run_pipeline(
+            build_config(
+                "cpu", {**small, "world_model": {**small["world_model"], "max_epochs": 3}, "world_model_from": source}
+            ),
+            dataset_obj=data,
+        )
+    one_edge_off = np.ones(
+        (car_random.observations.shape[1] + car_random.actions.shape[1], car_random.observations.shape[1]), dtype=int
+    )
     one_edge_off[0, 1] = 0
     with pytest.raises(ValueError, match="another mask \\(1 of"):
-        run_pipeline(build_config("cpu", {**small, "structure": {"mask": one_edge_off.tolist()}, "world_model_from": source}),
-                     dataset_obj=data)
+        run_pipeline(
+            build_config("cpu", {**small, "structure": {"mask": one_edge_off.tolist()}, "world_model_from": source}),
+            dataset_obj=data,
+        )
     with pytest.raises(FileNotFoundError, match="model.json"):
         run_pipeline(build_config("cpu", {**small, "world_model_from": str(tmp_path / "nowhere")}), dataset_obj=data)
 
@@ -242,17 +292,23 @@ def test_config_presets_and_errors(tmp_path):
         build_config("cpu", {"algo": "focus", "world_model_architecture": "shared"})
     bad = tmp_path / "bad.toml"
     bad.write_text("[mopo\nepochs = 1")
-    out = subprocess.run([sys.executable, "-m", "focus_rs.cli", "train", "--config", str(bad), "--out", str(tmp_path / "x")],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "focus_rs.cli", "train", "--config", str(bad), "--out", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode != 0 and "not valid TOML" in out.stderr
 
 
 # ---------------------------------------------------------------------------------------------
 # reliability: one writer per run directory, the data a resume sees, refusals that name the field
-TINY = {"algo": "mopo", "progress": False,
-        "world_model": {"per_output_hidden_dim": 8, "hidden_dims": [16, 16, 16, 16], "max_epochs": 1},
-        "mopo": {"epochs": 1, "steps_per_epoch": 5, "rollout_freq": 5, "rollout_batch_size": 50, "eval_episodes": 1},
-        "sac": {"hidden_sizes": [16, 16]}}
+TINY = {
+    "algo": "mopo",
+    "progress": False,
+    "world_model": {"per_output_hidden_dim": 8, "hidden_dims": [16, 16, 16, 16], "max_epochs": 1},
+    "mopo": {"epochs": 1, "steps_per_epoch": 5, "rollout_freq": 5, "rollout_batch_size": 50, "eval_episodes": 1},
+    "sac": {"hidden_sizes": [16, 16]},
+}
 
 
 def test_a_second_writer_of_a_run_directory_fails_at_once(car_random, tmp_path):
@@ -261,10 +317,15 @@ def test_a_second_writer_of_a_run_directory_fails_at_once(car_random, tmp_path):
 
     run = tmp_path / "run"
     holder = subprocess.Popen(
-        [sys.executable, "-c",
-         "import sys, time; from focus_rs.utils.locking import exclusive_lock\n"
-         f"with exclusive_lock({str(run)!r}, 'run directory'):\n    print('held', flush=True); time.sleep(120)"],
-        stdout=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from focus_rs.utils.locking import exclusive_lock\n"
+            f"with exclusive_lock({str(run)!r}, 'run directory'):\n    print('held', flush=True); time.sleep(120)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         started = time.perf_counter()
@@ -299,7 +360,9 @@ def test_resume_refusal_names_the_field_and_a_fresh_run_does_not_overwrite(car_r
     data = car_random.select(np.arange(300))
     config = build_config("cpu", {**TINY, "out": str(tmp_path / "run")})
     run_pipeline(config, dataset_obj=data)
-    changed = build_config("cpu", {**TINY, "out": str(tmp_path / "run"), "mopo": {**TINY["mopo"], "steps_per_epoch": 6}})
+    changed = build_config(
+        "cpu", {**TINY, "out": str(tmp_path / "run"), "mopo": {**TINY["mopo"], "steps_per_epoch": 6}}
+    )
     with pytest.raises(ConfigError, match=r"mopo\.steps_per_epoch = 5 in the run, 6 requested"):
         run_pipeline(changed, dataset_obj=data, resume=True)
     with pytest.raises(FileExistsError, match="--resume"):
@@ -312,8 +375,15 @@ def test_widths_that_do_not_fit_the_env_are_refused_before_the_model_fit(car_ran
     from focus_rs.world_models.ensemble import EnsembleDynamics
 
     part = car_random.select(np.arange(300))
-    narrow = TransitionDataset(part.observations[:, :3], part.actions, part.rewards, part.next_observations[:, :3],
-                               part.terminals, part.timeouts, metadata=dict(part.metadata))
+    narrow = TransitionDataset(
+        part.observations[:, :3],
+        part.actions,
+        part.rewards,
+        part.next_observations[:, :3],
+        part.terminals,
+        part.timeouts,
+        metadata=dict(part.metadata),
+    )
 
     def no_fit(*args, **kwargs):
         raise AssertionError("the world model was fitted before the widths were checked")

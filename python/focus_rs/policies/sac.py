@@ -182,9 +182,14 @@ class SACAgent:
         self.critic_target.requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=self.device, requires_grad=True)
         self.target_entropy = float(-self.act_dim if cfg.target_entropy is None else cfg.target_entropy)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        # foreach: one multi-tensor kernel per Adam stage instead of one per parameter tensor; the
+        # arithmetic is the per-tensor one (the same operations in the same order), so the
+        # parameters are bitwise those of the per-tensor implementation (tested).
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, foreach=True)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(self.seed)
         self.num_updates = 0
@@ -270,35 +275,39 @@ class SACAgent:
         self.critic_optimizer.step()
 
         # The actor's gradient flows through the critic; the critic's own gradients are discarded.
-        self.critic.requires_grad_(False)
+        self._set_critic_requires_grad(False)
         action, log_prob = self.sample_action_and_log_prob(b["observations"])
         pq1, pq2 = self.critic(b["observations"], action)
         actor_loss = (alpha * log_prob - torch.min(pq1, pq2)).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
-        self.critic.requires_grad_(True)
+        self._set_critic_requires_grad(True)
 
-        alpha_loss_value = 0.0
+        alpha_loss = torch.zeros((), device=self.device)
         if cfg.auto_alpha:
             alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
             self.alpha_optimizer.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_optimizer.step()
-            alpha_loss_value = float(alpha_loss.item())
 
         with torch.no_grad():
-            for target, online in zip(self.critic_target.parameters(), self.critic.parameters()):
-                target.mul_(1.0 - cfg.tau).add_(online, alpha=cfg.tau)
+            # target <- (1 - tau) target + tau online, as one multi-tensor operation per stage
+            # (elementwise the same multiply and add as a loop over the parameters).
+            torch._foreach_mul_(self._target_params, 1.0 - cfg.tau)
+            torch._foreach_add_(self._target_params, self._critic_params, alpha=cfg.tau)
+            # One transfer for all diagnostics instead of one synchronising .item() each.
+            values = torch.stack([
+                critic_loss.detach(), actor_loss.detach(), alpha_loss.detach(), self.log_alpha.exp(),
+                q1.mean(), -log_prob.mean(),
+            ]).tolist()
         self.num_updates += 1
-        return {
-            "critic_loss": float(critic_loss.item()),
-            "actor_loss": float(actor_loss.item()),
-            "alpha_loss": alpha_loss_value,
-            "alpha": float(self.log_alpha.exp().item()),
-            "q_mean": float(q1.mean().item()),
-            "entropy": float(-log_prob.mean().item()),
-        }
+        return dict(zip(("critic_loss", "actor_loss", "alpha_loss", "alpha", "q_mean", "entropy"), values))
+
+    def _set_critic_requires_grad(self, flag: bool) -> None:
+        # A flat parameter list: nn.Module.requires_grad_ walks the module tree on every call.
+        for param in self._critic_params:
+            param.requires_grad_(flag)
 
     # ------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
@@ -340,6 +349,10 @@ class SACAgent:
         self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
         self.generator.set_state(state["generator"])
         self.num_updates = int(state["num_updates"])
+        # A saved param group carries its own `foreach` flag; keep the multi-tensor path (same values).
+        for optimizer in (self.actor_optimizer, self.critic_optimizer, self.alpha_optimizer):
+            for group in optimizer.param_groups:
+                group["foreach"] = True
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Any], device: str | torch.device = "cpu") -> SACAgent:

@@ -358,7 +358,8 @@ class EnsembleDynamics(nn.Module):
         x_hold = self.normalize(torch.from_numpy(inputs[hold_idx]).to(self.device))
         y_hold = torch.from_numpy(targets[hold_idx]).to(self.device)
 
-        optimizer = torch.optim.Adam(self.parameters(), lr=cfg.learning_rate)
+        # foreach: the same per-tensor Adam arithmetic, batched over the parameter tensors.
+        optimizer = torch.optim.Adam(self.parameters(), lr=cfg.learning_rate, foreach=True)
         ens, n_train = cfg.ensemble_size, x_train.shape[0]
         best = self._holdout_mse(x_hold, y_hold).cpu()
         snapshot = [p.detach().clone() for p, _ in self._member_params()]
@@ -382,7 +383,7 @@ class EnsembleDynamics(nn.Module):
                 loss.backward()
                 optimizer.step()
                 steps += 1
-                losses.append(loss.item())
+                losses.append(loss.detach())
             self.eval()
             epoch += 1
             mse = self._holdout_mse(x_hold, y_hold).cpu()
@@ -397,7 +398,9 @@ class EnsembleDynamics(nn.Module):
                 epochs_since_update = 0
             else:
                 epochs_since_update += 1
-            history.append({"epoch": epoch, "train_loss": float(np.mean(losses)), "holdout_mse": float(mse.mean())})
+            # One conversion per epoch instead of one synchronising .item() per step (same floats).
+            train_loss = float(np.mean(torch.stack(losses).tolist()))
+            history.append({"epoch": epoch, "train_loss": train_loss, "holdout_mse": float(mse.mean())})
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(holdout_mse=f"{float(mse.mean()):.4g}")

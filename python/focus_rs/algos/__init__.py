@@ -4,7 +4,7 @@
 `focus_rs.algos.pipeline` for the run directory it writes.
 """
 
-from focus_rs.algos.mopo import MOPOConfig, MOPOTrainer, penalized_reward
+from focus_rs.algos.mopo import PENALTY_SOURCES, MOPOConfig, MOPOTrainer, penalized_reward, uncertainty_penalty
 from focus_rs.algos.pipeline import (
     DATASET_DEFAULTS,
     StructureSettings,
@@ -24,6 +24,7 @@ from focus_rs.algos.pipeline import (
 __all__ = [
     "DATASET_DEFAULTS",
     "MOPOConfig",
+    "PENALTY_SOURCES",
     "MOPOTrainer",
     "StructureSettings",
     "TrainConfig",
@@ -37,5 +38,6 @@ __all__ = [
     "run_pipeline",
     "train",
     "training_arrays",
+    "uncertainty_penalty",
     "world_model_dir",
 ]

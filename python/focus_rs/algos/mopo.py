@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -19,6 +19,9 @@ import torch
 from focus_rs.policies.replay_buffer import ReplayBuffer
 from focus_rs.policies.sac import SACAgent
 from focus_rs.world_models.ensemble import EnsembleDynamics
+
+
+PENALTY_SOURCES = ("all", "state")
 
 
 @dataclass
@@ -36,6 +39,10 @@ class MOPOConfig:
         real_ratio: fraction of each SAC batch drawn from the real dataset.
         batch_size: SAC batch size (real + model).
         eval_episodes: evaluation episodes in the real environment per epoch (deterministic).
+        penalty_source: which predicted stds the uncertainty penalty measures: "all" (MOPO: the
+            norm over the state deltas and the reward) or "state" (the state heads only, so that
+            the reward head's spread, e.g. on a rare arrival bonus that no mask shapes, does not
+            dominate it). Default "all".
     """
 
     epochs: int = 1000
@@ -48,6 +55,7 @@ class MOPOConfig:
     real_ratio: float = 0.05
     batch_size: int = 256
     eval_episodes: int = 10
+    penalty_source: Literal["all", "state"] = "all"
 
     def __post_init__(self) -> None:
         for name in ("epochs", "steps_per_epoch", "rollout_freq", "rollout_batch_size", "model_retain_rounds", "batch_size", "eval_episodes"):
@@ -59,6 +67,8 @@ class MOPOConfig:
             raise ValueError(f"mopo.penalty_coef must be >= 0, got {self.penalty_coef}")
         if not 0.0 <= self.real_ratio <= 1.0:
             raise ValueError(f"mopo.real_ratio must be in [0, 1], got {self.real_ratio}")
+        if self.penalty_source not in PENALTY_SOURCES:
+            raise ValueError(f"mopo.penalty_source must be one of {PENALTY_SOURCES}, got {self.penalty_source!r}")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> MOPOConfig:
@@ -78,6 +88,22 @@ def penalized_reward(reward: np.ndarray, member_std: np.ndarray, penalty_coef: f
     if member_std.ndim != 3 or member_std.shape[1] != np.shape(reward)[0]:
         raise ValueError(f"member_std must be (members, B, outputs) with B={np.shape(reward)[0]}, got {member_std.shape}")
     return np.asarray(reward) - penalty_coef * np.linalg.norm(member_std, axis=2).max(axis=0)
+
+
+def uncertainty_penalty(member_std: Any, obs_dim: int, source: str = "all") -> np.ndarray:
+    """Max over members of the L2 norm of the predicted std, over the outputs `source` names.
+
+    member_std: (M, B, n_s + 1), the last column the reward's std; source: "all" (every output,
+    MOPO's penalty) or "state" (the n_s state outputs only). Returns (B,) float32.
+    """
+    if source not in PENALTY_SOURCES:
+        raise ValueError(f"penalty source must be one of {PENALTY_SOURCES}, got {source!r}")
+    std = np.asarray(member_std, dtype=np.float32)
+    if std.ndim != 3 or std.shape[2] != obs_dim + 1:
+        raise ValueError(f"member_std must be (members, B, obs_dim + 1 = {obs_dim + 1}), got {std.shape}")
+    if source == "state":
+        std = std[:, :, :obs_dim]
+    return np.linalg.norm(std, axis=2).max(axis=0)
 
 
 class MOPOTrainer:
@@ -122,13 +148,17 @@ class MOPOTrainer:
             pred = self.model.predict(obs, act)
             next_obs = pred.next_obs
             finite = np.isfinite(next_obs).all(axis=1) & np.isfinite(pred.reward)
-            reward = pred.reward - cfg.penalty_coef * pred.penalty
+            # "all" uses the model's own penalty (computed in torch), so the default is unchanged.
+            penalty = pred.penalty if cfg.penalty_source == "all" else uncertainty_penalty(
+                pred.member_std, self.agent.obs_dim, cfg.penalty_source
+            )
+            reward = pred.reward - cfg.penalty_coef * penalty
             done = np.asarray(self.termination(obs, act, next_obs), dtype=bool)
             keep = finite  # a non-finite prediction is never stored (it would poison SAC)
             self.model_buffer.add_batch(obs[keep], act[keep], reward[keep], next_obs[keep], done[keep].astype(np.float32))
             added += int(keep.sum())
             rewards.append(pred.reward[keep])
-            penalties.append(pred.penalty[keep])
+            penalties.append(penalty[keep])
             terminated += int((done & keep).sum())
             alive = keep & ~done
             if not alive.any():

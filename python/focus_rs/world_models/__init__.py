@@ -4,6 +4,13 @@
 mask (n_s + n_a, n_s) it is the paper's causal structure network, batched.
 """
 
-from focus_rs.world_models.ensemble import EnsembleDynamics, FitReport, Prediction, WorldModelConfig, ones_mask
+from focus_rs.world_models.ensemble import (
+    EnsembleDynamics,
+    FitReport,
+    Prediction,
+    WorldModelConfig,
+    matched_per_output_width,
+    ones_mask,
+)
 
-__all__ = ["EnsembleDynamics", "FitReport", "Prediction", "WorldModelConfig", "ones_mask"]
+__all__ = ["EnsembleDynamics", "FitReport", "Prediction", "WorldModelConfig", "matched_per_output_width", "ones_mask"]

@@ -48,6 +48,10 @@ class WorldModelConfig:
         per_output_hidden_dim: hidden width of each per-output network of the causal model
             (same number of layers as ``hidden_dims``); the paper copies the full base model
             (200), smaller widths are much cheaper on CPU.
+        per_output_capacity: "fixed" (each per-output network is ``per_output_hidden_dim``
+            wide) or "match_shared" (the widest per-output width whose n_s + 1 networks together
+            have at most the parameters of one shared member with ``hidden_dims``; see
+            `matched_per_output_width`; ``per_output_hidden_dim`` is then ignored). Default "fixed".
         weight_decays: L2 coefficient per layer (len(hidden_dims) + 1 values).
         learning_rate: Adam step size.
         batch_size: minibatch size per member.
@@ -70,6 +74,7 @@ class WorldModelConfig:
     num_elites: int = 5
     hidden_dims: tuple[int, ...] = (200, 200, 200, 200)
     per_output_hidden_dim: int = 200
+    per_output_capacity: Literal["fixed", "match_shared"] = "fixed"
     weight_decays: tuple[float, ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
     learning_rate: float = 1e-3
     batch_size: int = 256
@@ -99,6 +104,8 @@ class WorldModelConfig:
             raise ValueError(f"holdout_ratio must be in (0, 1), got {self.holdout_ratio}")
         if self.batch_size < 1 or self.per_output_hidden_dim < 1 or min(self.hidden_dims, default=1) < 1:
             raise ValueError("batch_size, per_output_hidden_dim and hidden_dims must be positive")
+        if self.per_output_capacity not in ("fixed", "match_shared"):
+            raise ValueError(f"per_output_capacity must be 'fixed' or 'match_shared', got {self.per_output_capacity!r}")
         for name in ("max_epochs", "max_gradient_steps"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
@@ -171,6 +178,24 @@ def _check_mask(name: str, mask: Any, shape: tuple[int, ...]) -> np.ndarray:
     return mask
 
 
+def _mlp_parameters(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> int:
+    widths = (in_dim, *hidden, out_dim)
+    return sum(widths[k] * widths[k + 1] + widths[k + 1] for k in range(len(widths) - 1))
+
+
+def matched_per_output_width(in_dim: int, out_dim: int, hidden_dims: tuple[int, ...]) -> int:
+    """Widest per-output hidden width w whose `out_dim` networks (in_dim -> w x len(hidden_dims)
+    -> mean and log-variance) hold at most the parameters of one shared network (in_dim ->
+    hidden_dims -> 2 out_dim), so a causal model and a plain one compare at equal capacity.
+    """
+    hidden_dims = tuple(int(h) for h in hidden_dims)
+    budget = _mlp_parameters(in_dim, hidden_dims, 2 * out_dim)
+    width = 1
+    while out_dim * _mlp_parameters(in_dim, (width + 1,) * len(hidden_dims), 2) <= budget:
+        width += 1
+    return width
+
+
 class EnsembleDynamics(nn.Module):
     """A probabilistic ensemble over (delta state, reward), plain (``mask=None``) or causal.
 
@@ -207,6 +232,11 @@ class EnsembleDynamics(nn.Module):
         cfg = self.config
         n_layers = len(cfg.hidden_dims)
 
+        self.per_output_width = (
+            matched_per_output_width(self.in_dim, self.out_dim, cfg.hidden_dims)
+            if cfg.per_output_capacity == "match_shared"
+            else cfg.per_output_hidden_dim
+        )
         if mask is None:
             if reward_mask is not None:
                 raise ValueError("reward_mask needs a causal mask (the plain model has no per-output networks)")
@@ -228,7 +258,7 @@ class EnsembleDynamics(nn.Module):
             input_masks[np.arange(self.obs_dim), np.arange(self.obs_dim)] = 1.0
             input_masks[self.obs_dim] = self.reward_mask
             self.register_buffer("input_masks", torch.from_numpy(input_masks))
-            width = (cfg.per_output_hidden_dim,) * n_layers
+            width = (self.per_output_width,) * n_layers
             self.network = BatchedMLP(cfg.ensemble_size * self.out_dim, self.in_dim, width, 2, cfg.weight_decays)
 
         self.max_logvar = nn.Parameter(torch.full((self.out_dim,), cfg.init_max_logvar))
@@ -556,4 +586,4 @@ def ones_mask(obs_dim: int, act_dim: int) -> np.ndarray:
     return np.ones((obs_dim + act_dim, obs_dim), dtype=bool)
 
 
-__all__ = ["EnsembleDynamics", "FitReport", "Prediction", "WorldModelConfig", "ones_mask"]
+__all__ = ["EnsembleDynamics", "FitReport", "Prediction", "WorldModelConfig", "matched_per_output_width", "ones_mask"]

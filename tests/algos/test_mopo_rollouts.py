@@ -138,3 +138,52 @@ def test_rollout_settings_come_from_the_dataset_then_the_env_then_the_fallback(m
     monkeypatch.setitem(DATASET_DEFAULTS, ("InvertedPendulum-v5", None), {"rollout_horizon": 3, "penalty_coef": 7.0})
     assert resolved("InvertedPendulum-v5", "mixed-50") == (3, 7.0)
     assert resolved("InvertedPendulum-v5", "random") == (5, 5.0)
+
+
+class RewardHeavyModel(ScriptedModel):
+    """Scripted model whose reward head is far more uncertain than its state heads."""
+
+    def predict(self, obs, act):
+        pred = super().predict(obs, act)
+        pred.member_std[..., -1] = 3.0
+        pred.penalty = np.linalg.norm(pred.member_std, axis=2).max(axis=0)
+        return pred
+
+
+def test_penalty_source_state_ignores_the_reward_heads_std():
+    from focus_rs.algos import uncertainty_penalty
+
+    starts = np.full((4, OBS_DIM), -10.0, dtype=np.float32)  # never arrives within 1 step
+    rewards = {}
+    for source in ("all", "state"):
+        trainer = make_trainer(starts, horizon=1, penalty=2.0)
+        trainer.model = RewardHeavyModel()
+        trainer.config.penalty_source = source
+        stats = trainer.rollout()
+        rewards[source] = trainer.model_buffer.ordered_arrays()["rewards"]
+        assert stats["rollout_penalty_mean"] == pytest.approx(np.sqrt(6 * 0.01 + 9.0) if source == "all" else np.sqrt(6) * 0.1)
+    np.testing.assert_allclose(rewards["all"], 2.0 - 2.0 * np.sqrt(6 * 0.01 + 9.0), rtol=1e-5)
+    np.testing.assert_allclose(rewards["state"], 2.0 - 2.0 * np.sqrt(6) * 0.1, rtol=1e-5)
+    std = np.zeros((2, 3, OBS_DIM + 1), np.float32)
+    std[0, :, 0], std[1, :, -1] = 1.0, 5.0
+    np.testing.assert_allclose(uncertainty_penalty(std, OBS_DIM, "all"), 5.0)
+    np.testing.assert_allclose(uncertainty_penalty(std, OBS_DIM, "state"), 1.0)
+    with pytest.raises(ValueError, match="penalty source"):
+        uncertainty_penalty(std, OBS_DIM, "reward")
+    with pytest.raises(ValueError, match="obs_dim"):
+        uncertainty_penalty(std[:, :, :-1], OBS_DIM)
+
+
+def test_penalty_source_all_is_the_models_own_penalty_and_the_default():
+    from focus_rs.algos import uncertainty_penalty
+    from focus_rs.world_models import EnsembleDynamics, WorldModelConfig
+
+    assert MOPOConfig().penalty_source == "all"
+    with pytest.raises(ValueError, match="mopo.penalty_source"):
+        MOPOConfig(penalty_source="reward")
+    cfg = WorldModelConfig(ensemble_size=3, num_elites=2, hidden_dims=(8,), weight_decays=(0.0, 0.0), per_output_hidden_dim=4)
+    model = EnsembleDynamics(OBS_DIM, ACT_DIM, cfg, mask=np.ones((OBS_DIM + ACT_DIM, OBS_DIM), bool), seed=0)
+    rng = np.random.default_rng(0)
+    pred = model.predict(rng.normal(size=(50, OBS_DIM)), rng.uniform(-1, 1, (50, ACT_DIM)))
+    np.testing.assert_allclose(uncertainty_penalty(pred.member_std, OBS_DIM, "all"), pred.penalty, rtol=1e-6)
+    assert np.all(uncertainty_penalty(pred.member_std, OBS_DIM, "state") < pred.penalty)

@@ -8,7 +8,8 @@ SAC updates (0.39); the defaults keep that ratio.
 
 Each repeat runs the baseline and this tree as two subprocesses, alternating which goes first,
 each with PYTHONPATH set to its own tree (the baseline is `git archive`d from `--baseline` into a
-temporary folder and given this tree's compiled core), so both see the same machine load. It
+temporary folder and given this tree's compiled core; this tree is copied there too, so edits made
+during the bench do not leak in), so both see the same machine load. It
 prints each stage's median seconds, the ratio new / old, the load average, and whether the final
 metrics of the two versions are identical (they must be, to the bit).
 
@@ -92,6 +93,7 @@ print("BENCH_JSON " + json.dumps(report))
 
 def baseline_tree(commit: str, dest: Path) -> Path:
     """The baseline's python/ folder, extracted with git archive, with this tree's compiled core."""
+    dest.mkdir(parents=True)
     archive = dest / "baseline.tar"
     subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", "-o", str(archive), commit, "python"], check=True)
     with tarfile.open(archive) as tar:
@@ -131,14 +133,17 @@ def main() -> None:
         "dataset": opts.dataset, "seed": opts.seed, "wm_steps": opts.wm_steps, "epochs": opts.epochs,
         "steps": opts.steps, "rollout_freq": opts.rollout_freq, "profile": opts.profile,
     }
-    new_path = ROOT / "python"
     if opts.profile:
+        new_path = ROOT / "python"
         report = run_child(new_path, args)
         print(report["profile"])
         print(json.dumps(report["times"], indent=1))
         return
     with tempfile.TemporaryDirectory(prefix="bench_policy_loop_") as tmp:
-        old_path = baseline_tree(opts.baseline, Path(tmp))
+        old_path = baseline_tree(opts.baseline, Path(tmp) / "old")
+        # A snapshot of this tree, so that edits made while the bench runs do not leak into it.
+        new_path = Path(tmp) / "new" / "python"
+        shutil.copytree(ROOT / "python", new_path, ignore=shutil.ignore_patterns("__pycache__"))
         with open("/proc/loadavg") as handle:
             load_before = handle.read().split()[:3]
         runs: dict[str, list[dict]] = {"old": [], "new": []}

@@ -18,7 +18,7 @@ Usage (from the repository root, with the dataset made first):
         save_dataset(make_dataset('car', 'random', size=20000, seed=0), '/tmp/car-random-20k.npz')"
     OMP_NUM_THREADS=1 python benches/bench_policy_loop.py --dataset /tmp/car-random-20k.npz \
         --baseline 1df2817 --repeats 3
-    python benches/bench_policy_loop.py --dataset ... --profile   # cProfile of this tree only
+    python benches/bench_policy_loop.py --dataset ... --profile 25   # top cProfile rows, old then new
 """
 
 from __future__ import annotations
@@ -127,20 +127,20 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--steps", type=int, default=500, help="SAC updates per epoch")
     parser.add_argument("--rollout-freq", type=int, default=500)
-    parser.add_argument("--profile", type=int, default=0, help="print this many cProfile rows (this tree only)")
+    parser.add_argument("--profile", type=int, default=0, help="instead of timing: print this many cProfile rows (by own time) of one run of each tree")
     opts = parser.parse_args()
     args = {
         "dataset": opts.dataset, "seed": opts.seed, "wm_steps": opts.wm_steps, "epochs": opts.epochs,
         "steps": opts.steps, "rollout_freq": opts.rollout_freq, "profile": opts.profile,
     }
-    if opts.profile:
-        new_path = ROOT / "python"
-        report = run_child(new_path, args)
-        print(report["profile"])
-        print(json.dumps(report["times"], indent=1))
-        return
     with tempfile.TemporaryDirectory(prefix="bench_policy_loop_") as tmp:
         old_path = baseline_tree(opts.baseline, Path(tmp) / "old")
+        if opts.profile:
+            for name, path in (("baseline " + opts.baseline, old_path), ("this tree", ROOT / "python")):
+                report = run_child(path, args)
+                print(f"==== {name}: stage seconds {json.dumps(report['times'])}")
+                print(report["profile"])
+            return
         # A snapshot of this tree, so that edits made while the bench runs do not leak into it.
         new_path = Path(tmp) / "new" / "python"
         shutil.copytree(ROOT / "python", new_path, ignore=shutil.ignore_patterns("__pycache__"))

@@ -5,6 +5,7 @@ gradient steps, `rollout_batch_size` states are drawn from the dataset and rolle
 `rollout_horizon` steps with the current (stochastic) policy; each model reward is penalised by
 ``penalty_coef * max over elite members of ||std||`` and episodes end where the environment's own
 vectorised termination rule says so. The model buffer keeps `model_retain_rounds` rounds.
+With ``penalty_source="state"`` the norm runs over the state outputs only (`uncertainty_penalty`).
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 For one saved run directory (``focus-rs train --out RUN``): rolls the run's final policy out in
 the run's world model from dataset states (the run's horizon H), and reports the penalty split
 into state heads and reward head, the termination rate per step, and the model's error against
-the environment's noise-free dynamics on the visited states. With ``--compare OTHER_RUN`` the
+the environment's noise-free dynamics on the visited states, and (``--episodes``) the critic's Q
+on real-environment states against the discounted return the policy collects from them. With ``--compare OTHER_RUN`` the
 other run's world model is evaluated on the SAME rollout states and actions (e.g. FOCUS's model
 against MOPO's), so the two penalties are compared on equal ground, and the other run's policy is
 rolled out in its own model as well.
@@ -27,9 +28,10 @@ from focus_rs.algos.diagnostics import (
     load_run,
     model_error_along_rollouts,
     policy_rollouts,
+    value_overestimation,
 )
 from focus_rs.data import load_dataset
-from focus_rs.envs import termination_fn
+from focus_rs.envs import make_env, termination_fn
 
 
 def _start_states(dataset: str, count: int, seed: int) -> np.ndarray:
@@ -40,7 +42,7 @@ def _start_states(dataset: str, count: int, seed: int) -> np.ndarray:
     return obs[rng.integers(0, len(obs), size=min(count, len(obs)))]
 
 
-def _run_report(run, starts: np.ndarray, seed: int) -> tuple[dict, object]:
+def _run_report(run, starts: np.ndarray, seed: int, episodes: int) -> tuple[dict, object]:
     trace = policy_rollouts(run.agent, run.model, starts, run.rollout_horizon, termination_fn(run.env_id), seed=seed)
     report = {
         "env_id": run.env_id,
@@ -50,6 +52,12 @@ def _run_report(run, starts: np.ndarray, seed: int) -> tuple[dict, object]:
         "rollouts": trace.summary(),
         "model_error_along_rollouts": model_error_along_rollouts(run.model, trace, run.env_id),
     }
+    if episodes:
+        env = make_env(run.env_id)
+        try:
+            report["value_overestimation"] = value_overestimation(run.agent, env, episodes=episodes, seed=seed)
+        finally:
+            env.close()
     return report, trace
 
 
@@ -59,12 +67,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compare", default=None, help="a second run directory, evaluated on the first run's rollouts")
     parser.add_argument("--starts", type=int, default=5000, help="dataset start states (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episodes", type=int, default=5, help="real-env episodes for Q against returns (0: skip)")
     parser.add_argument("--json", default=None, help="also write the report here")
     args = parser.parse_args(argv)
 
     run = load_run(args.run)
     starts = _start_states(run.dataset, args.starts, args.seed)
-    report, trace = _run_report(run, starts, args.seed)
+    report, trace = _run_report(run, starts, args.seed, args.episodes)
     out = {"run": str(args.run), **report}
     if args.compare is not None:
         other = load_run(args.compare)
@@ -73,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         # The same visited states and actions through both models: each penalty on equal ground.
         same = compare_penalties({"run": run.model, "compare": other.model}, trace.observations, trace.actions)
-        other_report, _ = _run_report(other, starts, args.seed)
+        other_report, _ = _run_report(other, starts, args.seed, args.episodes)
         out["compare"] = {
             "run": str(args.compare),
             "penalty_on_run_rollouts": {name: b.summary() for name, b in same.items()},

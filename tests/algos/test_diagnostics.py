@@ -166,3 +166,26 @@ def test_load_run_and_the_penalty_sources_script(tiny_run, tmp_path):
     assert len(report["model_error_along_rollouts"]["state_mse_per_step"]) >= 1
     with pytest.raises(FileNotFoundError, match="resolved.json"):
         load_run(tmp_path)
+
+
+def test_value_overestimation_compares_q_with_the_discounted_real_return():
+    from focus_rs.algos.diagnostics import value_overestimation
+
+    class ConstantEnv:
+        """Three steps of reward 1, then a time limit."""
+
+        def reset(self, seed=None):
+            self.t = 0
+            return np.zeros(OBS_DIM, np.float32), {}
+
+        def step(self, action):
+            self.t += 1
+            return np.full(OBS_DIM, self.t, np.float32), 1.0, False, self.t >= 3, {}
+
+    agent = SACAgent(OBS_DIM, ACT_DIM, -1.0, 1.0, SACConfig(hidden_sizes=(8, 8), gamma=0.5), seed=0)
+    report = value_overestimation(agent, ConstantEnv(), episodes=2)
+    # Discounted returns from the three states: 1.75, 1.5, 1.
+    assert report["discounted_return_initial_mean"] == pytest.approx(1.75)
+    assert report["discounted_return_mean"] == pytest.approx((1.75 + 1.5 + 1.0) / 3)
+    assert report["states"] == 6
+    assert report["overestimation_mean"] == pytest.approx(report["q_mean"] - report["discounted_return_mean"])

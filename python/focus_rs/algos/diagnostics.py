@@ -11,6 +11,8 @@ These measure a trained world model (and a trained policy) without training anyt
 * `compare_penalties`: several models' penalties on the same states and actions (e.g. FOCUS's
   mask against the all-ones mask on one policy's rollout states), so a penalty coefficient can be
   read against each model's own scale.
+* `value_overestimation`: the critic's Q on real-environment states against the discounted
+  return the policy really collects from them.
 * `load_run`: the world model, the policy and the settings of a saved run directory.
 """
 
@@ -250,6 +252,48 @@ def model_error_along_rollouts(model: EnsembleDynamics, trace: RolloutTrace, env
     }
 
 
+def value_overestimation(agent: SACAgent, env: Any, episodes: int = 5, seed: int = 0) -> dict[str, float]:
+    """The critic's value against the discounted return the policy really gets, on real states.
+
+    Runs ``episodes`` deterministic episodes in the real ``env`` (reset seeds ``seed``, ``seed + 1``,
+    ...); at every visited state compares min(Q1, Q2)(s, pi(s)) with the discounted return from
+    there on (the agent's gamma; the tail after a time limit is missing, so late states read low).
+    A positive gap means the model rollouts taught the critic more value than the real env gives.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    gamma = agent.config.gamma
+    q_values, returns = [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=int(seed) + episode)
+        states, rewards, done = [], [], False
+        while not done:
+            states.append(np.asarray(obs, dtype=np.float32))
+            obs, reward, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
+            rewards.append(float(reward))
+            done = bool(terminated or truncated)
+        discounted = np.zeros(len(rewards))
+        running = 0.0
+        for t in range(len(rewards) - 1, -1, -1):
+            running = rewards[t] + gamma * running
+            discounted[t] = running
+        with torch.inference_mode():
+            obs_t = torch.as_tensor(np.stack(states), device=agent.device)
+            action = torch.as_tensor(agent.act(np.stack(states), deterministic=True), dtype=torch.float32, device=agent.device)
+            q1, q2 = agent.critic(obs_t, action)
+            q_values.append(torch.min(q1, q2).cpu().numpy().astype(np.float64))
+        returns.append(discounted)
+    q, g = np.concatenate(q_values), np.concatenate(returns)
+    return {
+        "q_mean": float(q.mean()),
+        "discounted_return_mean": float(g.mean()),
+        "overestimation_mean": float((q - g).mean()),
+        "q_initial_mean": float(np.mean([v[0] for v in q_values])),
+        "discounted_return_initial_mean": float(np.mean([r[0] for r in returns])),
+        "states": float(q.size),
+    }
+
+
 @dataclass
 class SavedRun:
     """What `load_run` reads from a run directory."""
@@ -335,4 +379,5 @@ __all__ = [
     "penalty_breakdown",
     "policy_rollouts",
     "true_next_observations",
+    "value_overestimation",
 ]

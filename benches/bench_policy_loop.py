@@ -151,7 +151,8 @@ def main() -> None:
             order = [("old", old_path), ("new", new_path)]
             for name, path in order if repeat % 2 == 0 else order[::-1]:
                 runs[name].append(run_child(path, args))
-                print(f"repeat {repeat} {name}: {runs[name][-1]['times']['total']:.1f} s", flush=True)
+                stages = " ".join(f"{k} {v:.1f}" for k, v in runs[name][-1]["times"].items())
+                print(f"repeat {repeat} {name}: {stages} s", flush=True)
         with open("/proc/loadavg") as handle:
             load_after = handle.read().split()[:3]
     print(f"\nbaseline {opts.baseline} vs this tree; {opts.repeats} repeats; seed {opts.seed}; "

@@ -9,6 +9,10 @@ import numpy.typing as npt
 
 __version__: str
 MIN_ROWS: int
+MAX_NULL_SAMPLES: int
+MAX_SAMPLES: int
+MAX_REPEATS: int
+MAX_JOBS: int
 
 class FocusError(Exception): ...
 class InvalidInputError(FocusError, ValueError): ...

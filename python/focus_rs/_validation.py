@@ -15,7 +15,15 @@ from typing import Any
 
 import numpy as np
 
-from focus_rs._core import MIN_ROWS, InvalidInputError, InvalidOptionError
+from focus_rs._core import (
+    MAX_JOBS,
+    MAX_NULL_SAMPLES,
+    MAX_REPEATS,
+    MAX_SAMPLES,
+    MIN_ROWS,
+    InvalidInputError,
+    InvalidOptionError,
+)
 
 # The fewest rows a test accepts (the core's limit: z-scoring and the Gamma moments need spread).
 MIN_SAMPLES = MIN_ROWS
@@ -200,7 +208,7 @@ def n_jobs(value: Any) -> int | None:
     """`n_jobs`: None (all cores), -1 (all cores) or a positive integer."""
     if value is None:
         return None
-    as_int = integer("n_jobs", value, minimum=-1)
+    as_int = integer("n_jobs", value, minimum=-1, maximum=MAX_JOBS)
     if as_int == 0:
         raise InvalidOptionError("n_jobs must be None, -1 (all cores) or a positive integer, got 0")
     return None if as_int == -1 else as_int

@@ -94,7 +94,7 @@ def kci_test(
         null: "gamma" (Gamma approximation, survival function) or "spectral" (eigenvalue null
             with `null_samples` seeded chi-square draws).
         epsilon: ridge of the kernel regression on z (reference 1e-3; learned with "gp").
-        null_samples: draws of the spectral null.
+        null_samples: draws of the spectral null (1 .. 10**7, `focus_rs._core.MAX_NULL_SAMPLES`).
         seed: seed of the spectral draws and of any subsample (median rule).
         exact_reference: reproduce causal-learn's eigen-truncated Gamma moments exactly instead
             of the fast untruncated trace identities (which move p by about 1e-5).
@@ -113,7 +113,7 @@ def kci_test(
     width = check.kernel_width(kernel_width)
     null_name = check.choice("null", null, check.NULL_DISTRIBUTIONS)
     epsilon_value = check.positive_float("epsilon", epsilon)
-    draws = check.integer("null_samples", null_samples, minimum=1)
+    draws = check.integer("null_samples", null_samples, minimum=1, maximum=check.MAX_NULL_SAMPLES)
     seed_value = check.seed(seed)
     if not isinstance(exact_reference, bool):
         raise TypeError(f"exact_reference must be a bool, got {type(exact_reference).__name__}")
@@ -207,7 +207,7 @@ def discover_structure(
         kernel_width: as in `kci_test` ("auto" is the calibrated default).
         max_samples: rows per sweep; with more rows, `repeats` seeded subsamples of this size
             are swept and each edge gets the share of subsamples that kept it.
-        repeats: subsamples when n > max_samples (ignored otherwise: one sweep on all rows).
+        repeats: subsamples when n > max_samples (ignored otherwise: one sweep on all rows); at most 100,000.
         seed: seed of the subsamples and of any random draws.
         n_jobs: worker threads (None or -1: all cores). Results do not depend on it.
         names: n_s + n_a variable names (states then actions); targets get a prime.
@@ -242,8 +242,10 @@ def discover_structure(
         "threshold": threshold,
         "target": check.choice("target", target, check.TARGETS),
         "kernel_width": width,
-        "max_samples": check.integer("max_samples", max_samples, minimum=check.MIN_SAMPLES),
-        "repeats": check.integer("repeats", repeats, minimum=1),
+        "max_samples": check.integer(
+            "max_samples", max_samples, minimum=check.MIN_SAMPLES, maximum=check.MAX_SAMPLES
+        ),
+        "repeats": check.integer("repeats", repeats, minimum=1, maximum=check.MAX_REPEATS),
         "seed": check.seed(seed),
         "subtract_own_state": subtract_own_state,
     }

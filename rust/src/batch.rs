@@ -116,6 +116,14 @@ pub fn estimate_sweep_bytes(n: usize, workers: usize, test: &CiTest) -> u64 {
     bytes_for(n, matrices_per_worker(test), workers)
 }
 
+/// Largest accepted `max_samples`: 2^32 rows per sweep, far past any that fits in memory
+/// (the memory check then names the size that does).
+pub const MAX_SAMPLES: usize = 1 << 32;
+/// Largest accepted `repeats` (subsample votes; more cannot change a majority vote usefully).
+pub const MAX_REPEATS: usize = 100_000;
+/// Largest accepted `n_jobs` (worker threads).
+pub const MAX_JOBS: usize = 4096;
+
 /// Used when /proc/meminfo cannot be read.
 pub const FALLBACK_MEMORY_CAP: u64 = 8 << 30;
 
@@ -254,6 +262,10 @@ pub fn discover(
         Target::Next => next_states[(r, c)],
         Target::Delta => next_states[(r, c)] - states[(r, c)],
     });
+    if opts.target == Target::Delta {
+        // s'_j - s_j of finite values can still overflow (values beyond about 1e308).
+        kernel::check_finite(y_all.as_ref(), "next_states - states (target 'delta')")?;
+    }
     let workers = resolve_workers(opts.n_jobs);
     let (runs, m) = if n > opts.max_samples {
         (opts.repeats, opts.max_samples)
@@ -349,13 +361,23 @@ fn validate(opts: &DiscoverOptions) -> Result<()> {
             opts.max_samples
         )));
     }
-    if opts.repeats == 0 {
-        return Err(FocusError::InvalidOption("repeats must be >= 1".into()));
+    if opts.max_samples > MAX_SAMPLES {
+        return Err(FocusError::InvalidOption(format!(
+            "max_samples must be <= {MAX_SAMPLES}, got {}",
+            opts.max_samples
+        )));
     }
-    if opts.n_jobs == Some(0) {
-        return Err(FocusError::InvalidOption(
-            "n_jobs must be >= 1 (or None for all cores)".into(),
-        ));
+    if opts.repeats == 0 || opts.repeats > MAX_REPEATS {
+        return Err(FocusError::InvalidOption(format!(
+            "repeats must be >= 1 and <= {MAX_REPEATS}, got {}",
+            opts.repeats
+        )));
+    }
+    if opts.n_jobs.is_some_and(|j| j == 0 || j > MAX_JOBS) {
+        return Err(FocusError::InvalidOption(format!(
+            "n_jobs must be >= 1 and <= {MAX_JOBS} (or None for all cores), got {:?}",
+            opts.n_jobs
+        )));
     }
     if opts.subtract_own_state
         && (opts.rule == ConditioningRule::None || opts.target == Target::Delta)
@@ -425,10 +447,15 @@ fn sweep(
     let (n_x, n_s) = (x.ncols(), y.ncols());
     let (xs, x_const) = kernel::zscore(x);
     let (ys, y_const) = kernel::zscore(y);
-    let ds = ctx.opts.subtract_own_state.then(|| {
-        let d = Mat::from_fn(x.nrows(), n_s, |r, c| y[(r, c)] - x[(r, c)]);
-        kernel::zscore(d.as_ref())
-    });
+    let ds = match ctx.opts.subtract_own_state {
+        true => {
+            let d = Mat::from_fn(x.nrows(), n_s, |r, c| y[(r, c)] - x[(r, c)]);
+            // A difference of finite values can still overflow (values beyond about 1e308).
+            kernel::check_finite(d.as_ref(), "next_states - states (subtract_own_state)")?;
+            Some(kernel::zscore(d.as_ref()))
+        }
+        false => None,
+    };
     let prep = Prepared {
         xs,
         x_const,
@@ -508,9 +535,9 @@ fn single_cell(
             let mut o = k.clone();
             o.seed = ctx.test_seed(i, j);
             if z.ncols() == 0 {
-                kci::unconditional_zscored(xi, yj, &o)
+                kci::unconditional_zscored(xi, yj, &o, ctx.cancel)
             } else {
-                kci::conditional_zscored(xi, yj, z.as_ref(), &o)
+                kci::conditional_zscored(xi, yj, z.as_ref(), &o, ctx.cancel)
             }
         }
     }
@@ -613,7 +640,7 @@ fn temporal_row(
             } else {
                 let mut o = k.clone();
                 o.seed = ctx.test_seed(i, j);
-                kci::unconditional_zscored(prep.xs.col(i).as_mat(), yj, &o)?
+                kci::unconditional_zscored(prep.xs.col(i).as_mat(), yj, &o, ctx.cancel)?
             };
             row.push(r);
             ctx.tick();
@@ -628,7 +655,7 @@ fn temporal_row(
         // take a share of a row (7 rows on 2 threads would otherwise leave one idle).
         // Each fit is sequential and deterministic: results do not depend on the schedule.
         let (a, bs) = rayon::join(
-            || kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false),
+            || kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false, ctx.cancel),
             || {
                 (0..n_s)
                     .into_par_iter()
@@ -638,7 +665,8 @@ fn temporal_row(
                         if yc {
                             return Ok(None);
                         }
-                        kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference).map(Some)
+                        kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference, ctx.cancel)
+                            .map(Some)
                     })
                     .collect::<Vec<Result<Option<kci::Regressed>>>>()
             },
@@ -647,7 +675,7 @@ fn temporal_row(
         for (j, b) in bs.into_iter().enumerate() {
             let r = match b? {
                 None => TestResult::INDEPENDENT,
-                Some(b) => kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?,
+                Some(b) => kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j), ctx.cancel)?,
             };
             row.push(r);
             ctx.tick();
@@ -694,7 +722,7 @@ fn temporal_row(
                 kci::regressed(&r, &ky, k.exact_reference)
             }
         };
-        row.push(kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?);
+        row.push(kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j), ctx.cancel)?);
         ctx.tick();
     }
     Ok(row)

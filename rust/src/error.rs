@@ -22,3 +22,13 @@ pub enum FocusError {
 }
 
 pub type Result<T> = std::result::Result<T, FocusError>;
+
+/// `Err(Interrupted)` once `cancel` is set. Long loops call it every few milliseconds of work,
+/// so that Ctrl-C (which the binding turns into the flag) stops a computation promptly.
+pub fn check_cancel(cancel: &std::sync::atomic::AtomicBool) -> Result<()> {
+    if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+        Err(FocusError::Interrupted)
+    } else {
+        Ok(())
+    }
+}

@@ -40,11 +40,7 @@ pub fn fisher_z_test(
         return Ok(TestResult::INDEPENDENT);
     }
     let zs = match z {
-        Some(z) => {
-            let (zs, zc) = kernel::zscore(z);
-            let keep: Vec<usize> = (0..z.ncols()).filter(|c| !zc.contains(c)).collect();
-            kernel::select_columns(zs.as_ref(), &keep)
-        }
+        Some(z) => kernel::zscore_without_constant(z),
         None => Mat::zeros(n, 0),
     };
     fisher_z_zscored(xs.col(0).as_mat(), ys.col(0).as_mat(), zs.as_ref())
@@ -97,10 +93,11 @@ pub(crate) fn fisher_z_zscored(
     }
     let stat = dof.sqrt() * r.atanh().abs();
     let pvalue = statrs::function::erf::erfc(stat / std::f64::consts::SQRT_2);
-    Ok(TestResult {
+    TestResult {
         statistic: stat,
         pvalue,
-    })
+    }
+    .checked("Fisher-z test")
 }
 
 #[cfg(test)]

@@ -114,6 +114,16 @@ pub fn fit_gp_hyper(
     targets: MatRef<'_, f64>,
     opts: &GpOptions,
 ) -> Result<GpHyper> {
+    fit_gp_hyper_cancellable(z, targets, opts, &std::sync::atomic::AtomicBool::new(false))
+}
+
+/// [`fit_gp_hyper`] polling `cancel` before every likelihood evaluation of the optimiser.
+pub fn fit_gp_hyper_cancellable(
+    z: MatRef<'_, f64>,
+    targets: MatRef<'_, f64>,
+    opts: &GpOptions,
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<GpHyper> {
     let (n, d_z) = (z.nrows(), z.ncols());
     if d_z == 0 {
         return Err(FocusError::InvalidInput(
@@ -142,8 +152,8 @@ pub fn fit_gp_hyper(
             opts.max_fit_samples
         )));
     }
-    check_finite(z, "z")?;
-    check_finite(targets, "targets")?;
+    crate::kernel::check_finite(z, "z")?;
+    crate::kernel::check_finite(targets, "targets")?;
 
     let rows = fit_rows(n, opts.max_fit_samples, opts.seed);
     let m = rows.len();
@@ -175,6 +185,7 @@ pub fn fit_gp_hyper(
         }
     }
 
+    crate::error::check_cancel(cancel)?;
     let sq = pairwise_sq_diffs(zs.as_ref());
     let md = median_distance(&sq, m, d_z);
     // Two deterministic starts: the median heuristic (smooth) and a rougher one.
@@ -184,7 +195,7 @@ pub fn fit_gp_hyper(
         let mut theta = vec![clamp(ls.max(1e-2).ln(), LOG_LS_BOUNDS); d_z];
         theta.push(clamp(f64::ln(sig), LOG_SIGNAL_BOUNDS));
         theta.push(clamp(f64::ln(noise), LOG_NOISE_BOUNDS));
-        let (th, f) = lbfgs_minimise(&sq, ys.as_ref(), theta, opts.max_iter);
+        let (th, f) = lbfgs_minimise(&sq, ys.as_ref(), theta, opts.max_iter, cancel)?;
         if f.is_finite() && best.as_ref().is_none_or(|(bf, _)| f < *bf) {
             best = Some((f, th));
         }
@@ -255,19 +266,6 @@ pub fn gp_nll_and_grad(
     theta.push(hyper.noise_variance.ln());
     nll_and_grad(&sq, targets, &theta)
         .ok_or_else(|| FocusError::Numerical("GP kernel matrix is not positive definite".into()))
-}
-
-fn check_finite(a: MatRef<'_, f64>, name: &str) -> Result<()> {
-    for j in 0..a.ncols() {
-        for i in 0..a.nrows() {
-            if !a[(i, j)].is_finite() {
-                return Err(FocusError::InvalidInput(format!(
-                    "{name} has a non-finite value at row {i}, column {j}"
-                )));
-            }
-        }
-    }
-    Ok(())
 }
 
 fn clamp(v: f64, (lo, hi): (f64, f64)) -> f64 {
@@ -473,11 +471,12 @@ fn lbfgs_minimise(
     y: MatRef<'_, f64>,
     mut x: Vec<f64>,
     max_iter: usize,
-) -> (Vec<f64>, f64) {
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<(Vec<f64>, f64)> {
     let d_z = sq.d_z;
     let dim = x.len();
     let Some((mut f, mut g)) = nll_and_grad(sq, y, &x) else {
-        return (x, f64::INFINITY);
+        return Ok((x, f64::INFINITY));
     };
     let mut s_hist: Vec<Vec<f64>> = Vec::new();
     let mut y_hist: Vec<Vec<f64>> = Vec::new();
@@ -539,6 +538,7 @@ fn lbfgs_minimise(
                 .map(|i| clamp(x[i] + t * dir[i], bounds(d_z, i)))
                 .collect();
             let step: Vec<f64> = (0..dim).map(|i| xn[i] - x[i]).collect();
+            crate::error::check_cancel(cancel)?;
             if let Some((fnew, gnew)) = nll_and_grad(sq, y, &xn) {
                 if fnew <= f + 1e-4 * dot(&g, &step) {
                     accepted = Some((xn, fnew, gnew, step));
@@ -567,7 +567,7 @@ fn lbfgs_minimise(
             break;
         }
     }
-    (x, f)
+    Ok((x, f))
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {

@@ -14,6 +14,7 @@ use crate::kernel::{self, center_in_place, gaussian_kernel};
 use crate::linalg::{self, fused_pair_sums, RegressionOperator};
 use crate::null::{gamma_pvalue, spectral_pvalue, truncate_spectrum};
 use faer::{Mat, MatRef};
+use std::sync::atomic::AtomicBool;
 
 /// Kernel-width rule for the Gaussian kernels.
 #[derive(Debug, Clone)]
@@ -119,10 +120,11 @@ impl KciOptions {
             }
         }
         if let NullDistribution::Spectral { samples } = self.null {
-            if samples == 0 {
-                return Err(FocusError::InvalidOption(
-                    "null_samples must be >= 1".into(),
-                ));
+            if samples == 0 || samples > crate::null::MAX_NULL_SAMPLES {
+                return Err(FocusError::InvalidOption(format!(
+                    "null_samples must be >= 1 and <= {}, got {samples}",
+                    crate::null::MAX_NULL_SAMPLES
+                )));
             }
         }
         Ok(())
@@ -142,6 +144,23 @@ impl TestResult {
         statistic: 0.0,
         pvalue: 1.0,
     };
+
+    /// The result, or [`FocusError::Numerical`] naming `what` when the statistic is NaN or
+    /// infinite (an infinite statistic is allowed only with p = 0: Fisher z at |r| = 1) or the
+    /// p-value is not a number in [0, 1]: a failed computation never passes for a p-value.
+    pub(crate) fn checked(self, what: &str) -> Result<TestResult> {
+        let p_ok = (0.0..=1.0).contains(&self.pvalue);
+        let stat_ok =
+            self.statistic.is_finite() || (self.statistic == f64::INFINITY && self.pvalue == 0.0);
+        if p_ok && stat_ok {
+            return Ok(self);
+        }
+        Err(FocusError::Numerical(format!(
+            "the {what} gave statistic {} and p-value {}; the data may be degenerate (duplicated \
+             or near-constant columns)",
+            self.statistic, self.pvalue
+        )))
+    }
 }
 
 /// Fewest rows a test accepts.
@@ -156,6 +175,18 @@ pub fn kci_test(
     y: MatRef<'_, f64>,
     z: Option<MatRef<'_, f64>>,
     opts: &KciOptions,
+) -> Result<TestResult> {
+    kci_test_cancellable(x, y, z, opts, &AtomicBool::new(false))
+}
+
+/// [`kci_test`] that returns [`FocusError::Interrupted`] soon after `cancel` is set (polled in
+/// the spectral null's draws and the GP optimiser's steps).
+pub fn kci_test_cancellable(
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    z: Option<MatRef<'_, f64>>,
+    opts: &KciOptions,
+    cancel: &AtomicBool,
 ) -> Result<TestResult> {
     opts.validate()?;
     let n = x.nrows();
@@ -172,16 +203,12 @@ pub fn kci_test(
     if x_const.len() == x.ncols() || y_const.len() == y.ncols() {
         return Ok(TestResult::INDEPENDENT);
     }
-    let zs = z.map(|z| {
-        let (zs, z_const) = kernel::zscore(z);
-        let keep: Vec<usize> = (0..z.ncols()).filter(|c| !z_const.contains(c)).collect();
-        kernel::select_columns(zs.as_ref(), &keep)
-    });
+    let zs = z.map(kernel::zscore_without_constant);
     match zs {
         Some(zs) if zs.ncols() > 0 => {
-            conditional_zscored(xs.as_ref(), ys.as_ref(), zs.as_ref(), opts)
+            conditional_zscored(xs.as_ref(), ys.as_ref(), zs.as_ref(), opts, cancel)
         }
-        _ => unconditional_zscored(xs.as_ref(), ys.as_ref(), opts),
+        _ => unconditional_zscored(xs.as_ref(), ys.as_ref(), opts, cancel),
     }
 }
 
@@ -221,6 +248,7 @@ pub(crate) fn unconditional_zscored(
     xs: MatRef<'_, f64>,
     ys: MatRef<'_, f64>,
     opts: &KciOptions,
+    cancel: &AtomicBool,
 ) -> Result<TestResult> {
     let n = xs.nrows();
     let (tx, ty) = match opts.width.resolved() {
@@ -272,13 +300,14 @@ pub(crate) fn unconditional_zscored(
                 .flat_map(|a| ey.iter().map(move |b| a * b))
                 .filter(|&p| p > max * 1e-6)
                 .collect();
-            spectral_pvalue(&prods, stat, 1.0 / n as f64, samples, opts.seed)
+            spectral_pvalue(&prods, stat, 1.0 / n as f64, samples, opts.seed, cancel)?
         }
     };
-    Ok(TestResult {
+    TestResult {
         statistic: stat,
         pvalue,
-    })
+    }
+    .checked("unconditional KCI test")
 }
 
 /// A centred kernel, either as the full matrix or as a factor Q with K~ ~= Q Q^T.
@@ -357,6 +386,7 @@ pub(crate) fn conditional_from_ab(
     b: &Regressed,
     opts: &KciOptions,
     seed: u64,
+    cancel: &AtomicBool,
 ) -> Result<TestResult> {
     let (stat, mean_fast, var_half) = match b {
         Regressed::Full(b) => fused_pair_sums(a, b),
@@ -369,13 +399,14 @@ pub(crate) fn conditional_from_ab(
                 let ab = hadamard(a, &b.full());
                 let (eig, _) = linalg::symmetric_eigen(ab.as_ref(), false, "A o B")?;
                 let w = truncate_spectrum(eig, 1e-5, a.nrows());
-                spectral_pvalue(&w, stat, 1.0, samples, seed)
+                spectral_pvalue(&w, stat, 1.0, samples, seed, cancel)?
             }
         };
-        return Ok(TestResult {
+        return TestResult {
             statistic: stat,
             pvalue,
-        });
+        }
+        .checked("conditional KCI test");
     }
     // Reference path: truncated eigen-reconstructions A_k, B_k.
     let b = b.full();
@@ -388,13 +419,14 @@ pub(crate) fn conditional_from_ab(
             let ab = hadamard(&ak, &bk);
             let (eig, _) = linalg::symmetric_eigen(ab.as_ref(), false, "A_k o B_k")?;
             let w = truncate_spectrum(eig, 1e-5, a.nrows());
-            spectral_pvalue(&w, stat, 1.0, samples, seed)
+            spectral_pvalue(&w, stat, 1.0, samples, seed, cancel)?
         }
     };
-    Ok(TestResult {
+    TestResult {
         statistic: stat,
         pvalue,
-    })
+    }
+    .checked("conditional KCI test")
 }
 
 fn hadamard(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
@@ -442,11 +474,12 @@ pub(crate) fn conditional_zscored(
     ys: MatRef<'_, f64>,
     zs: MatRef<'_, f64>,
     opts: &KciOptions,
+    cancel: &AtomicBool,
 ) -> Result<TestResult> {
     let xaug = kernel::hstack_scaled(xs, zs, 0.5);
     let (tx, ty, tz) = conditional_thetas(xaug.as_ref(), ys, zs, &opts.width, opts.seed);
     if let WidthRule::Gp(g) = opts.width.resolved() {
-        return gp_conditional(xaug.as_ref(), ys, zs, tx, ty, &g, opts);
+        return gp_conditional(xaug.as_ref(), ys, zs, tx, ty, &g, opts, cancel);
     }
     let (ra, ky) = rayon::join(
         || {
@@ -465,7 +498,7 @@ pub(crate) fn conditional_zscored(
     let (r, a) = ra?;
     let b = regressed(&r, &ky, opts.exact_reference);
     drop(r);
-    conditional_from_ab(&a, &b, opts, opts.seed)
+    conditional_from_ab(&a, &b, opts, opts.seed, cancel)
 }
 
 /// R = eps (K~z + eps I)^-1 and A = R K~x R under fixed kernel precisions. The z side (kernel,
@@ -592,6 +625,7 @@ fn with_index_column(
 
 /// The GP-calibrated conditional test (causal-learn's `use_gp=True` semantics: the learned
 /// z-kernels are NOT centred; epsilon_x, epsilon_y are the learned noise variances).
+#[allow(clippy::too_many_arguments)]
 fn gp_conditional(
     xaug: MatRef<'_, f64>,
     ys: MatRef<'_, f64>,
@@ -600,10 +634,11 @@ fn gp_conditional(
     ty: f64,
     gp_opts: &GpOptions,
     opts: &KciOptions,
+    cancel: &AtomicBool,
 ) -> Result<TestResult> {
-    let a = gp_regressed(xaug, zs, tx, gp_opts, false)?.into_full();
-    let b = gp_regressed(ys, zs, ty, gp_opts, !opts.exact_reference)?;
-    conditional_from_ab(&a, &b, opts, opts.seed)
+    let a = gp_regressed(xaug, zs, tx, gp_opts, false, cancel)?.into_full();
+    let b = gp_regressed(ys, zs, ty, gp_opts, !opts.exact_reference, cancel)?;
+    conditional_from_ab(&a, &b, opts, opts.seed, cancel)
 }
 
 /// R K~ R with R = eps (Kz + eps I)^-1 from GP hyperparameters fitted to the targets of `data`.
@@ -613,6 +648,7 @@ pub(crate) fn gp_regressed(
     theta: f64,
     gp_opts: &GpOptions,
     allow_factor: bool,
+    cancel: &AtomicBool,
 ) -> Result<Regressed> {
     let targets = gp_targets(data, theta)?;
     let z_index = if gp_opts.index_feature {
@@ -621,7 +657,7 @@ pub(crate) fn gp_regressed(
         None
     };
     let zs = z_index.as_ref().map_or(zs, |m| m.as_ref());
-    let hyper = gp::fit_gp_hyper(zs, targets.as_ref(), gp_opts)?;
+    let hyper = gp::fit_gp_hyper_cancellable(zs, targets.as_ref(), gp_opts, cancel)?;
     let eps = hyper.noise_variance;
     if !(eps > 0.0 && eps.is_finite()) {
         return Err(FocusError::Numerical(format!(
@@ -682,8 +718,9 @@ mod tests {
             width: WidthRule::Empirical,
             ..KciOptions::default()
         };
-        let pf = conditional_from_ab(&a, &full, &o, 0).unwrap();
-        let pl = conditional_from_ab(&a, &fact, &o, 0).unwrap();
+        let go = AtomicBool::new(false);
+        let pf = conditional_from_ab(&a, &full, &o, 0, &go).unwrap();
+        let pl = conditional_from_ab(&a, &fact, &o, 0, &go).unwrap();
         // The full route's Cholesky jitter (1e-12 tr K) moves the statistic by ~1e-8 relative.
         assert!(
             (pf.statistic - pl.statistic).abs() < 1e-7 * pf.statistic.abs(),

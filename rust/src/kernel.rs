@@ -10,10 +10,20 @@ use rand_chacha::ChaCha8Rng;
 /// Columns z-scored with the sample standard deviation (ddof = 1). A constant column (all
 /// values equal) becomes all zeros (causal-learn's NaN -> 0); its index is returned in the
 /// second value. Needs at least 2 rows.
+///
+/// Scale-safe: squaring deviations overflows above about 1e154 and underflows below about
+/// 1e-154 (a column would silently become zeros or NaN). A column whose values, or whose
+/// deviations from the mean, fall outside [2^-400, 2^400] is first multiplied by a power of
+/// two that brings them near 1. Multiplying by a power of two is exact and commutes with every
+/// step (sums, the division by n - 1, sqrt of a factor 4^k), so the z-scores are those of
+/// unscaled arithmetic, and data in the ordinary range take the unscaled path bit for bit.
+/// For finite input the standard deviation of a non-constant column is then finite and positive.
 pub fn zscore(x: MatRef<'_, f64>) -> (Mat<f64>, Vec<usize>) {
     let (n, d) = (x.nrows(), x.ncols());
     let mut out = Mat::<f64>::zeros(n, d);
     let mut constant = Vec::new();
+    let mut values = vec![0.0; n];
+    let mut deviations = vec![0.0; n];
     for c in 0..d {
         let col = x.col(c);
         let first = col[0];
@@ -21,14 +31,53 @@ pub fn zscore(x: MatRef<'_, f64>) -> (Mat<f64>, Vec<usize>) {
             constant.push(c);
             continue;
         }
-        let mean = (0..n).map(|r| col[r]).sum::<f64>() / n as f64;
-        let var = (0..n).map(|r| (col[r] - mean).powi(2)).sum::<f64>() / (n as f64 - 1.0);
+        let (v1, v2) = safe_scale((0..n).map(|r| col[r].abs()).fold(0.0, f64::max));
+        values.iter_mut().enumerate().for_each(|(r, v)| *v = col[r] * v1 * v2);
+        let mean = values.iter().sum::<f64>() / n as f64;
+        deviations.iter_mut().zip(&values).for_each(|(e, v)| *e = v - mean);
+        let (d1, d2) = safe_scale(deviations.iter().map(|e| e.abs()).fold(0.0, f64::max));
+        if (d1, d2) != (1.0, 1.0) {
+            deviations.iter_mut().for_each(|e| *e = *e * d1 * d2);
+        }
+        let var = deviations.iter().map(|e| e.powi(2)).sum::<f64>() / (n as f64 - 1.0);
         let sd = var.sqrt();
-        for r in 0..n {
-            out[(r, c)] = (col[r] - mean) / sd;
+        for (r, e) in deviations.iter().enumerate() {
+            out[(r, c)] = e / sd;
         }
     }
     (out, constant)
+}
+
+/// Magnitudes whose squares (times a row count) stay normal floats: no scaling needed inside.
+const SAFE_MAGNITUDE: (f64, f64) = (
+    f64::from_bits(0x26F0_0000_0000_0000),
+    f64::from_bits(0x58F0_0000_0000_0000),
+);
+
+/// (1, 1) for a largest magnitude inside [2^-400, 2^400], else two powers of two whose product
+/// brings it into [1, 2) (0 stays unscaled). Two factors, applied one after the other, because
+/// the product alone (up to 2^1074 for a subnormal) is not always representable.
+fn safe_scale(max_abs: f64) -> (f64, f64) {
+    if max_abs == 0.0 || (SAFE_MAGNITUDE.0..=SAFE_MAGNITUDE.1).contains(&max_abs) {
+        return (1.0, 1.0);
+    }
+    // Subnormals have no exponent to read: lift them into the normal range first (exactly).
+    let (lifted, extra) = if max_abs < f64::MIN_POSITIVE {
+        (max_abs * 2f64.powi(64), 64)
+    } else {
+        (max_abs, 0)
+    };
+    let exponent = ((lifted.to_bits() >> 52) & 0x7ff) as i32 - 1023 - extra;
+    let half = -exponent / 2;
+    (2f64.powi(half), 2f64.powi(-exponent - half))
+}
+
+/// z-scored columns of a conditioning set with its constant columns dropped: a constant z
+/// column carries no information to condition on.
+pub fn zscore_without_constant(z: MatRef<'_, f64>) -> Mat<f64> {
+    let (zs, constant) = zscore(z);
+    let keep: Vec<usize> = (0..z.ncols()).filter(|c| !constant.contains(c)).collect();
+    select_columns(zs.as_ref(), &keep)
 }
 
 /// The columns of `x` listed in `cols`, as a new matrix.
@@ -258,6 +307,33 @@ mod tests {
         let sd = (5.0f64 / 3.0).sqrt();
         assert!((z[(0, 0)] + 1.5 / sd).abs() < 1e-15);
         assert!((0..4).all(|r| z[(r, 1)] == 0.0));
+    }
+
+    /// Squaring deviations overflows above ~1e154 and underflows below ~1e-154: scaled copies
+    /// of a column (huge, tiny, subnormal) give its z-scores, and ordinary data are untouched.
+    #[test]
+    fn zscore_is_scale_safe() {
+        let n = 50;
+        let x = Mat::from_fn(n, 1, |r, _| ((r * 7) % 13) as f64 - 4.5 + 0.01 * r as f64);
+        let (want, _) = zscore(x.as_ref());
+        for scale in [1e200, 1e300, 1e-200, 1e-300, 1e-310, 1e-320, 2f64.powi(600)] {
+            let scaled = Mat::from_fn(n, 1, |r, _| x[(r, 0)] * scale);
+            let (got, constant) = zscore(scaled.as_ref());
+            assert!(constant.is_empty(), "scale {scale}");
+            // 1e-320 keeps only about 10 significant bits.
+            let tol = if scale < 1e-315 { 1e-2 } else if scale < 1e-300 { 1e-11 } else { 1e-13 };
+            for r in 0..n {
+                assert!((got[(r, 0)] - want[(r, 0)]).abs() < tol, "scale {scale}, row {r}: {} vs {}",
+                    got[(r, 0)], want[(r, 0)]);
+            }
+        }
+        // A power of two in the ordinary range: exactly the same bits.
+        let doubled = Mat::from_fn(n, 1, |r, _| x[(r, 0)] * 2f64.powi(300));
+        assert_eq!(zscore(doubled.as_ref()).0, want);
+        // A large offset with a tiny spread: deviations scaled, not the values.
+        let offset = Mat::from_fn(n, 1, |r, _| 1.0 + x[(r, 0)] * 1e-140);
+        let (got, _) = zscore(offset.as_ref());
+        assert!((0..n).all(|r| got[(r, 0)].is_finite()));
     }
 
     #[test]

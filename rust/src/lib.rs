@@ -45,7 +45,7 @@ pub use batch::{check_memory, discover, estimate_sweep_bytes, CiTest, DiscoverOp
 pub use error::{FocusError, Result};
 pub use fisherz::fisher_z_test;
 pub use gp::{GpHyper, GpOptions};
-pub use kci::{kci_test, KciOptions, NullDistribution, TestResult, WidthRule};
+pub use kci::{kci_test, kci_test_cancellable, KciOptions, NullDistribution, TestResult, WidthRule};
 pub use rules::{ConditioningRule, Target};
 pub use threshold::{choose_threshold, ThresholdRule};
 

@@ -3,7 +3,9 @@
 //! draws, drawn one at a time: memory O(weights), never a weights x draws matrix).
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use crate::error::{check_cancel, Result};
 use rand_distr::{Distribution, StandardNormal};
+use std::sync::atomic::AtomicBool;
 
 /// p = P(G >= stat) for G ~ Gamma(shape = mean^2 / var, scale = var / mean), via the regularised
 /// upper incomplete gamma function Q (statrs' continued fraction, no `1 - cdf` cancellation).
@@ -25,13 +27,24 @@ pub fn gamma_pvalue(stat: f64, mean: f64, var: f64) -> f64 {
 
 /// p = share of `samples` draws of `scale * sum_k weights[k] chi^2_1` that are > stat
 /// (strictly greater, as the reference). Seeded: the same (weights, seed) give the same p.
-pub fn spectral_pvalue(weights: &[f64], stat: f64, scale: f64, samples: usize, seed: u64) -> f64 {
+/// `cancel` is polled every [`DRAWS_PER_CANCEL_CHECK`] draws.
+pub fn spectral_pvalue(
+    weights: &[f64],
+    stat: f64,
+    scale: f64,
+    samples: usize,
+    seed: u64,
+    cancel: &AtomicBool,
+) -> Result<f64> {
     if samples == 0 {
-        return 1.0;
+        return Ok(1.0);
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut above = 0usize;
-    for _ in 0..samples {
+    for draw in 0..samples {
+        if draw % DRAWS_PER_CANCEL_CHECK == 0 {
+            check_cancel(cancel)?;
+        }
         let mut acc = 0.0;
         for &w in weights {
             let g: f64 = StandardNormal.sample(&mut rng);
@@ -41,8 +54,16 @@ pub fn spectral_pvalue(weights: &[f64], stat: f64, scale: f64, samples: usize, s
             above += 1;
         }
     }
-    above as f64 / samples as f64
+    Ok(above as f64 / samples as f64)
 }
+
+/// Draws between two cancellation checks of the spectral null (a draw costs one normal
+/// sample per weight, at most n of them: well under a millisecond for 64 draws at n = 2000).
+pub const DRAWS_PER_CANCEL_CHECK: usize = 64;
+
+/// Largest accepted `null_samples`: 10^7 draws at n = 1000 weights already take minutes, and a
+/// larger count cannot sharpen a p-value beyond its Monte-Carlo resolution in useful time.
+pub const MAX_NULL_SAMPLES: usize = 10_000_000;
 
 /// Keeps the values above `rel * max` (the reference's eigenvalue truncation), largest first,
 /// at most `limit` of them before the cut.
@@ -75,14 +96,20 @@ mod tests {
     #[test]
     fn spectral_is_seeded_and_matches_chi_square_tail() {
         let w = [1.0];
-        let a = spectral_pvalue(&w, 3.841458820694124, 1.0, 20000, 7);
-        let b = spectral_pvalue(&w, 3.841458820694124, 1.0, 20000, 7);
+        let go = AtomicBool::new(false);
+        let a = spectral_pvalue(&w, 3.841458820694124, 1.0, 20000, 7, &go).unwrap();
+        let b = spectral_pvalue(&w, 3.841458820694124, 1.0, 20000, 7, &go).unwrap();
         assert_eq!(a, b);
         // P(chi2_1 > 3.8415) = 0.05; Monte Carlo sd ~ 0.0015.
         assert!((a - 0.05).abs() < 0.006, "{a}");
         assert_ne!(
-            spectral_pvalue(&w, 1.0, 1.0, 2000, 1),
-            spectral_pvalue(&w, 1.0, 1.0, 2000, 2)
+            spectral_pvalue(&w, 1.0, 1.0, 2000, 1, &go).unwrap(),
+            spectral_pvalue(&w, 1.0, 1.0, 2000, 2, &go).unwrap()
+        );
+        let stop = AtomicBool::new(true);
+        assert_eq!(
+            spectral_pvalue(&w, 1.0, 1.0, 2000, 2, &stop),
+            Err(crate::error::FocusError::Interrupted)
         );
     }
 

@@ -348,11 +348,12 @@ fn kci_test(
         // One test's independent blocks are rayon tasks on this pool.
         let pool = crate::batch::worker_pool(crate::batch::resolve_workers(n_jobs))?;
         let result = pool.install(|| {
-            crate::kci_test(
+            crate::kci_test_cancellable(
                 x.as_ref(),
                 y.as_ref(),
                 z.as_ref().map(|z| z.as_ref()),
                 &options,
+                &control.cancel,
             )
         })?;
         control.report(1, 1);
@@ -595,6 +596,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TooLargeError", too_large_type(py)?)?;
     m.add("NumericalError", numerical_type(py)?)?;
     m.add("MIN_ROWS", crate::kci::MIN_ROWS)?;
+    m.add("MAX_NULL_SAMPLES", crate::null::MAX_NULL_SAMPLES)?;
+    m.add("MAX_SAMPLES", crate::batch::MAX_SAMPLES)?;
+    m.add("MAX_REPEATS", crate::batch::MAX_REPEATS)?;
+    m.add("MAX_JOBS", crate::batch::MAX_JOBS)?;
     m.add_function(wrap_pyfunction!(kci_test, m)?)?;
     m.add_function(wrap_pyfunction!(fisher_z_test, m)?)?;
     m.add_function(wrap_pyfunction!(choose_threshold, m)?)?;

@@ -256,6 +256,34 @@ def test_ctrl_c_stops_a_real_sweep():
     assert discover_structure(states[:100], actions[:100], next_states[:100], kernel_width="empirical").shape == (4, 3)
 
 
+def _stops_promptly(call, after=0.3, limit=3.0):
+    timer = send_sigint_after(after)
+    start = time.perf_counter()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            call()
+    finally:
+        timer.cancel()
+    elapsed = time.perf_counter() - start
+    assert elapsed < limit, f"took {elapsed:.2f} s to stop"
+
+
+def test_ctrl_c_stops_the_spectral_null_of_a_single_test():
+    # 10**7 draws over a few thousand eigenvalue products: hours without polling inside the loop.
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(400, 1)), rng.normal(size=(400, 1))
+    _stops_promptly(lambda: kci_test(x, y, kernel_width="empirical", null="spectral", null_samples=10**7))
+
+
+def test_ctrl_c_stops_a_gp_fit():
+    # One GP-calibrated test on a wide z: the optimiser runs for tens of seconds on one fit.
+    rng = np.random.default_rng(1)
+    z = rng.normal(size=(600, 120))
+    x = np.sin(z[:, :1]) + 0.1 * rng.normal(size=(600, 1))
+    y = np.cos(z[:, 1:2]) + 0.1 * rng.normal(size=(600, 1))
+    _stops_promptly(lambda: kci_test(x, y, z, kernel_width="gp", n_jobs=1), after=1.0, limit=4.0)
+
+
 def test_spin_hook_reports_progress():
     calls = []
     assert focus_rs._core._spin_for_tests(0.2, lambda d, t: calls.append((d, t))) == 20

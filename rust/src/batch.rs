@@ -97,11 +97,6 @@ pub struct Structure {
     pub samples_used: usize,
 }
 
-/// Bytes of `n_mats` n x n f64 matrices for each of `workers` workers.
-pub fn bytes_for(n: usize, n_mats: usize, workers: usize) -> u64 {
-    (n as u64) * (n as u64) * 8 * n_mats as u64 * workers as u64
-}
-
 /// Live n x n matrices per worker of a KCI test or sweep.
 fn matrices_per_worker(test: &CiTest) -> usize {
     match test {
@@ -124,83 +119,8 @@ pub const MAX_REPEATS: usize = 100_000;
 /// Largest accepted `n_jobs` (worker threads).
 pub const MAX_JOBS: usize = 4096;
 
-/// Used when /proc/meminfo cannot be read.
-pub const FALLBACK_MEMORY_CAP: u64 = 8 << 30;
-
-fn available_memory() -> u64 {
-    std::fs::read_to_string("/proc/meminfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("MemAvailable:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|kb| kb.parse::<u64>().ok())
-                .map(|kb| kb * 1024)
-        })
-        .unwrap_or(FALLBACK_MEMORY_CAP)
-}
-
-/// Errors with TooLarge when `matrices` n x n f64 matrices would not fit in the available
-/// memory (MemAvailable, or [`FALLBACK_MEMORY_CAP`]); the message says how much and suggests
-/// a `max_samples` that fits.
-pub fn check_memory(n: usize, matrices: usize) -> Result<()> {
-    check_memory_with(n, matrices, available_memory())
-}
-
-pub(crate) fn check_memory_with(n: usize, matrices: usize, available: u64) -> Result<()> {
-    let need = bytes_for(n, matrices, 1);
-    // Keep a margin for everything else in the process.
-    let budget = available / 10 * 8;
-    if need <= budget || matrices == 0 {
-        return Ok(());
-    }
-    let fit = ((budget as f64) / (8.0 * matrices as f64)).sqrt().floor() as usize;
-    Err(FocusError::TooLarge(format!(
-        "the test on {n} rows needs about {:.2} GiB ({matrices} matrices of {n} x {n} float64) but only \
-         {:.2} GiB of memory is available; use max_samples={fit} or fewer (with repeats for more data) \
-         or fewer n_jobs",
-        need as f64 / (1u64 << 30) as f64,
-        available as f64 / (1u64 << 30) as f64
-    )))
-}
-
-/// SplitMix64 mixing: independent-looking seeds from (seed, a, b, c).
-pub(crate) fn derive_seed(seed: u64, a: u64, b: u64, c: u64) -> u64 {
-    let mut x = seed;
-    for v in [a, b, c] {
-        x = x
-            .wrapping_add(0x9E37_79B9_7F4A_7C15)
-            .wrapping_add(v.wrapping_mul(0xD1B5_4A32_D192_ED03));
-        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        x ^= x >> 31;
-    }
-    x
-}
-
-/// Worker threads for `n_jobs`: None = all available cores.
-pub fn resolve_workers(n_jobs: Option<usize>) -> usize {
-    n_jobs.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|v| v.get())
-            .unwrap_or(1)
-    })
-}
-
-/// A local rayon pool of `workers` threads (results never depend on the count).
-pub fn worker_pool(workers: usize) -> Result<rayon::ThreadPool> {
-    if workers == 0 {
-        return Err(FocusError::InvalidOption(
-            "n_jobs must be >= 1 (or None for all cores)".into(),
-        ));
-    }
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(workers)
-        .build()
-        .map_err(|e| {
-            FocusError::Numerical(format!("could not start {workers} worker threads: {e}"))
-        })
-}
+pub use crate::resources::{check_memory, resolve_workers, worker_pool};
+use crate::resources::{bytes_for, derive_seed};
 
 /// Runs the sweep. `cancel` is polled between tests (set it from a signal handler: the call
 /// then returns Interrupted); `progress(done, total)` is called after every test from worker
@@ -277,9 +197,22 @@ pub fn discover(
         CiTest::Kci(k) if k.exact_reference && opts.rule == ConditioningRule::Temporal => n_s,
         _ => 0,
     };
-    check_memory(
+    let busy = workers.min(n_x * n_s) as u64;
+    let d_z_max = match opts.rule {
+        ConditioningRule::Temporal => n_x - 1,
+        ConditioningRule::All => n_x + n_s - 2,
+        ConditioningRule::None => 0,
+    };
+    let per_test = match &opts.test {
+        CiTest::Kci(k) => kci::test_bytes(m, d_z_max, k),
+        CiTest::FisherZ => 0,
+    };
+    crate::resources::check_memory_bytes(
         m,
-        matrices_per_worker(&opts.test) * workers.min(n_x * n_s) + cached,
+        per_test
+            .saturating_mul(busy)
+            .saturating_add(bytes_for(m, cached, 1)),
+        &format!("{busy} concurrent tests of {m} rows with up to {d_z_max} conditioning columns"),
     )?;
     let pool = worker_pool(workers)?;
     let total = n_x * n_s * runs;
@@ -290,19 +223,17 @@ pub fn discover(
     let mut repeat_m = Vec::with_capacity(runs);
     for run in 0..runs {
         let run_seed = derive_seed(opts.seed, 0xA11CE, run as u64, 0);
-        let (xr, yr, xraw_for_delta) = if m < n {
+        let (xr, yr) = if m < n {
             let mut rng = ChaCha8Rng::seed_from_u64(run_seed);
             let mut idx = sample(&mut rng, n, m).into_vec();
             idx.sort_unstable();
             (
                 Mat::from_fn(m, n_x, |r, c| x_all[(idx[r], c)]),
                 Mat::from_fn(m, n_s, |r, c| y_all[(idx[r], c)]),
-                (),
             )
         } else {
-            (x_all.clone(), y_all.clone(), ())
+            (x_all.clone(), y_all.clone())
         };
-        let _ = xraw_for_delta;
         let ctx = SweepContext {
             opts,
             run_seed,

@@ -210,6 +210,18 @@ pub fn fit_gp_hyper_cancellable(
     })
 }
 
+/// Peak bytes of one hyperparameter fit on m rows and d_z columns: the squared differences per
+/// dimension and the kernel exponent (packed pairs, d_z + 1 arrays of m (m - 1) / 2), and the
+/// kernel, its factor and inverse (3 m x m).
+pub fn fit_bytes(m: usize, d_z: usize) -> u64 {
+    let (m, d_z) = (m as u64, d_z as u64);
+    let pairs = m.saturating_mul(m.saturating_sub(1)) / 2;
+    (d_z + 1)
+        .saturating_mul(pairs)
+        .saturating_add(3u64.saturating_mul(m).saturating_mul(m))
+        .saturating_mul(8)
+}
+
 /// The (uncentred) ARD kernel matrix on all rows of `z`:
 /// K_ij = signal_variance * exp(-1/2 sum_k ((z_ik - z_jk) / lengthscales[k])^2) (no noise term).
 ///

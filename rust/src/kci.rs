@@ -196,8 +196,12 @@ pub fn kci_test_cancellable(
     if let Some(z) = z {
         kernel::check_finite(z, "z")?;
     }
-    let n_mats = if opts.exact_reference { 9 } else { 6 };
-    crate::batch::check_memory(n, n_mats)?;
+    let d_z = z.map_or(0, |z| z.ncols());
+    crate::resources::check_memory_bytes(
+        n,
+        test_bytes(n, d_z, opts),
+        &format!("one test of {n} rows with {d_z} conditioning columns"),
+    )?;
     let (xs, x_const) = kernel::zscore(x);
     let (ys, y_const) = kernel::zscore(y);
     if x_const.len() == x.ncols() || y_const.len() == y.ncols() {
@@ -209,6 +213,21 @@ pub fn kci_test_cancellable(
             conditional_zscored(xs.as_ref(), ys.as_ref(), zs.as_ref(), opts, cancel)
         }
         _ => unconditional_zscored(xs.as_ref(), ys.as_ref(), opts, cancel),
+    }
+}
+
+/// Peak bytes of one test on n rows with `d_z` conditioning columns: its live n x n matrices
+/// (6, or 9 on the exact-reference path) and, under the GP rule, the hyperparameter fit's
+/// pairwise arrays (see [`gp::fit_bytes`]).
+pub fn test_bytes(n: usize, d_z: usize, opts: &KciOptions) -> u64 {
+    let n_mats = if opts.exact_reference { 9 } else { 6 };
+    let matrices = crate::resources::bytes_for(n, n_mats, 1);
+    match opts.width.resolved() {
+        WidthRule::Gp(g) if d_z > 0 => {
+            let index_column = usize::from(g.index_feature && d_z >= 2);
+            matrices.saturating_add(gp::fit_bytes(n.min(g.max_fit_samples), d_z + index_column))
+        }
+        _ => matrices,
     }
 }
 

@@ -38,11 +38,13 @@ pub mod kci;
 pub mod kernel;
 pub mod linalg;
 pub mod null;
+pub mod resources;
 pub mod rules;
 pub mod threshold;
 
-pub use batch::{check_memory, discover, estimate_sweep_bytes, CiTest, DiscoverOptions, Structure};
+pub use batch::{discover, estimate_sweep_bytes, CiTest, DiscoverOptions, Structure};
 pub use error::{FocusError, Result};
+pub use resources::{check_memory, check_memory_bytes};
 pub use fisherz::fisher_z_test;
 pub use gp::{GpHyper, GpOptions};
 pub use kci::{kci_test, kci_test_cancellable, KciOptions, NullDistribution, TestResult, WidthRule};

@@ -227,10 +227,7 @@ where
         match outcome {
             Ok(Ok(value)) => Ok(value),
             Ok(Err(err)) => Err(to_pyerr(py, err)),
-            Err(payload) => Err(FocusError::new_err(format!(
-                "internal error in the focus-rs core (please report it): {}",
-                panic_message(payload.as_ref())
-            ))),
+            Err(payload) => Err(panic_to_pyerr(py, payload.as_ref())),
         }
     })
 }
@@ -247,11 +244,26 @@ fn guarded_inline<T>(py: Python<'_>, job: impl FnOnce() -> Result<T, CoreError>)
     match catch_unwind(AssertUnwindSafe(job)) {
         Ok(Ok(value)) => Ok(value),
         Ok(Err(err)) => Err(to_pyerr(py, err)),
-        Err(payload) => Err(FocusError::new_err(format!(
-            "internal error in the focus-rs core (please report it): {}",
-            panic_message(payload.as_ref())
-        ))),
+        Err(payload) => Err(panic_to_pyerr(py, payload.as_ref())),
     }
+}
+
+/// A panic caught from the core: an allocation that failed (faer reports it by panicking)
+/// is `TooLargeError`, anything else an internal error.
+fn panic_to_pyerr(py: Python<'_>, payload: &(dyn std::any::Any + Send)) -> PyErr {
+    let message = panic_message(payload);
+    if message.to_ascii_lowercase().contains("alloc") {
+        return to_pyerr(
+            py,
+            CoreError::TooLarge(format!(
+                "a memory allocation failed inside the core ({message}); use a smaller max_samples, \
+                 fewer conditioning columns or fewer n_jobs"
+            )),
+        );
+    }
+    FocusError::new_err(format!(
+        "internal error in the focus-rs core (please report it): {message}"
+    ))
 }
 
 fn invalid_option(py: Python<'_>, message: String) -> PyErr {
@@ -346,7 +358,7 @@ fn kci_test(
     let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
     let result = run_guarded(py, 1, None, move |control| {
         // One test's independent blocks are rayon tasks on this pool.
-        let pool = crate::batch::worker_pool(crate::batch::resolve_workers(n_jobs))?;
+        let pool = crate::resources::worker_pool(crate::resources::resolve_workers(n_jobs))?;
         let result = pool.install(|| {
             crate::kci_test_cancellable(
                 x.as_ref(),

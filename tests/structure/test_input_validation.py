@@ -1,6 +1,10 @@
 """Bad input to kci_test / discover_structure: clear errors naming the array and the problem;
 accepted variants (non-contiguous, float32, int, 1-D, zero action columns) give the same answer."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -120,15 +124,43 @@ def test_too_few_rows(data):
         kci_test([1.0, 2.0], [3.0, 1.0])
 
 
-def test_too_large_says_so_and_suggests_max_samples():
-    # 60000 rows with max_samples above them would need several 60000 x 60000 matrices (~29 GB each).
-    n = 60_000
+def test_too_large_says_so_and_suggests_max_samples(monkeypatch):
+    # The memory figure is injected, so the check does not depend on the host's memory: 64 MiB
+    # holds neither 6 matrices of 2000 x 2000 (183 MiB) nor a 3000-row sweep.
+    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", str(64 << 20))
     rng = np.random.default_rng(0)
-    states = rng.normal(size=(n, 2))
-    with pytest.raises(TooLargeError, match="max_samples"):
-        discover_structure(states, None, states, max_samples=n, **FAST)
+    states = rng.normal(size=(3000, 2))
+    with pytest.raises(TooLargeError, match=r"max_samples=\d+ or fewer.*FOCUS_RS_MEMORY_BYTES|FOCUS_RS_MEMORY_BYTES.*max_samples"):
+        discover_structure(states, None, states, max_samples=3000, **FAST)
     with pytest.raises(TooLargeError, match="memory"):
-        kci_test(states[:, 0], states[:, 1], kernel_width="empirical")
+        kci_test(states[:2000, 0], states[:2000, 1], kernel_width="empirical")
+    # The GP fit's pairwise arrays count too: 400 rows but a 1000-wide z need ~0.6 GiB.
+    z = rng.normal(size=(400, 1000))
+    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", str(400 << 20))
+    with pytest.raises(TooLargeError, match="1000 conditioning columns"):
+        kci_test(states[:400, 0], states[:400, 1], z, kernel_width="gp")
+    assert kci_test(states[:400, 0], states[:400, 1], z, kernel_width="empirical").pvalue > 0
+
+
+def test_an_address_space_limit_gives_too_large_instead_of_an_abort():
+    # Under `ulimit -v` the allocation itself would fail and abort the interpreter (SIGABRT):
+    # the guard reads RLIMIT_AS and refuses first.
+    script = (
+        "import numpy as np, focus_rs\n"
+        "rng = np.random.default_rng(0)\n"
+        "x, y, z = rng.normal(size=(400, 1)), rng.normal(size=(400, 1)), rng.normal(size=(400, 1000))\n"
+        "try:\n"
+        "    focus_rs.kci_test(x, y, z, kernel_width='gp')\n"
+        "except focus_rs.TooLargeError as error:\n"
+        "    print('TooLargeError', error)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "FOCUS_RS_MEMORY_BYTES"}
+    done = subprocess.run(
+        ["bash", "-c", f"ulimit -v 500000 && exec {sys.executable} -c \"$0\"", script],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert "TooLargeError" in done.stdout and "ulimit -v" in done.stdout, done.stdout
 
 
 @pytest.mark.parametrize(

@@ -6,7 +6,14 @@ cd "$(dirname "$0")/.."
 # Two cores: one BLAS/torch thread per process; rayon gets the cores (oversubscription costs 2-10x).
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}" OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
 python3 -m pip install --quiet --upgrade pip maturin
-python3 -m pip install --quiet ".[rl,test]"
+# The tested build adds the `test-hooks` feature (private functions the Python tests call; the
+# published wheel leaves them out); the tests that need them fail instead of skipping here.
+MATURIN_PEP517_ARGS="--features test-hooks" python3 -m pip install --quiet ".[rl,test]"
+export FOCUS_RS_REQUIRE_TEST_HOOKS=1
+cargo fmt --check
+cargo clippy --all-targets -- -D warnings
+cargo clippy --all-targets --features python -- -D warnings
+cargo clippy --all-targets --all-features -- -D warnings
 cargo test --release
 # Run from a folder without the source tree so the installed package (with its compiled core) is tested.
 cd tests && python3 -m pytest -q -p no:cacheprovider --rootdir=.. "$@"

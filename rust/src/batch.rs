@@ -119,8 +119,8 @@ pub const MAX_REPEATS: usize = 100_000;
 /// Largest accepted `n_jobs` (worker threads).
 pub const MAX_JOBS: usize = 4096;
 
-pub use crate::resources::{check_memory, resolve_workers, worker_pool};
 use crate::resources::{bytes_for, derive_seed};
+pub use crate::resources::{check_memory, resolve_workers, worker_pool};
 
 /// Runs the sweep. `cancel` is polled between tests (set it from a signal handler: the call
 /// then returns Interrupted); `progress(done, total)` is called after every test from worker
@@ -653,7 +653,13 @@ fn temporal_row(
                 kci::regressed(&r, &ky, k.exact_reference)
             }
         };
-        row.push(kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j), ctx.cancel)?);
+        row.push(kci::conditional_from_ab(
+            &a,
+            &b,
+            k,
+            ctx.test_seed(i, j),
+            ctx.cancel,
+        )?);
         ctx.tick();
     }
     Ok(row)

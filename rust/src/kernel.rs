@@ -32,9 +32,15 @@ pub fn zscore(x: MatRef<'_, f64>) -> (Mat<f64>, Vec<usize>) {
             continue;
         }
         let (v1, v2) = safe_scale((0..n).map(|r| col[r].abs()).fold(0.0, f64::max));
-        values.iter_mut().enumerate().for_each(|(r, v)| *v = col[r] * v1 * v2);
+        values
+            .iter_mut()
+            .enumerate()
+            .for_each(|(r, v)| *v = col[r] * v1 * v2);
         let mean = values.iter().sum::<f64>() / n as f64;
-        deviations.iter_mut().zip(&values).for_each(|(e, v)| *e = v - mean);
+        deviations
+            .iter_mut()
+            .zip(&values)
+            .for_each(|(e, v)| *e = v - mean);
         let (d1, d2) = safe_scale(deviations.iter().map(|e| e.abs()).fold(0.0, f64::max));
         if (d1, d2) != (1.0, 1.0) {
             deviations.iter_mut().for_each(|e| *e = *e * d1 * d2);
@@ -321,10 +327,20 @@ mod tests {
             let (got, constant) = zscore(scaled.as_ref());
             assert!(constant.is_empty(), "scale {scale}");
             // 1e-320 keeps only about 10 significant bits.
-            let tol = if scale < 1e-315 { 1e-2 } else if scale < 1e-300 { 1e-11 } else { 1e-13 };
+            let tol = if scale < 1e-315 {
+                1e-2
+            } else if scale < 1e-300 {
+                1e-11
+            } else {
+                1e-13
+            };
             for r in 0..n {
-                assert!((got[(r, 0)] - want[(r, 0)]).abs() < tol, "scale {scale}, row {r}: {} vs {}",
-                    got[(r, 0)], want[(r, 0)]);
+                assert!(
+                    (got[(r, 0)] - want[(r, 0)]).abs() < tol,
+                    "scale {scale}, row {r}: {} vs {}",
+                    got[(r, 0)],
+                    want[(r, 0)]
+                );
             }
         }
         // A power of two in the ordinary range: exactly the same bits.

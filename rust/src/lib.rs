@@ -44,10 +44,12 @@ pub mod threshold;
 
 pub use batch::{discover, estimate_sweep_bytes, CiTest, DiscoverOptions, Structure};
 pub use error::{FocusError, Result};
-pub use resources::{check_memory, check_memory_bytes};
 pub use fisherz::fisher_z_test;
 pub use gp::{GpHyper, GpOptions};
-pub use kci::{kci_test, kci_test_cancellable, KciOptions, NullDistribution, TestResult, WidthRule};
+pub use kci::{
+    kci_test, kci_test_cancellable, KciOptions, NullDistribution, TestResult, WidthRule,
+};
+pub use resources::{check_memory, check_memory_bytes};
 pub use rules::{ConditioningRule, Target};
 pub use threshold::{choose_threshold, ThresholdRule};
 

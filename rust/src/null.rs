@@ -1,9 +1,9 @@
 //! Null distributions of the KCI statistics: the Gamma approximation (p from the survival
 //! function, accurate far into the tail) and the spectral null (weighted sum of seeded chi^2_1
 //! draws, drawn one at a time: memory O(weights), never a weights x draws matrix).
+use crate::error::{check_cancel, Result};
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use crate::error::{check_cancel, Result};
 use rand_distr::{Distribution, StandardNormal};
 use std::sync::atomic::AtomicBool;
 

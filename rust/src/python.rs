@@ -540,6 +540,7 @@ fn discover<'py>(
     Ok(out)
 }
 
+#[cfg(feature = "test-hooks")]
 /// Test hook: panics inside the guarded runner, so tests can check a core panic becomes
 /// `FocusError` instead of aborting the interpreter.
 #[pyfunction]
@@ -549,6 +550,7 @@ fn _panic_for_tests(py: Python<'_>) -> PyResult<()> {
     })
 }
 
+#[cfg(feature = "test-hooks")]
 /// Test hook: a job that spins until cancelled (or `seconds` pass), reporting one tick per
 /// 10 ms to `progress`, so tests can check Ctrl-C handling and progress forwarding.
 #[pyfunction]
@@ -571,6 +573,7 @@ fn _spin_for_tests(
     })
 }
 
+#[cfg(feature = "test-hooks")]
 /// Test hook: raises the Python exception of each core error variant.
 #[pyfunction]
 fn _raise_for_tests(py: Python<'_>, variant: &str) -> PyResult<()> {
@@ -585,6 +588,7 @@ fn _raise_for_tests(py: Python<'_>, variant: &str) -> PyResult<()> {
     Err(to_pyerr(py, err))
 }
 
+#[cfg(feature = "test-hooks")]
 /// Sum of all entries (test hook for the array conversion: strides, copies).
 #[pyfunction]
 fn _matrix_checksum(array: PyReadonlyArray2<'_, f64>) -> (usize, usize, f64) {
@@ -618,9 +622,12 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(auto_threshold_rule, m)?)?;
     m.add_function(wrap_pyfunction!(auto_width_rule, m)?)?;
     m.add_function(wrap_pyfunction!(discover, m)?)?;
-    m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
-    m.add_function(wrap_pyfunction!(_spin_for_tests, m)?)?;
-    m.add_function(wrap_pyfunction!(_raise_for_tests, m)?)?;
-    m.add_function(wrap_pyfunction!(_matrix_checksum, m)?)?;
+    #[cfg(feature = "test-hooks")]
+    {
+        m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
+        m.add_function(wrap_pyfunction!(_spin_for_tests, m)?)?;
+        m.add_function(wrap_pyfunction!(_raise_for_tests, m)?)?;
+        m.add_function(wrap_pyfunction!(_matrix_checksum, m)?)?;
+    }
     Ok(())
 }

@@ -44,11 +44,18 @@ pub fn available_memory() -> (u64, String) {
     };
     let meminfo = std::fs::read_to_string("/proc/meminfo").ok();
     consider(
-        meminfo.as_deref().and_then(|s| kib_field(s, "MemAvailable:")),
+        meminfo
+            .as_deref()
+            .and_then(|s| kib_field(s, "MemAvailable:")),
         "MemAvailable",
     );
     let status = std::fs::read_to_string("/proc/self/status").ok();
-    let used = |field: &str| status.as_deref().and_then(|s| kib_field(s, field)).unwrap_or(0);
+    let used = |field: &str| {
+        status
+            .as_deref()
+            .and_then(|s| kib_field(s, field))
+            .unwrap_or(0)
+    };
     consider(
         address_space_limit().map(|l| l.saturating_sub(used("VmSize:"))),
         "the address-space limit (ulimit -v) less the process's size",
@@ -57,8 +64,14 @@ pub fn available_memory() -> (u64, String) {
         data_limit().map(|l| l.saturating_sub(used("VmData:"))),
         "the data-segment limit (ulimit -d) less the process's data",
     );
-    consider(cgroup_headroom(), "the cgroup's memory.max less memory.current");
-    best.unwrap_or((FALLBACK_MEMORY_CAP, "a fixed fallback (no limit readable)".into()))
+    consider(
+        cgroup_headroom(),
+        "the cgroup's memory.max less memory.current",
+    );
+    best.unwrap_or((
+        FALLBACK_MEMORY_CAP,
+        "a fixed fallback (no limit readable)".into(),
+    ))
 }
 
 /// `field:   123 kB` of a /proc file, in bytes.
@@ -78,7 +91,7 @@ fn soft_limit(get: impl FnOnce(&mut libc::rlimit) -> libc::c_int) -> Option<u64>
         rlim_max: 0,
     };
     let rc = get(&mut limit);
-    (rc == 0 && limit.rlim_cur != libc::RLIM_INFINITY).then_some(limit.rlim_cur as u64)
+    (rc == 0 && limit.rlim_cur != libc::RLIM_INFINITY).then_some(limit.rlim_cur)
 }
 
 #[cfg(unix)]
@@ -119,7 +132,11 @@ fn cgroup_headroom() -> Option<u64> {
 /// Errors with TooLarge when `matrices` n x n f64 matrices would not fit in the available
 /// memory; the message says how much and suggests a `max_samples` that fits.
 pub fn check_memory(n: usize, matrices: usize) -> Result<()> {
-    check_memory_bytes(n, bytes_for(n, matrices, 1), &format!("{matrices} matrices of {n} x {n} float64"))
+    check_memory_bytes(
+        n,
+        bytes_for(n, matrices, 1),
+        &format!("{matrices} matrices of {n} x {n} float64"),
+    )
 }
 
 /// Errors with TooLarge when `need` bytes (growing like n^2, for the suggested size) would not
@@ -200,7 +217,10 @@ mod tests {
         assert!(check_memory_with(10_000, need, "m", need * 2, "test").is_ok());
         match check_memory_with(10_000, need, "six matrices", need / 4, "a test figure") {
             Err(FocusError::TooLarge(m)) => {
-                assert!(m.contains("six matrices") && m.contains("a test figure"), "{m}");
+                assert!(
+                    m.contains("six matrices") && m.contains("a test figure"),
+                    "{m}"
+                );
                 // A quarter of the memory (80% of it usable): sqrt(0.2) * 10000 rows.
                 assert!(m.contains("max_samples=4472"), "{m}");
             }

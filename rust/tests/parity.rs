@@ -47,7 +47,10 @@ fn make_case(
     (x, y, z)
 }
 
-fn cases() -> Vec<(u64, usize, usize, usize, usize, bool, f64, f64)> {
+/// One fixture line: (seed, n, d_x, d_y, d_z, dependent, statistic, p-value).
+type ParityCase = (u64, usize, usize, usize, usize, bool, f64, f64);
+
+fn cases() -> Vec<ParityCase> {
     include_str!("data/parity_fixture.txt")
         .lines()
         .filter(|l| !l.starts_with('#') && !l.trim().is_empty())

@@ -229,12 +229,12 @@ def send_sigint_after(seconds):
     return timer
 
 
-def test_ctrl_c_stops_a_long_core_call_promptly():
+def test_ctrl_c_stops_a_long_core_call_promptly(core_hooks):
     timer = send_sigint_after(0.2)
     start = time.perf_counter()
     try:
         with pytest.raises(KeyboardInterrupt):
-            focus_rs._core._spin_for_tests(30.0)
+            core_hooks._spin_for_tests(30.0)
     finally:
         timer.cancel()
     assert time.perf_counter() - start < 2.0
@@ -284,7 +284,7 @@ def test_ctrl_c_stops_a_gp_fit():
     _stops_promptly(lambda: kci_test(x, y, z, kernel_width="gp", n_jobs=1), after=1.0, limit=4.0)
 
 
-def test_spin_hook_reports_progress():
+def test_spin_hook_reports_progress(core_hooks):
     calls = []
-    assert focus_rs._core._spin_for_tests(0.2, lambda d, t: calls.append((d, t))) == 20
+    assert core_hooks._spin_for_tests(0.2, lambda d, t: calls.append((d, t))) == 20
     assert calls[-1] == (20, 20)

@@ -54,14 +54,14 @@ def test_exception_hierarchy():
         ("Interrupted", KeyboardInterrupt),
     ],
 )
-def test_each_core_error_maps_to_one_exception(variant, expected):
+def test_each_core_error_maps_to_one_exception(variant, expected, core_hooks):
     with pytest.raises(expected):
-        focus_rs._core._raise_for_tests(variant)
+        core_hooks._raise_for_tests(variant)
 
 
-def test_a_core_panic_becomes_focus_error():
+def test_a_core_panic_becomes_focus_error(core_hooks):
     with pytest.raises(FocusError, match="internal error"):
-        focus_rs._core._panic_for_tests()
+        core_hooks._panic_for_tests()
 
 
 @pytest.mark.parametrize("array", ["states", "actions", "next_states"])
@@ -234,10 +234,10 @@ def test_non_contiguous_float32_and_int_arrays_are_accepted():
     assert kci_test(ints[:, 0].tolist(), ints[:, 1].tolist(), kernel_width="empirical") == from_float
 
 
-def test_the_binding_reads_any_strides():
+def test_the_binding_reads_any_strides(core_hooks):
     base = np.arange(60, dtype=np.float64).reshape(6, 10)
     for view in (base, base[:, ::2], base[::2, 1:7], base.T, np.asfortranarray(base)):
-        rows, cols, checksum = focus_rs._core._matrix_checksum(view)
+        rows, cols, checksum = core_hooks._matrix_checksum(view)
         expected = float(np.sum(view * (np.arange(view.size).reshape(view.shape) + 1.0)))
         assert (rows, cols) == view.shape and checksum == expected
 

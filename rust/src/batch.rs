@@ -58,7 +58,7 @@ pub struct DiscoverOptions {
     /// Worker threads; None = all available cores; Some(0) is rejected.
     pub n_jobs: Option<usize>,
     /// For i != j, test s'_j - s_j instead of s'_j: the same hypothesis whenever s_j is in Z
-    /// (rules `temporal` and `all`), and an easier regression (spec/kci.md). Only with
+    /// (rules `temporal` and `all`), and an easier regression. Only with
     /// `Target::Next` and a rule other than `none` (else InvalidOption).
     pub subtract_own_state: bool,
 }

@@ -1,4 +1,4 @@
-//! Kernel (conditional) independence tests with the reference semantics of spec/kci.md
+//! Kernel (conditional) independence tests with the reference semantics
 //! (causal-learn 0.1.4.8's `KCI_UInd` / `KCI_CInd`), plus the GP-calibrated conditional test.
 //!
 //! Constant columns (a defined result instead of the reference's NaN):
@@ -19,11 +19,11 @@ use std::sync::atomic::AtomicBool;
 /// Kernel-width rule for the Gaussian kernels.
 #[derive(Debug, Clone)]
 pub enum WidthRule {
-    /// The reference rule (kci.md): fixed widths by sample size and dimension.
+    /// The reference rule: fixed widths by sample size and dimension.
     Empirical,
     /// theta = 1 / (2 md^2), md = median non-zero pairwise distance of the z-scored data
     /// (seeded 1000-row subsample when n > 1000). (causal-learn's unconditional test takes the
-    /// median before z-scoring; this core always uses z-scored data, as kci.md says.)
+    /// median before z-scoring; this core always uses z-scored data.)
     Median,
     /// theta = 1 / width^2 for every kernel; width > 0.
     Manual(f64),
@@ -541,7 +541,7 @@ pub(crate) fn regression_and_a(
             let mut kx = gaussian_kernel(xaug, tx);
             center_in_place(&mut kx);
             if exact {
-                Err(kx)
+                linalg::JitteredFactor::Unfactored(kx)
             } else {
                 linalg::jittered_factor(kx)
             }

@@ -1,4 +1,4 @@
-//! Pre-processing and Gaussian kernels with the reference semantics (spec/kci.md):
+//! Pre-processing and Gaussian kernels with the reference semantics (causal-learn 0.1.4.8):
 //! z-scoring with ddof = 1, k(a, b) = exp(-theta/2 ||a - b||^2), centring H K H, the width
 //! rules and a pivoted-Cholesky low-rank factor.
 use crate::error::{FocusError, Result};

@@ -6,7 +6,7 @@
 //! # Public API (stable; the binding binds exactly this)
 //! Single tests:
 //! - [`kci_test`]`(x, y, z, &KciOptions) -> Result<TestResult>`: unconditional (HSIC, `z = None`)
-//!   or conditional KCI with the reference semantics of `shared/spec/kci.md`.
+//!   or conditional KCI with the reference semantics of causal-learn 0.1.4.8.
 //!   Options: [`KciOptions`] { `width`: [`WidthRule`], `null`: [`NullDistribution`], `epsilon`,
 //!   `seed`, `exact_reference` }.
 //! - [`fisher_z_test`]`(x, y, z) -> Result<TestResult>`: linear partial-correlation test.

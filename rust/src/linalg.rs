@@ -152,16 +152,13 @@ impl RegressionOperator {
 
     /// R K R from the outcome of [`jittered_factor`] (consumed): from C, E = L^-T (L^-1 C) in
     /// place, then eps^2 E E^T; from K (the factorisation failed), the explicit route.
-    pub fn sandwich_from_factor(
-        &self,
-        factored: std::result::Result<Mat<f64>, Mat<f64>>,
-    ) -> Mat<f64> {
+    pub fn sandwich_from_factor(&self, factored: JitteredFactor) -> Mat<f64> {
         match factored {
-            Ok(mut c) => {
+            JitteredFactor::Factor(mut c) => {
                 self.solve_factor_in_place(c.as_mut());
                 lower_gram_in_blocks(c.as_ref(), self.eps * self.eps)
             }
-            Err(k) => self.explicit_sandwich(k),
+            JitteredFactor::Unfactored(k) => self.explicit_sandwich(k),
         }
     }
 
@@ -194,10 +191,20 @@ impl RegressionOperator {
     }
 }
 
+/// What [`jittered_factor`] gives back: the factor, or K itself (unchanged) when it is not
+/// factorable or the caller wants the explicit route; [`RegressionOperator::sandwich_from_factor`]
+/// takes either.
+pub enum JitteredFactor {
+    /// C, lower triangular, with C C^T = K + delta I.
+    Factor(Mat<f64>),
+    /// K as given.
+    Unfactored(Mat<f64>),
+}
+
 /// The lower Cholesky factor C of K + delta I with the upper triangle cleared (K consumed),
 /// delta = 1e-12 tr K: a centred kernel is singular, and the jitter moves R K R by at most
 /// delta, about 1e-12 relative. When the factorisation fails, K comes back unchanged.
-pub fn jittered_factor(mut k: Mat<f64>) -> std::result::Result<Mat<f64>, Mat<f64>> {
+pub fn jittered_factor(mut k: Mat<f64>) -> JitteredFactor {
     let n = k.nrows();
     let diagonal: Vec<f64> = (0..n).map(|t| k[(t, t)]).collect();
     let delta = 1e-12 * diagonal.iter().sum::<f64>().max(f64::MIN_POSITIVE);
@@ -212,12 +219,12 @@ pub fn jittered_factor(mut k: Mat<f64>) -> std::result::Result<Mat<f64>, Mat<f64
                 k[(i, j)] = k[(j, i)];
             }
         }
-        return Err(k);
+        return JitteredFactor::Unfactored(k);
     }
     for j in 1..n {
         k.col_as_slice_mut(j)[..j].iter_mut().for_each(|v| *v = 0.0);
     }
-    Ok(k)
+    JitteredFactor::Factor(k)
 }
 
 /// Width of the row and column blocks that one test's large products are split into (rayon

@@ -1,4 +1,4 @@
-//! Conditioning rules of the FOCUS sweep (spec/focus.md) and the target kind.
+//! Conditioning rules of the FOCUS sweep (the paper's conditioning sets) and the target kind.
 use crate::error::{FocusError, Result};
 
 /// Which variables are conditioned on when testing input i at t against state j at t+1.

@@ -4,7 +4,7 @@ use crate::error::{FocusError, Result};
 /// How p* is chosen from the whole p-value matrix of a sweep.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ThresholdRule {
-    /// The paper's rule, exactly as written (spec/focus.md): sort ascending, p_1 <= ... <= p_n
+    /// The paper's rule, exactly as written: sort ascending, p_1 <= ... <= p_n
     /// (1-based), i* = argmax over i in 1..n-1 of (p_{i+1} / (i + 1) - p_i / i), p* = p_{i*}.
     /// Ties: the FIRST (smallest) maximising i. All p-values equal: the differences
     /// -p/(i(i+1)) grow with i, so i* = n - 1 and every edge is kept. n = 1: p* = p_1

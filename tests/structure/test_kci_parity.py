@@ -31,6 +31,9 @@ UNCONDITIONAL_CASES = [  # (n, d_x, d_y, dependent, seed)
     (1000, 2, 2, False, 5),
 ]
 
+# causal-learn's p is 1 - cdf: about 1e-16 absolute rounding, 0 below that.
+REFERENCE_P_FLOOR = 1e-15
+
 CONDITIONAL_CASES = [  # (n, d_x, d_y, d_z, dependent, seed)
     (150, 1, 1, 1, False, 11),
     (180, 2, 1, 2, True, 12),
@@ -48,7 +51,9 @@ def test_unconditional_matches_causal_learn(n, d_x, d_y, dependent, seed):
     ref_p, ref_stat = KCI_UInd().compute_pvalue(x, y)
     ours = kci_test(x, y, kernel_width="empirical", null="gamma")
     assert ours.statistic == pytest.approx(ref_stat, rel=1e-6)
-    assert abs(ours.pvalue - ref_p) <= 1e-3
+    # Same moments, survival function against 1 - cdf: the reference's p carries ~1e-16 absolute
+    # rounding (and is 0 where it underflows), so a relative tolerance with that absolute floor.
+    assert ours.pvalue == pytest.approx(ref_p, rel=1e-10, abs=REFERENCE_P_FLOOR)
     if dependent:
         assert ours.pvalue < 0.01
 
@@ -59,12 +64,13 @@ def test_conditional_matches_causal_learn(n, d_x, d_y, d_z, dependent, seed):
     ref_p, ref_stat = KCI_CInd().compute_pvalue(x, y, z)
     fast = kci_test(x, y, z, kernel_width="empirical", null="gamma")
     exact = kci_test(x, y, z, kernel_width="empirical", null="gamma", exact_reference=True)
-    # Fast path: Cholesky solve and untruncated trace identities (spec/kci.md step 5).
+    # Fast path: Cholesky solve and untruncated trace identities.
     assert fast.statistic == pytest.approx(ref_stat, rel=1e-6)
-    assert abs(fast.pvalue - ref_p) <= 1e-3
+    # Untruncated moments move p by up to 7.1e-5 absolute, 3.4e-4 relative on these cases.
+    assert fast.pvalue == pytest.approx(ref_p, rel=5e-4, abs=REFERENCE_P_FLOOR)
     # Exact-reference path: the eigen-truncated moments of causal-learn.
     assert exact.statistic == pytest.approx(ref_stat, rel=1e-6)
-    assert abs(exact.pvalue - ref_p) <= 1e-4
+    assert exact.pvalue == pytest.approx(ref_p, rel=1e-10, abs=REFERENCE_P_FLOOR)
 
 
 def test_gamma_pvalue_does_not_underflow_where_the_reference_does():

@@ -9,6 +9,10 @@ import numpy.typing as npt
 
 __version__: str
 MIN_ROWS: int
+MAX_NULL_SAMPLES: int
+MAX_SAMPLES: int
+MAX_REPEATS: int
+MAX_JOBS: int
 
 class FocusError(Exception): ...
 class InvalidInputError(FocusError, ValueError): ...
@@ -65,6 +69,7 @@ def discover(
     repeat_thresholds, samples_per_sweep, sweeps."""
 
 # Test hooks (not API).
+# Present only in a build with the `test-hooks` cargo feature (scripts/test.sh).
 def _panic_for_tests() -> None: ...
 def _spin_for_tests(seconds: float, progress: Callable[[int, int], Any] | None = None) -> int: ...
 def _raise_for_tests(variant: str) -> None: ...

@@ -58,7 +58,7 @@ pub struct DiscoverOptions {
     /// Worker threads; None = all available cores; Some(0) is rejected.
     pub n_jobs: Option<usize>,
     /// For i != j, test s'_j - s_j instead of s'_j: the same hypothesis whenever s_j is in Z
-    /// (rules `temporal` and `all`), and an easier regression (spec/kci.md). Only with
+    /// (rules `temporal` and `all`), and an easier regression. Only with
     /// `Target::Next` and a rule other than `none` (else InvalidOption).
     pub subtract_own_state: bool,
 }
@@ -97,11 +97,6 @@ pub struct Structure {
     pub samples_used: usize,
 }
 
-/// Bytes of `n_mats` n x n f64 matrices for each of `workers` workers.
-pub fn bytes_for(n: usize, n_mats: usize, workers: usize) -> u64 {
-    (n as u64) * (n as u64) * 8 * n_mats as u64 * workers as u64
-}
-
 /// Live n x n matrices per worker of a KCI test or sweep.
 fn matrices_per_worker(test: &CiTest) -> usize {
     match test {
@@ -116,83 +111,16 @@ pub fn estimate_sweep_bytes(n: usize, workers: usize, test: &CiTest) -> u64 {
     bytes_for(n, matrices_per_worker(test), workers)
 }
 
-/// Used when /proc/meminfo cannot be read.
-pub const FALLBACK_MEMORY_CAP: u64 = 8 << 30;
+/// Largest accepted `max_samples`: 2^32 rows per sweep, far past any that fits in memory
+/// (the memory check then names the size that does).
+pub const MAX_SAMPLES: usize = 1 << 32;
+/// Largest accepted `repeats` (subsample votes; more cannot change a majority vote usefully).
+pub const MAX_REPEATS: usize = 100_000;
+/// Largest accepted `n_jobs` (worker threads).
+pub const MAX_JOBS: usize = 4096;
 
-fn available_memory() -> u64 {
-    std::fs::read_to_string("/proc/meminfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("MemAvailable:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|kb| kb.parse::<u64>().ok())
-                .map(|kb| kb * 1024)
-        })
-        .unwrap_or(FALLBACK_MEMORY_CAP)
-}
-
-/// Errors with TooLarge when `matrices` n x n f64 matrices would not fit in the available
-/// memory (MemAvailable, or [`FALLBACK_MEMORY_CAP`]); the message says how much and suggests
-/// a `max_samples` that fits.
-pub fn check_memory(n: usize, matrices: usize) -> Result<()> {
-    check_memory_with(n, matrices, available_memory())
-}
-
-pub(crate) fn check_memory_with(n: usize, matrices: usize, available: u64) -> Result<()> {
-    let need = bytes_for(n, matrices, 1);
-    // Keep a margin for everything else in the process.
-    let budget = available / 10 * 8;
-    if need <= budget || matrices == 0 {
-        return Ok(());
-    }
-    let fit = ((budget as f64) / (8.0 * matrices as f64)).sqrt().floor() as usize;
-    Err(FocusError::TooLarge(format!(
-        "the test on {n} rows needs about {:.2} GiB ({matrices} matrices of {n} x {n} float64) but only \
-         {:.2} GiB of memory is available; use max_samples={fit} or fewer (with repeats for more data) \
-         or fewer n_jobs",
-        need as f64 / (1u64 << 30) as f64,
-        available as f64 / (1u64 << 30) as f64
-    )))
-}
-
-/// SplitMix64 mixing: independent-looking seeds from (seed, a, b, c).
-pub(crate) fn derive_seed(seed: u64, a: u64, b: u64, c: u64) -> u64 {
-    let mut x = seed;
-    for v in [a, b, c] {
-        x = x
-            .wrapping_add(0x9E37_79B9_7F4A_7C15)
-            .wrapping_add(v.wrapping_mul(0xD1B5_4A32_D192_ED03));
-        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        x ^= x >> 31;
-    }
-    x
-}
-
-/// Worker threads for `n_jobs`: None = all available cores.
-pub fn resolve_workers(n_jobs: Option<usize>) -> usize {
-    n_jobs.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|v| v.get())
-            .unwrap_or(1)
-    })
-}
-
-/// A local rayon pool of `workers` threads (results never depend on the count).
-pub fn worker_pool(workers: usize) -> Result<rayon::ThreadPool> {
-    if workers == 0 {
-        return Err(FocusError::InvalidOption(
-            "n_jobs must be >= 1 (or None for all cores)".into(),
-        ));
-    }
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(workers)
-        .build()
-        .map_err(|e| {
-            FocusError::Numerical(format!("could not start {workers} worker threads: {e}"))
-        })
-}
+use crate::resources::{bytes_for, derive_seed};
+pub use crate::resources::{check_memory, resolve_workers, worker_pool};
 
 /// Runs the sweep. `cancel` is polled between tests (set it from a signal handler: the call
 /// then returns Interrupted); `progress(done, total)` is called after every test from worker
@@ -254,6 +182,10 @@ pub fn discover(
         Target::Next => next_states[(r, c)],
         Target::Delta => next_states[(r, c)] - states[(r, c)],
     });
+    if opts.target == Target::Delta {
+        // s'_j - s_j of finite values can still overflow (values beyond about 1e308).
+        kernel::check_finite(y_all.as_ref(), "next_states - states (target 'delta')")?;
+    }
     let workers = resolve_workers(opts.n_jobs);
     let (runs, m) = if n > opts.max_samples {
         (opts.repeats, opts.max_samples)
@@ -265,9 +197,22 @@ pub fn discover(
         CiTest::Kci(k) if k.exact_reference && opts.rule == ConditioningRule::Temporal => n_s,
         _ => 0,
     };
-    check_memory(
+    let busy = workers.min(n_x * n_s) as u64;
+    let d_z_max = match opts.rule {
+        ConditioningRule::Temporal => n_x - 1,
+        ConditioningRule::All => n_x + n_s - 2,
+        ConditioningRule::None => 0,
+    };
+    let per_test = match &opts.test {
+        CiTest::Kci(k) => kci::test_bytes(m, d_z_max, k),
+        CiTest::FisherZ => 0,
+    };
+    crate::resources::check_memory_bytes(
         m,
-        matrices_per_worker(&opts.test) * workers.min(n_x * n_s) + cached,
+        per_test
+            .saturating_mul(busy)
+            .saturating_add(bytes_for(m, cached, 1)),
+        &format!("{busy} concurrent tests of {m} rows with up to {d_z_max} conditioning columns"),
     )?;
     let pool = worker_pool(workers)?;
     let total = n_x * n_s * runs;
@@ -278,19 +223,17 @@ pub fn discover(
     let mut repeat_m = Vec::with_capacity(runs);
     for run in 0..runs {
         let run_seed = derive_seed(opts.seed, 0xA11CE, run as u64, 0);
-        let (xr, yr, xraw_for_delta) = if m < n {
+        let (xr, yr) = if m < n {
             let mut rng = ChaCha8Rng::seed_from_u64(run_seed);
             let mut idx = sample(&mut rng, n, m).into_vec();
             idx.sort_unstable();
             (
                 Mat::from_fn(m, n_x, |r, c| x_all[(idx[r], c)]),
                 Mat::from_fn(m, n_s, |r, c| y_all[(idx[r], c)]),
-                (),
             )
         } else {
-            (x_all.clone(), y_all.clone(), ())
+            (x_all.clone(), y_all.clone())
         };
-        let _ = xraw_for_delta;
         let ctx = SweepContext {
             opts,
             run_seed,
@@ -349,13 +292,23 @@ fn validate(opts: &DiscoverOptions) -> Result<()> {
             opts.max_samples
         )));
     }
-    if opts.repeats == 0 {
-        return Err(FocusError::InvalidOption("repeats must be >= 1".into()));
+    if opts.max_samples > MAX_SAMPLES {
+        return Err(FocusError::InvalidOption(format!(
+            "max_samples must be <= {MAX_SAMPLES}, got {}",
+            opts.max_samples
+        )));
     }
-    if opts.n_jobs == Some(0) {
-        return Err(FocusError::InvalidOption(
-            "n_jobs must be >= 1 (or None for all cores)".into(),
-        ));
+    if opts.repeats == 0 || opts.repeats > MAX_REPEATS {
+        return Err(FocusError::InvalidOption(format!(
+            "repeats must be >= 1 and <= {MAX_REPEATS}, got {}",
+            opts.repeats
+        )));
+    }
+    if opts.n_jobs.is_some_and(|j| j == 0 || j > MAX_JOBS) {
+        return Err(FocusError::InvalidOption(format!(
+            "n_jobs must be >= 1 and <= {MAX_JOBS} (or None for all cores), got {:?}",
+            opts.n_jobs
+        )));
     }
     if opts.subtract_own_state
         && (opts.rule == ConditioningRule::None || opts.target == Target::Delta)
@@ -425,10 +378,15 @@ fn sweep(
     let (n_x, n_s) = (x.ncols(), y.ncols());
     let (xs, x_const) = kernel::zscore(x);
     let (ys, y_const) = kernel::zscore(y);
-    let ds = ctx.opts.subtract_own_state.then(|| {
-        let d = Mat::from_fn(x.nrows(), n_s, |r, c| y[(r, c)] - x[(r, c)]);
-        kernel::zscore(d.as_ref())
-    });
+    let ds = match ctx.opts.subtract_own_state {
+        true => {
+            let d = Mat::from_fn(x.nrows(), n_s, |r, c| y[(r, c)] - x[(r, c)]);
+            // A difference of finite values can still overflow (values beyond about 1e308).
+            kernel::check_finite(d.as_ref(), "next_states - states (subtract_own_state)")?;
+            Some(kernel::zscore(d.as_ref()))
+        }
+        false => None,
+    };
     let prep = Prepared {
         xs,
         x_const,
@@ -508,9 +466,9 @@ fn single_cell(
             let mut o = k.clone();
             o.seed = ctx.test_seed(i, j);
             if z.ncols() == 0 {
-                kci::unconditional_zscored(xi, yj, &o)
+                kci::unconditional_zscored(xi, yj, &o, ctx.cancel)
             } else {
-                kci::conditional_zscored(xi, yj, z.as_ref(), &o)
+                kci::conditional_zscored(xi, yj, z.as_ref(), &o, ctx.cancel)
             }
         }
     }
@@ -613,7 +571,7 @@ fn temporal_row(
             } else {
                 let mut o = k.clone();
                 o.seed = ctx.test_seed(i, j);
-                kci::unconditional_zscored(prep.xs.col(i).as_mat(), yj, &o)?
+                kci::unconditional_zscored(prep.xs.col(i).as_mat(), yj, &o, ctx.cancel)?
             };
             row.push(r);
             ctx.tick();
@@ -628,7 +586,7 @@ fn temporal_row(
         // take a share of a row (7 rows on 2 threads would otherwise leave one idle).
         // Each fit is sequential and deterministic: results do not depend on the schedule.
         let (a, bs) = rayon::join(
-            || kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false),
+            || kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false, ctx.cancel),
             || {
                 (0..n_s)
                     .into_par_iter()
@@ -638,7 +596,8 @@ fn temporal_row(
                         if yc {
                             return Ok(None);
                         }
-                        kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference).map(Some)
+                        kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference, ctx.cancel)
+                            .map(Some)
                     })
                     .collect::<Vec<Result<Option<kci::Regressed>>>>()
             },
@@ -647,7 +606,7 @@ fn temporal_row(
         for (j, b) in bs.into_iter().enumerate() {
             let r = match b? {
                 None => TestResult::INDEPENDENT,
-                Some(b) => kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?,
+                Some(b) => kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j), ctx.cancel)?,
             };
             row.push(r);
             ctx.tick();
@@ -694,7 +653,13 @@ fn temporal_row(
                 kci::regressed(&r, &ky, k.exact_reference)
             }
         };
-        row.push(kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j))?);
+        row.push(kci::conditional_from_ab(
+            &a,
+            &b,
+            k,
+            ctx.test_seed(i, j),
+            ctx.cancel,
+        )?);
         ctx.tick();
     }
     Ok(row)

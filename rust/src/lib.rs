@@ -6,7 +6,7 @@
 //! # Public API (stable; the binding binds exactly this)
 //! Single tests:
 //! - [`kci_test`]`(x, y, z, &KciOptions) -> Result<TestResult>`: unconditional (HSIC, `z = None`)
-//!   or conditional KCI with the reference semantics of `shared/spec/kci.md`.
+//!   or conditional KCI with the reference semantics of causal-learn 0.1.4.8.
 //!   Options: [`KciOptions`] { `width`: [`WidthRule`], `null`: [`NullDistribution`], `epsilon`,
 //!   `seed`, `exact_reference` }.
 //! - [`fisher_z_test`]`(x, y, z) -> Result<TestResult>`: linear partial-correlation test.
@@ -38,14 +38,18 @@ pub mod kci;
 pub mod kernel;
 pub mod linalg;
 pub mod null;
+pub mod resources;
 pub mod rules;
 pub mod threshold;
 
-pub use batch::{check_memory, discover, estimate_sweep_bytes, CiTest, DiscoverOptions, Structure};
+pub use batch::{discover, estimate_sweep_bytes, CiTest, DiscoverOptions, Structure};
 pub use error::{FocusError, Result};
 pub use fisherz::fisher_z_test;
 pub use gp::{GpHyper, GpOptions};
-pub use kci::{kci_test, KciOptions, NullDistribution, TestResult, WidthRule};
+pub use kci::{
+    kci_test, kci_test_cancellable, KciOptions, NullDistribution, TestResult, WidthRule,
+};
+pub use resources::{check_memory, check_memory_bytes};
 pub use rules::{ConditioningRule, Target};
 pub use threshold::{choose_threshold, ThresholdRule};
 

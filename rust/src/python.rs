@@ -227,10 +227,7 @@ where
         match outcome {
             Ok(Ok(value)) => Ok(value),
             Ok(Err(err)) => Err(to_pyerr(py, err)),
-            Err(payload) => Err(FocusError::new_err(format!(
-                "internal error in the focus-rs core (please report it): {}",
-                panic_message(payload.as_ref())
-            ))),
+            Err(payload) => Err(panic_to_pyerr(py, payload.as_ref())),
         }
     })
 }
@@ -247,11 +244,26 @@ fn guarded_inline<T>(py: Python<'_>, job: impl FnOnce() -> Result<T, CoreError>)
     match catch_unwind(AssertUnwindSafe(job)) {
         Ok(Ok(value)) => Ok(value),
         Ok(Err(err)) => Err(to_pyerr(py, err)),
-        Err(payload) => Err(FocusError::new_err(format!(
-            "internal error in the focus-rs core (please report it): {}",
-            panic_message(payload.as_ref())
-        ))),
+        Err(payload) => Err(panic_to_pyerr(py, payload.as_ref())),
     }
+}
+
+/// A panic caught from the core: an allocation that failed (faer reports it by panicking)
+/// is `TooLargeError`, anything else an internal error.
+fn panic_to_pyerr(py: Python<'_>, payload: &(dyn std::any::Any + Send)) -> PyErr {
+    let message = panic_message(payload);
+    if message.to_ascii_lowercase().contains("alloc") {
+        return to_pyerr(
+            py,
+            CoreError::TooLarge(format!(
+                "a memory allocation failed inside the core ({message}); use a smaller max_samples, \
+                 fewer conditioning columns or fewer n_jobs"
+            )),
+        );
+    }
+    FocusError::new_err(format!(
+        "internal error in the focus-rs core (please report it): {message}"
+    ))
 }
 
 fn invalid_option(py: Python<'_>, message: String) -> PyErr {
@@ -346,13 +358,14 @@ fn kci_test(
     let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
     let result = run_guarded(py, 1, None, move |control| {
         // One test's independent blocks are rayon tasks on this pool.
-        let pool = crate::batch::worker_pool(crate::batch::resolve_workers(n_jobs))?;
+        let pool = crate::resources::worker_pool(crate::resources::resolve_workers(n_jobs))?;
         let result = pool.install(|| {
-            crate::kci_test(
+            crate::kci_test_cancellable(
                 x.as_ref(),
                 y.as_ref(),
                 z.as_ref().map(|z| z.as_ref()),
                 &options,
+                &control.cancel,
             )
         })?;
         control.report(1, 1);
@@ -527,6 +540,7 @@ fn discover<'py>(
     Ok(out)
 }
 
+#[cfg(feature = "test-hooks")]
 /// Test hook: panics inside the guarded runner, so tests can check a core panic becomes
 /// `FocusError` instead of aborting the interpreter.
 #[pyfunction]
@@ -536,6 +550,7 @@ fn _panic_for_tests(py: Python<'_>) -> PyResult<()> {
     })
 }
 
+#[cfg(feature = "test-hooks")]
 /// Test hook: a job that spins until cancelled (or `seconds` pass), reporting one tick per
 /// 10 ms to `progress`, so tests can check Ctrl-C handling and progress forwarding.
 #[pyfunction]
@@ -558,6 +573,7 @@ fn _spin_for_tests(
     })
 }
 
+#[cfg(feature = "test-hooks")]
 /// Test hook: raises the Python exception of each core error variant.
 #[pyfunction]
 fn _raise_for_tests(py: Python<'_>, variant: &str) -> PyResult<()> {
@@ -572,6 +588,7 @@ fn _raise_for_tests(py: Python<'_>, variant: &str) -> PyResult<()> {
     Err(to_pyerr(py, err))
 }
 
+#[cfg(feature = "test-hooks")]
 /// Sum of all entries (test hook for the array conversion: strides, copies).
 #[pyfunction]
 fn _matrix_checksum(array: PyReadonlyArray2<'_, f64>) -> (usize, usize, f64) {
@@ -595,15 +612,22 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TooLargeError", too_large_type(py)?)?;
     m.add("NumericalError", numerical_type(py)?)?;
     m.add("MIN_ROWS", crate::kci::MIN_ROWS)?;
+    m.add("MAX_NULL_SAMPLES", crate::null::MAX_NULL_SAMPLES)?;
+    m.add("MAX_SAMPLES", crate::batch::MAX_SAMPLES)?;
+    m.add("MAX_REPEATS", crate::batch::MAX_REPEATS)?;
+    m.add("MAX_JOBS", crate::batch::MAX_JOBS)?;
     m.add_function(wrap_pyfunction!(kci_test, m)?)?;
     m.add_function(wrap_pyfunction!(fisher_z_test, m)?)?;
     m.add_function(wrap_pyfunction!(choose_threshold, m)?)?;
     m.add_function(wrap_pyfunction!(auto_threshold_rule, m)?)?;
     m.add_function(wrap_pyfunction!(auto_width_rule, m)?)?;
     m.add_function(wrap_pyfunction!(discover, m)?)?;
-    m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
-    m.add_function(wrap_pyfunction!(_spin_for_tests, m)?)?;
-    m.add_function(wrap_pyfunction!(_raise_for_tests, m)?)?;
-    m.add_function(wrap_pyfunction!(_matrix_checksum, m)?)?;
+    #[cfg(feature = "test-hooks")]
+    {
+        m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
+        m.add_function(wrap_pyfunction!(_spin_for_tests, m)?)?;
+        m.add_function(wrap_pyfunction!(_raise_for_tests, m)?)?;
+        m.add_function(wrap_pyfunction!(_matrix_checksum, m)?)?;
+    }
     Ok(())
 }

@@ -1,6 +1,10 @@
 """Bad input to kci_test / discover_structure: clear errors naming the array and the problem;
 accepted variants (non-contiguous, float32, int, 1-D, zero action columns) give the same answer."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -50,14 +54,14 @@ def test_exception_hierarchy():
         ("Interrupted", KeyboardInterrupt),
     ],
 )
-def test_each_core_error_maps_to_one_exception(variant, expected):
+def test_each_core_error_maps_to_one_exception(variant, expected, core_hooks):
     with pytest.raises(expected):
-        focus_rs._core._raise_for_tests(variant)
+        core_hooks._raise_for_tests(variant)
 
 
-def test_a_core_panic_becomes_focus_error():
+def test_a_core_panic_becomes_focus_error(core_hooks):
     with pytest.raises(FocusError, match="internal error"):
-        focus_rs._core._panic_for_tests()
+        core_hooks._panic_for_tests()
 
 
 @pytest.mark.parametrize("array", ["states", "actions", "next_states"])
@@ -120,15 +124,43 @@ def test_too_few_rows(data):
         kci_test([1.0, 2.0], [3.0, 1.0])
 
 
-def test_too_large_says_so_and_suggests_max_samples():
-    # 60000 rows with max_samples above them would need several 60000 x 60000 matrices (~29 GB each).
-    n = 60_000
+def test_too_large_says_so_and_suggests_max_samples(monkeypatch):
+    # The memory figure is injected, so the check does not depend on the host's memory: 64 MiB
+    # holds neither 6 matrices of 2000 x 2000 (183 MiB) nor a 3000-row sweep.
+    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", str(64 << 20))
     rng = np.random.default_rng(0)
-    states = rng.normal(size=(n, 2))
-    with pytest.raises(TooLargeError, match="max_samples"):
-        discover_structure(states, None, states, max_samples=n, **FAST)
+    states = rng.normal(size=(3000, 2))
+    with pytest.raises(TooLargeError, match=r"max_samples=\d+ or fewer.*FOCUS_RS_MEMORY_BYTES|FOCUS_RS_MEMORY_BYTES.*max_samples"):
+        discover_structure(states, None, states, max_samples=3000, **FAST)
     with pytest.raises(TooLargeError, match="memory"):
-        kci_test(states[:, 0], states[:, 1], kernel_width="empirical")
+        kci_test(states[:2000, 0], states[:2000, 1], kernel_width="empirical")
+    # The GP fit's pairwise arrays count too: 400 rows but a 1000-wide z need ~0.6 GiB.
+    z = rng.normal(size=(400, 1000))
+    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", str(400 << 20))
+    with pytest.raises(TooLargeError, match="1000 conditioning columns"):
+        kci_test(states[:400, 0], states[:400, 1], z, kernel_width="gp")
+    assert kci_test(states[:400, 0], states[:400, 1], z, kernel_width="empirical").pvalue > 0
+
+
+def test_an_address_space_limit_gives_too_large_instead_of_an_abort():
+    # Under `ulimit -v` the allocation itself would fail and abort the interpreter (SIGABRT):
+    # the guard reads RLIMIT_AS and refuses first.
+    script = (
+        "import numpy as np, focus_rs\n"
+        "rng = np.random.default_rng(0)\n"
+        "x, y, z = rng.normal(size=(400, 1)), rng.normal(size=(400, 1)), rng.normal(size=(400, 1000))\n"
+        "try:\n"
+        "    focus_rs.kci_test(x, y, z, kernel_width='gp')\n"
+        "except focus_rs.TooLargeError as error:\n"
+        "    print('TooLargeError', error)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "FOCUS_RS_MEMORY_BYTES"}
+    done = subprocess.run(
+        ["bash", "-c", f"ulimit -v 500000 && exec {sys.executable} -c \"$0\"", script],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert "TooLargeError" in done.stdout and "ulimit -v" in done.stdout, done.stdout
 
 
 @pytest.mark.parametrize(
@@ -145,6 +177,10 @@ def test_too_large_says_so_and_suggests_max_samples():
         ("max_samples", 0, InvalidOptionError),
         ("max_samples", 100.5, TypeError),
         ("repeats", 0, InvalidOptionError),
+        # Counts past their documented bounds: a named error, not OverflowError at the binding.
+        ("max_samples", 2**70, InvalidOptionError),
+        ("repeats", 2**70, InvalidOptionError),
+        ("n_jobs", 2**70, InvalidOptionError),
         ("seed", -1, InvalidOptionError),
         ("n_jobs", 0, InvalidOptionError),
         ("n_jobs", "2", TypeError),
@@ -164,6 +200,9 @@ def test_invalid_discover_options_are_rejected_by_name(data, option, value, erro
         ("null", "bootstrap", InvalidOptionError),
         ("epsilon", 0.0, InvalidOptionError),
         ("null_samples", 0, InvalidOptionError),
+        ("null_samples", 2**40, InvalidOptionError),
+        ("null_samples", 2**70, InvalidOptionError),
+        ("n_jobs", 2**70, InvalidOptionError),
         ("seed", 2**64, InvalidOptionError),
         ("kernel_width", True, TypeError),
         ("n_jobs", 0, InvalidOptionError),
@@ -195,10 +234,10 @@ def test_non_contiguous_float32_and_int_arrays_are_accepted():
     assert kci_test(ints[:, 0].tolist(), ints[:, 1].tolist(), kernel_width="empirical") == from_float
 
 
-def test_the_binding_reads_any_strides():
+def test_the_binding_reads_any_strides(core_hooks):
     base = np.arange(60, dtype=np.float64).reshape(6, 10)
     for view in (base, base[:, ::2], base[::2, 1:7], base.T, np.asfortranarray(base)):
-        rows, cols, checksum = focus_rs._core._matrix_checksum(view)
+        rows, cols, checksum = core_hooks._matrix_checksum(view)
         expected = float(np.sum(view * (np.arange(view.size).reshape(view.shape) + 1.0)))
         assert (rows, cols) == view.shape and checksum == expected
 

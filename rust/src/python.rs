@@ -585,6 +585,11 @@ fn _matrix_checksum(array: PyReadonlyArray2<'_, f64>) -> (usize, usize, f64) {
     (mat.nrows(), mat.ncols(), weighted)
 }
 
+// large-n route: begin
+#[path = "large_n/binding.rs"]
+mod large_n_binding;
+// large-n route: end
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
@@ -605,5 +610,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(_spin_for_tests, m)?)?;
     m.add_function(wrap_pyfunction!(_raise_for_tests, m)?)?;
     m.add_function(wrap_pyfunction!(_matrix_checksum, m)?)?;
+    // large-n route: begin
+    large_n_binding::register(m)?;
+    // large-n route: end
     Ok(())
 }

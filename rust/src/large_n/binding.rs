@@ -1,0 +1,311 @@
+//! Binding of the large-n route (a child of the binding layer: it reuses its guarded runner).
+//! No numerics here. The sweep is exposed as three steps so that a distributed backend can run
+//! the units on other processes and get the same bits: `large_n_fit` (the pilot fits, an
+//! opaque float64 matrix), `large_n_units` (block moments of (block, input) units) and
+//! `large_n_aggregate`; `large_n_discover` runs the three locally in one call.
+use super::{invalid_option, run_guarded, to_mat};
+use crate::error::FocusError as CoreError;
+use crate::large_n::{self, BlockOptions, ProblemFit, SideFit, SweepData};
+use crate::Target;
+use numpy::ndarray::{Array2, Array3};
+use numpy::{IntoPyArray, PyReadonlyArray2};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use std::sync::atomic::Ordering;
+
+fn parse_target(py: Python<'_>, target: &str) -> PyResult<Target> {
+    match target {
+        "next" => Ok(Target::Next),
+        "delta" => Ok(Target::Delta),
+        other => Err(invalid_option(
+            py,
+            format!("target must be 'next' or 'delta', got {other:?}"),
+        )),
+    }
+}
+
+fn block_options(
+    block_size: usize,
+    pilot_size: usize,
+    seed: u64,
+    gp_max_iter: usize,
+) -> BlockOptions {
+    let mut o = BlockOptions::new(block_size, seed);
+    o.pilot_size = pilot_size;
+    o.gp.max_iter = gp_max_iter;
+    o
+}
+
+/// Fits as rows of a float64 matrix: row i * (1 + n_s) is input i's x fit, the next n_s rows
+/// its target fits; column 0 = 1 when the row holds a fit, then the encoding, NaN padded.
+fn encode_fits(fits: &[ProblemFit], n_s: usize) -> Array2<f64> {
+    let mut rows: Vec<Option<Vec<f64>>> = Vec::new();
+    for f in fits {
+        rows.push(f.x.as_ref().map(SideFit::encode));
+        for j in 0..n_s {
+            rows.push(
+                f.targets
+                    .get(j)
+                    .and_then(|t| t.as_ref())
+                    .map(SideFit::encode),
+            );
+        }
+    }
+    let width = 1 + rows.iter().flatten().map(|r| r.len()).max().unwrap_or(0);
+    let mut out = Array2::from_elem((rows.len(), width), f64::NAN);
+    for (r, row) in rows.iter().enumerate() {
+        out[[r, 0]] = if row.is_some() { 1.0 } else { 0.0 };
+        if let Some(v) = row {
+            for (c, x) in v.iter().enumerate() {
+                out[[r, c + 1]] = *x;
+            }
+        }
+    }
+    out
+}
+
+fn decode_fits(m: &Array2<f64>, n_x: usize, n_s: usize) -> Result<Vec<ProblemFit>, CoreError> {
+    if m.nrows() != n_x * (1 + n_s) {
+        return Err(CoreError::InvalidInput(format!(
+            "fits has {} rows; this data needs {} ({n_x} inputs x (1 + {n_s} targets))",
+            m.nrows(),
+            n_x * (1 + n_s)
+        )));
+    }
+    let row = |r: usize| -> Result<Option<SideFit>, CoreError> {
+        if m[[r, 0]] != 1.0 {
+            return Ok(None);
+        }
+        let v: Vec<f64> = m.row(r).iter().skip(1).copied().collect();
+        SideFit::decode(&v).map(Some)
+    };
+    (0..n_x)
+        .map(|i| {
+            let base = i * (1 + n_s);
+            Ok(ProblemFit {
+                x: row(base)?,
+                targets: (0..n_s)
+                    .map(|j| row(base + 1 + j))
+                    .collect::<Result<Vec<_>, _>>()?,
+            })
+        })
+        .collect()
+}
+
+fn pool(n_jobs: Option<usize>) -> Result<rayon::ThreadPool, CoreError> {
+    crate::batch::worker_pool(crate::batch::resolve_workers(n_jobs))
+}
+
+/// Pilot GP fits of the temporal sweep on the block route; returns (fits, n_blocks).
+#[pyfunction]
+#[pyo3(signature = (states, actions, next_states, target, subtract_own_state, block_size, pilot_size,
+    seed, gp_max_iter=100, n_jobs=None))]
+#[allow(clippy::too_many_arguments)]
+fn large_n_fit<'py>(
+    py: Python<'py>,
+    states: PyReadonlyArray2<'py, f64>,
+    actions: PyReadonlyArray2<'py, f64>,
+    next_states: PyReadonlyArray2<'py, f64>,
+    target: &str,
+    subtract_own_state: bool,
+    block_size: usize,
+    pilot_size: usize,
+    seed: u64,
+    gp_max_iter: usize,
+    n_jobs: Option<usize>,
+) -> PyResult<(Bound<'py, numpy::PyArray2<f64>>, usize)> {
+    let target = parse_target(py, target)?;
+    let opts = block_options(block_size, pilot_size, seed, gp_max_iter);
+    let (s, a, ns) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
+    let (fits, n_blocks, n_s) = run_guarded(py, 1, None, move |_| {
+        let data = SweepData::new(
+            s.as_ref(),
+            a.as_ref(),
+            ns.as_ref(),
+            target,
+            subtract_own_state,
+        )?;
+        let n_blocks = opts.n_blocks(data.xs.nrows())?;
+        let fits = pool(n_jobs)?.install(|| large_n::fit_sweep(&data, n_blocks, &opts))?;
+        Ok((fits, n_blocks, data.n_outputs()))
+    })?;
+    Ok((encode_fits(&fits, n_s).into_pyarray(py), n_blocks))
+}
+
+/// Block moments of the units (rows of `units`: block, input); returns (len(units), n_s, 3).
+#[pyfunction]
+#[pyo3(signature = (states, actions, next_states, target, subtract_own_state, block_size, fits, units,
+    n_jobs=None, progress=None))]
+#[allow(clippy::too_many_arguments)]
+fn large_n_units<'py>(
+    py: Python<'py>,
+    states: PyReadonlyArray2<'py, f64>,
+    actions: PyReadonlyArray2<'py, f64>,
+    next_states: PyReadonlyArray2<'py, f64>,
+    target: &str,
+    subtract_own_state: bool,
+    block_size: usize,
+    fits: PyReadonlyArray2<'py, f64>,
+    units: PyReadonlyArray2<'py, i64>,
+    n_jobs: Option<usize>,
+    progress: Option<Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
+    let target = parse_target(py, target)?;
+    let opts = BlockOptions::new(block_size, 0);
+    let (s, a, ns) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
+    let fits = fits.as_array().to_owned();
+    let units_view = units.as_array();
+    if units_view.ncols() != 2 {
+        return Err(invalid_option(
+            py,
+            format!(
+                "units must have 2 columns (block, input), got {}",
+                units_view.ncols()
+            ),
+        ));
+    }
+    let mut unit_list = Vec::with_capacity(units_view.nrows());
+    for r in 0..units_view.nrows() {
+        let (k, i) = (units_view[[r, 0]], units_view[[r, 1]]);
+        if k < 0 || i < 0 {
+            return Err(invalid_option(
+                py,
+                format!("units row {r} has a negative index"),
+            ));
+        }
+        unit_list.push((k as usize, i as usize));
+    }
+    let total = unit_list.len();
+    let n_s = s.ncols();
+    let flat = run_guarded(py, total, progress.as_ref(), move |control| {
+        let data = SweepData::new(
+            s.as_ref(),
+            a.as_ref(),
+            ns.as_ref(),
+            target,
+            subtract_own_state,
+        )?;
+        let n_blocks = opts.n_blocks(data.xs.nrows())?;
+        let fits = decode_fits(&fits, data.n_inputs(), data.n_outputs())?;
+        let workers = crate::batch::resolve_workers(n_jobs);
+        large_n::check_block_memory(block_size, workers)?;
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        pool(n_jobs)?.install(|| {
+            large_n::moments_for_units(
+                &data,
+                &fits,
+                n_blocks,
+                &unit_list,
+                &|| control.cancel.load(Ordering::Relaxed),
+                &|| {
+                    let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+                    control.report(d, total);
+                },
+            )
+        })
+    })?;
+    let values: Vec<f64> = flat
+        .into_iter()
+        .flat_map(|u| u.into_iter().flatten())
+        .collect();
+    let out = Array3::from_shape_vec((total, n_s, 3), values).map_err(|_| {
+        super::FocusError::new_err("internal error: unit moments have the wrong length")
+    })?;
+    Ok(out.into_pyarray(py))
+}
+
+/// Aggregates block moments (n_blocks, n_x * n_s, 3) into a dict of (n_x, n_s) matrices:
+/// pvalues, statistics, inflation.
+#[pyfunction]
+fn large_n_aggregate<'py>(
+    py: Python<'py>,
+    moments: numpy::PyReadonlyArray3<'py, f64>,
+    n_inputs: usize,
+    n_outputs: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let m = moments.as_array();
+    let (n_blocks, cells, three) = m.dim();
+    if cells != n_inputs * n_outputs || three != 3 {
+        return Err(invalid_option(
+            py,
+            format!(
+                "moments must have shape (n_blocks, {}, 3), got ({n_blocks}, {cells}, {three})",
+                n_inputs * n_outputs
+            ),
+        ));
+    }
+    let per_block: Vec<Vec<Vec<[f64; 3]>>> = (0..n_blocks)
+        .map(|k| {
+            (0..n_inputs)
+                .map(|i| {
+                    (0..n_outputs)
+                        .map(|j| {
+                            let c = i * n_outputs + j;
+                            [m[[k, c, 0]], m[[k, c, 1]], m[[k, c, 2]]]
+                        })
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    let results = super::guarded_inline(py, || {
+        large_n::aggregate_sweep(&per_block, n_inputs, n_outputs)
+    })?;
+    let shape = (n_inputs, n_outputs);
+    let matrix = |f: &dyn Fn(&large_n::BlockResult) -> f64| {
+        Array2::from_shape_vec(shape, results.iter().map(f).collect()).expect("n_x * n_s results")
+    };
+    let out = PyDict::new(py);
+    out.set_item("pvalues", matrix(&|r| r.test.pvalue).into_pyarray(py))?;
+    out.set_item("statistics", matrix(&|r| r.test.statistic).into_pyarray(py))?;
+    out.set_item("inflation", matrix(&|r| r.inflation).into_pyarray(py))?;
+    Ok(out)
+}
+
+/// One block KCI test; returns (pvalue, statistic, inflation, n_blocks).
+#[pyfunction]
+#[pyo3(signature = (x, y, z, block_size, pilot_size, seed, gp_max_iter=100, n_jobs=None))]
+#[allow(clippy::too_many_arguments)]
+fn large_n_kci_test(
+    py: Python<'_>,
+    x: PyReadonlyArray2<'_, f64>,
+    y: PyReadonlyArray2<'_, f64>,
+    z: Option<PyReadonlyArray2<'_, f64>>,
+    block_size: usize,
+    pilot_size: usize,
+    seed: u64,
+    gp_max_iter: usize,
+    n_jobs: Option<usize>,
+) -> PyResult<(f64, f64, f64, usize)> {
+    let opts = block_options(block_size, pilot_size, seed, gp_max_iter);
+    let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
+    let (r, n_blocks) = run_guarded(py, 1, None, move |control| {
+        let out = pool(n_jobs)?.install(|| {
+            large_n::block_kci_test(
+                x.as_ref(),
+                y.as_ref(),
+                z.as_ref().map(|z| z.as_ref()),
+                &opts,
+            )
+        })?;
+        control.report(1, 1);
+        Ok(out)
+    })?;
+    Ok((r.test.pvalue, r.test.statistic, r.inflation, n_blocks))
+}
+
+/// Memory of the block matrices for `workers` workers, in bytes (what is checked).
+#[pyfunction]
+fn large_n_block_bytes(block_size: usize, workers: usize) -> u64 {
+    large_n::block_bytes(block_size, workers)
+}
+
+pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(large_n_fit, m)?)?;
+    m.add_function(wrap_pyfunction!(large_n_units, m)?)?;
+    m.add_function(wrap_pyfunction!(large_n_aggregate, m)?)?;
+    m.add_function(wrap_pyfunction!(large_n_kci_test, m)?)?;
+    m.add_function(wrap_pyfunction!(large_n_block_bytes, m)?)?;
+    m.add("LARGE_N_MIN_BLOCKS", large_n::MIN_BLOCKS)?;
+    Ok(())
+}

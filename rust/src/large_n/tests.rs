@@ -1,0 +1,127 @@
+use super::*;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+
+fn system(n: usize, dependence: f64, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let z = Mat::from_fn(n, 2, |_, _| rng.random::<f64>() * 4.0 - 2.0);
+    let x = Mat::from_fn(n, 1, |r, _| {
+        z[(r, 0)].sin()
+            + 0.5 * {
+                let g: f64 = StandardNormal.sample(&mut rng);
+                g
+            }
+    });
+    let y = Mat::from_fn(n, 1, |r, _| {
+        z[(r, 1)].tanh()
+            + dependence * x[(r, 0)]
+            + 0.5 * {
+                let g: f64 = StandardNormal.sample(&mut rng);
+                g
+            }
+    });
+    (x, y, z)
+}
+
+#[test]
+fn block_test_is_bit_identical_for_any_thread_count() {
+    let (x, y, z) = system(1600, 0.0, 1);
+    let opts = BlockOptions::new(100, 3);
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| block_kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap())
+    };
+    let one = run(1);
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
+    assert_eq!(one.1, 16);
+}
+
+#[test]
+fn block_test_detects_dependence_and_accepts_the_null() {
+    let opts = BlockOptions::new(100, 0);
+    let (x, y, z) = system(2000, 0.3, 2);
+    let (dep, _) = block_kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap();
+    assert!(dep.test.pvalue < 1e-4, "{dep:?}");
+    let (x, y, z) = system(2000, 0.0, 2);
+    let (ind, _) = block_kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap();
+    assert!(ind.test.pvalue > 0.01, "{ind:?}");
+}
+
+#[test]
+fn too_few_blocks_is_an_option_error() {
+    let (x, y, z) = system(300, 0.0, 2);
+    let err = block_kci_test(
+        x.as_ref(),
+        y.as_ref(),
+        Some(z.as_ref()),
+        &BlockOptions::new(100, 0),
+    )
+    .unwrap_err();
+    assert!(
+        matches!(err, FocusError::InvalidOption(ref m) if m.contains("block_size")),
+        "{err}"
+    );
+}
+
+#[test]
+fn fits_round_trip_through_their_encoding() {
+    let fit = SideFit {
+        hyper: GpHyper {
+            lengthscales: vec![0.5, 2.0, 1.5],
+            signal_variance: 1.3,
+            noise_variance: 0.01,
+        },
+        index: Some(IndexMap {
+            coef: vec![0.1, -0.7],
+            mean: 0.2,
+            sd: 1.1,
+        }),
+    };
+    assert_eq!(SideFit::decode(&fit.encode()).unwrap(), fit);
+    let plain = SideFit {
+        index: None,
+        ..fit.clone()
+    };
+    assert_eq!(SideFit::decode(&plain.encode()).unwrap(), plain);
+    assert!(SideFit::decode(&[3.0, 1.0]).is_err());
+    assert!(SideFit::decode(&[f64::NAN; 9]).is_err());
+}
+
+#[test]
+fn inflation_is_one_for_independent_blocks_and_large_for_correlated_ones() {
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let iid: Vec<[f64; 3]> = (0..400)
+        .map(|_| {
+            [
+                10.0 + {
+                    let g: f64 = StandardNormal.sample(&mut rng);
+                    g
+                },
+                10.0,
+                1.0,
+            ]
+        })
+        .collect();
+    assert!(serial_inflation(&iid) < 1.3, "{}", serial_inflation(&iid));
+    let mut v = 0.0f64;
+    let ar: Vec<[f64; 3]> = (0..400)
+        .map(|_| {
+            v = 0.8 * v
+                + 0.6 * {
+                    let g: f64 = StandardNormal.sample(&mut rng);
+                    g
+                };
+            [10.0 + v, 10.0, 1.0]
+        })
+        .collect();
+    // Long-run variance of an AR(1) with coefficient 0.8: (1 + 0.8) / (1 - 0.8) = 9.
+    let f = serial_inflation(&ar);
+    assert!(f > 4.0, "{f}");
+    // A shift of every block (a true dependence) is not serial correlation.
+    let shifted: Vec<[f64; 3]> = iid.iter().map(|m| [m[0] + 5.0, m[1], m[2]]).collect();
+    assert!((serial_inflation(&shifted) - serial_inflation(&iid)).abs() < 1e-9);
+}

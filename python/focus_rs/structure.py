@@ -80,6 +80,8 @@ def kci_test(
     seed: int = 0,
     exact_reference: bool = False,
     n_jobs: int | None = None,
+    large_n: str = "auto",
+    block_size: int | None = None,
 ) -> KCIResult:
     """Kernel (conditional) independence test of x and y given z.
 
@@ -101,6 +103,10 @@ def kci_test(
         n_jobs: threads for the test's independent blocks (the z and x factorisations, column
             blocks of the solves, row blocks of R K R; None or -1: all cores). The blocks are
             fixed, so the result is bit-identical for any n_jobs.
+        large_n: "auto" (above 5000 rows, the block KCI test over every row for kernel_width
+            "auto"/"gp" with the Gamma null; docs/LARGE_N.md), "block" (always) or "subsample"
+            (never: the exact test on all rows, O(n^3)).
+        block_size: rows per block of the block test (None: n / 100 within [100, 500]).
 
     With `kernel_width="empirical", null="gamma"` this reproduces causal-learn 0.1.4.8's
     `KCI_CInd().compute_pvalue(x, y, z)` (`KCI_UInd` when z is None), except that p comes from
@@ -118,6 +124,23 @@ def kci_test(
     if not isinstance(exact_reference, bool):
         raise TypeError(f"exact_reference must be a bool, got {type(exact_reference).__name__}")
     jobs = check.n_jobs(n_jobs)
+    # large-n route: begin
+    from focus_rs import large_n as _large_n
+
+    route = check.choice("large_n", large_n, _large_n.LARGE_N_ROUTES)
+    block_ok = width in ("auto", "gp") and null_name == "gamma" and not exact_reference
+    if route == "block" and not block_ok:
+        raise InvalidOptionError(
+            "large_n='block' needs kernel_width 'auto' or 'gp', null='gamma' and exact_reference=False"
+        )
+    if route == "block" or (route == "auto" and block_ok and n_rows > _large_n.KCI_TEST_EXACT_LIMIT):
+        pvalue, statistic, _, _ = _large_n.block_kci_test(
+            x_matrix, y_matrix, z_matrix, block_size=block_size, seed=seed_value, n_jobs=jobs
+        )
+        return KCIResult(
+            pvalue=pvalue, statistic=statistic, null=null_name, kernel_width=width, n_samples=n_rows
+        )
+    # large-n route: end
     pvalue, statistic = _core.kci_test(
         x_matrix, y_matrix, z_matrix, width, null_name, epsilon_value, draws, seed_value, exact_reference, jobs
     )
@@ -191,6 +214,10 @@ def discover_structure(
     names: Sequence[str] | None = None,
     progress: bool | Callable[[int, int], Any] = False,
     subtract_own_state: bool = False,
+    large_n: str = "auto",
+    block_size: int | None = None,
+    episode_starts: Any = None,
+    backend: str = "local",
 ) -> CausalStructure:
     """Learn the FOCUS causal mask: which time-t inputs (states, actions) cause which t+1 states.
 
@@ -215,6 +242,15 @@ def discover_structure(
         subtract_own_state: for i != j test s'_j - s_j instead of s'_j (the same hypothesis when
             s_j is conditioned on, an easier regression; spec/kci.md). Needs target "next" and
             rule "temporal" or "all".
+        large_n: "auto" (above max_samples rows, the block KCI test over every row for the
+            default KCI/temporal/auto-width sweep with repeats=1; docs/LARGE_N.md), "block"
+            (always; an error where it does not apply) or "subsample" (the seeded subsample vote).
+        block_size: rows per block of the block route (None: n / 100 within [100, 500]).
+        episode_starts: first row of each episode (sorted, starting at 0), when the rows are
+            time steps of episodes laid end to end; checked and recorded. The block route's
+            serial-dependence correction needs rows in time order within episodes.
+        backend: "local" (threads) or "ray" (the block route's units as Ray tasks; the
+            `distributed` extra). Results are bit-identical between backends.
 
     Returns:
         A `CausalStructure` with p-values and mask of shape (n_s + n_a, n_s).
@@ -258,6 +294,21 @@ def discover_structure(
     input_names, target_names = check.variable_names(names, n_states, n_actions)
     report = check.progress(progress)
     check.check_min_rows(min(n_rows, options["max_samples"]), what="discover_structure")
+    # large-n route: begin
+    from focus_rs import large_n as _large_n
+
+    episodes = _large_n.check_episode_starts(episode_starts, n_rows)
+    backend_name = check.choice("backend", backend, _large_n.BACKENDS)
+    route = _large_n.choose_route(
+        large_n=large_n, n_rows=n_rows, max_samples=options["max_samples"], repeats=options["repeats"],
+        test=options["test"], rule=options["rule"], kernel_width=width, block_size=block_size,
+    )
+    if backend_name == "ray" and route != "block":
+        raise InvalidOptionError(
+            "backend='ray' runs the block route only; use large_n='block' (or 'auto' above max_samples)"
+        )
+    options["large_n"] = route
+    # large-n route: end
 
     bar = None
     callback: Callable[[int, int], Any] | None = None
@@ -275,27 +326,38 @@ def discover_structure(
     elif callable(report):
         callback = report
     try:
-        raw = _core.discover(
-            state_matrix,
-            action_matrix,
-            next_matrix,
-            options["test"],
-            options["rule"],
-            options["target"],
-            threshold_rule,
-            threshold_level,
-            width,
-            options["max_samples"],
-            options["repeats"],
-            options["seed"],
-            jobs,
-            callback,
-            subtract_own_state,
-        )
+        # large-n route: begin
+        if route == "block":
+            raw, plan = _large_n.block_discover(
+                state_matrix, action_matrix, next_matrix, target=options["target"],
+                subtract_own_state=subtract_own_state, threshold_rule=threshold_rule, threshold_level=threshold_level,
+                max_samples=options["max_samples"], block_size=block_size, seed=options["seed"], n_jobs=jobs,
+                backend=backend_name, progress=callback,
+            )
+            options.update(block_size=plan.block_size, pilot_size=plan.pilot_size, blocks=plan.n_blocks)
+        else:
+            # large-n route: end
+            raw = _core.discover(
+                state_matrix,
+                action_matrix,
+                next_matrix,
+                options["test"],
+                options["rule"],
+                options["target"],
+                threshold_rule,
+                threshold_level,
+                width,
+                options["max_samples"],
+                options["repeats"],
+                options["seed"],
+                jobs,
+                callback,
+                subtract_own_state,
+            )
     finally:
         if bar is not None:
             bar.close()
-    return CausalStructure(
+    structure = CausalStructure(
         pvalues=raw["pvalues"],
         mask=raw["mask"],
         threshold=raw["threshold"],
@@ -313,6 +375,18 @@ def discover_structure(
         options=options,
         version=_core.__version__,
     )
+    # large-n route: begin
+    # Rows the p-values are worth: n / (serial-dependence inflation) of the least informed test
+    # on the block route; elsewhere the rows each sweep used (no serial correction is made).
+    if "effective_samples" in raw:
+        structure.effective_samples = float(np.min(raw["effective_samples"]))
+        structure.effective_samples_matrix = np.asarray(raw["effective_samples"])
+    else:
+        structure.effective_samples = float(structure.samples_per_sweep)
+        structure.effective_samples_matrix = np.full(structure.shape, float(structure.samples_per_sweep))
+    structure.episode_starts = episodes
+    # large-n route: end
+    return structure
 
 
 def structure_accuracy(mask: Any, true_mask: Any) -> float:

@@ -1,0 +1,96 @@
+"""Time, peak memory and accuracy of the large-n (block) route against the subsample default.
+
+    python benches/bench_large_n.py [--dataset focus_rs/car-random-v0] [--rows 100000] [--n-jobs 2]
+                                    [--routes block subsample] [--backend local]
+
+Runs the 7 x 6 car sweep of `discover_structure` on the dataset's first --rows transitions once
+per route, each in its own process (so peak RSS is that route's), and prints seconds, the ratio
+to the subsample default (max_samples = 2000, repeats = 1: what the project ran before the
+block route), peak RSS, accuracy against the exact car mask, the block layout and the smallest
+effective sample size. The dataset is loaded when stored locally, else generated in memory
+with `make_dataset(env="car", kind="random", size=rows, seed=0)`. Load average is printed:
+other processes share the CPU, so compare ratios from one run only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def load_transitions(dataset: str, rows: int):
+    from focus_rs.data import load_dataset, make_dataset
+
+    try:
+        ds = load_dataset(dataset)
+    except Exception as exc:  # noqa: BLE001 - fall back to generating the same data in memory
+        print(f"# {dataset} not loadable ({type(exc).__name__}); generating car random, seed 0", file=sys.stderr)
+        ds = make_dataset("car", "random", size=rows, seed=0)
+    return ds.observations[:rows], ds.actions[:rows], ds.next_observations[:rows], ds.metadata.get("env_id")
+
+
+def run_one(args: argparse.Namespace, route: str) -> dict:
+    import numpy as np
+
+    import focus_rs
+    from focus_rs.envs import true_mask
+
+    s, a, nxt, env_id = load_transitions(args.dataset, args.rows)
+    start = time.perf_counter()
+    st = focus_rs.discover_structure(s, a, nxt, large_n=route, n_jobs=args.n_jobs, seed=0, backend=args.backend)
+    secs = time.perf_counter() - start
+    truth = true_mask(env_id or "focus_rs/CarDriving-v0", kind="exact")
+    return {
+        "route": route,
+        "rows": int(s.shape[0]),
+        "seconds": secs,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "accuracy": float(np.mean(st.mask == truth)),
+        "edges": int(st.mask.sum()),
+        "blocks": st.options.get("blocks"),
+        "block_size": st.options.get("block_size"),
+        "effective_samples": getattr(st, "effective_samples", None),
+        "samples_per_sweep": st.samples_per_sweep,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", default="focus_rs/car-random-v0")
+    parser.add_argument("--rows", type=int, default=100_000)
+    parser.add_argument("--n-jobs", type=int, default=2)
+    parser.add_argument("--routes", nargs="+", default=["block", "subsample"])
+    parser.add_argument("--backend", default="local")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(run_one(args, args.child)))
+        return
+    print(f"load average before: {open('/proc/loadavg').read().split()[:3]}")
+    results = []
+    for route in args.routes:
+        cmd = [sys.executable, __file__, "--child", route, "--dataset", args.dataset, "--rows", str(args.rows),
+               "--n-jobs", str(args.n_jobs), "--backend", args.backend]
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
+        results.append(json.loads(out))
+    base = next((r["seconds"] for r in results if r["route"] == "subsample"), None)
+    print("| route | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges | blocks x size | min ESS |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for r in results:
+        ratio = f"{r['seconds'] / base:.2f}" if base else "-"
+        layout = f"{r['blocks']} x {r['block_size']}" if r["blocks"] else "-"
+        ess = f"{r['effective_samples']:.0f}" if r["effective_samples"] is not None else "-"
+        print(f"| {r['route']} | {r['samples_per_sweep']} | {r['seconds']:.1f} | {ratio} | {r['peak_rss_mib']:.0f} | "
+              f"{r['accuracy']:.3f} | {r['edges']} | {layout} | {ess} |")
+    print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Distributed backends of the structure step (the optional `distributed` extra)."""

@@ -1,0 +1,212 @@
+"""The large-n route of the structure step: a block KCI test over every row.
+
+`discover_structure` and `kci_test` call this module above `max_samples` rows (see
+docs/LARGE_N.md for the method, its null and its assumptions). The numeric work is in the Rust
+core; this module picks the route, checks its options, lays out the (block, input) units and
+runs them on the local thread pool or on Ray (`backend="ray"`), then aggregates.
+
+Determinism: each unit is computed sequentially and the block sums run in block order, so the
+result depends on the seed only, not on n_jobs or the backend.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from focus_rs import _core
+from focus_rs import _validation as check
+from focus_rs._core import InvalidInputError, InvalidOptionError
+
+LARGE_N_ROUTES = ("auto", "block", "subsample")
+BACKENDS = ("local", "ray")
+MIN_BLOCKS = int(_core.LARGE_N_MIN_BLOCKS)
+# Default block size: cost grows as n * block_size^2, and the serial-correlation estimate wants
+# many blocks; 500 rows keeps the 100,000-row car sweep near a minute on two cores.
+DEFAULT_MAX_BLOCK_SIZE = 500
+# Blocks the default size aims for (fewer rows per block below 50,000 rows).
+DEFAULT_TARGET_BLOCKS = 100
+MIN_BLOCK_SIZE = 100
+# kci_test takes the block route above this many rows (the exact test costs 36 s at 5000).
+KCI_TEST_EXACT_LIMIT = 5000
+
+
+def default_block_size(n_rows: int, max_samples: int) -> int:
+    """Rows per block when none is given: n / 100 clipped to [100, min(500, max_samples)]."""
+    upper = min(DEFAULT_MAX_BLOCK_SIZE, max_samples)
+    return int(max(min(MIN_BLOCK_SIZE, upper), min(upper, n_rows // DEFAULT_TARGET_BLOCKS)))
+
+
+def default_pilot_size(n_rows: int, block_size: int) -> int:
+    """Pilot rows of the GP fits: the block size, at least 400 (the GP fit's own subsample)."""
+    return int(min(n_rows, max(block_size, 400)))
+
+
+def check_episode_starts(episode_starts: Any, n_rows: int) -> np.ndarray | None:
+    """`episode_starts` as sorted unique int64 row indices starting at 0, or None.
+
+    Errors name `episode_starts` and say what is wrong (type, order, range).
+    """
+    if episode_starts is None:
+        return None
+    values = np.asarray(episode_starts)
+    if values.ndim != 1:
+        raise InvalidInputError(f"episode_starts must be a 1-D array of row indices, got shape {values.shape}")
+    if values.size == 0:
+        raise InvalidInputError("episode_starts must not be empty (the first episode starts at row 0)")
+    if values.dtype.kind not in "iu":
+        if values.dtype.kind == "f" and np.all(np.isfinite(values)) and np.all(values == np.round(values)):
+            values = values.astype(np.int64)
+        else:
+            raise TypeError(f"episode_starts must hold integer row indices, got dtype {values.dtype}")
+    values = values.astype(np.int64)
+    if values[0] != 0:
+        raise InvalidInputError(f"episode_starts must start with row 0, got {int(values[0])}")
+    if np.any(np.diff(values) <= 0):
+        bad = int(np.argmax(np.diff(values) <= 0)) + 1
+        raise InvalidInputError(
+            f"episode_starts must be strictly increasing; entry {bad} ({int(values[bad])}) is not "
+            f"after entry {bad - 1} ({int(values[bad - 1])})"
+        )
+    if values[-1] >= n_rows:
+        raise InvalidInputError(
+            f"episode_starts holds row {int(values[-1])} but the data have {n_rows} rows (indices 0..{n_rows - 1})"
+        )
+    return values
+
+
+@dataclass(frozen=True)
+class BlockPlan:
+    """The block layout of one run (what the route used)."""
+
+    block_size: int
+    pilot_size: int
+    n_blocks: int
+    backend: str
+
+
+def choose_route(
+    *,
+    large_n: str,
+    n_rows: int,
+    max_samples: int,
+    repeats: int,
+    test: str,
+    rule: str,
+    kernel_width: Any,
+    block_size: int | None,
+) -> str:
+    """"block" or "subsample" (which also covers n <= max_samples: one sweep on all rows).
+
+    "auto" takes the block route above max_samples for the default calibrated test (KCI, rule
+    "temporal", kernel_width "auto" or "gp") unless `repeats` > 1 asks for the subsample vote.
+    "block" raises `InvalidOptionError` naming `large_n` when the route does not apply.
+    """
+    route = check.choice("large_n", large_n, LARGE_N_ROUTES)
+    if route == "subsample":
+        return route
+    supported = test == "kci" and rule == "temporal" and kernel_width in ("auto", "gp")
+    size = block_size if block_size is not None else default_block_size(n_rows, max_samples)
+    enough_rows = n_rows // size >= MIN_BLOCKS
+    if route == "block":
+        if not supported:
+            raise InvalidOptionError(
+                "large_n='block' needs test='kci', rule='temporal' and kernel_width 'auto' or 'gp' "
+                f"(got test={test!r}, rule={rule!r}, kernel_width={kernel_width!r})"
+            )
+        if not enough_rows:
+            raise InvalidOptionError(
+                f"large_n='block' needs at least {MIN_BLOCKS} blocks: {n_rows} rows with block_size={size} "
+                f"give {n_rows // size}; use a smaller block_size or large_n='subsample'"
+            )
+        return route
+    if n_rows > max_samples and supported and enough_rows and repeats == 1:
+        return "block"
+    return "subsample"
+
+
+def block_discover(
+    state_matrix: np.ndarray,
+    action_matrix: np.ndarray,
+    next_matrix: np.ndarray,
+    *,
+    target: str,
+    subtract_own_state: bool,
+    threshold_rule: str,
+    threshold_level: float | None,
+    max_samples: int,
+    block_size: int | None,
+    seed: int,
+    n_jobs: int | None,
+    backend: str = "local",
+    progress: Callable[[int, int], Any] | None = None,
+) -> tuple[dict[str, Any], BlockPlan]:
+    """The block sweep; returns the raw result (as `_core.discover`'s, plus `inflation` and
+    `effective_samples` matrices) and the plan. Arrays are validated float64 matrices."""
+    n_rows = state_matrix.shape[0]
+    size = check.integer("block_size", block_size, minimum=20) if block_size is not None else (
+        default_block_size(n_rows, max_samples)
+    )
+    backend_name = check.choice("backend", backend, BACKENDS)
+    pilot = default_pilot_size(n_rows, size)
+    fits, n_blocks = _core.large_n_fit(
+        state_matrix, action_matrix, next_matrix, target, subtract_own_state, size, pilot, seed, n_jobs=n_jobs
+    )
+    n_inputs, n_outputs = state_matrix.shape[1] + action_matrix.shape[1], state_matrix.shape[1]
+    # Units in block-major order: (block k, input i) at row k * n_inputs + i.
+    units = np.stack(np.meshgrid(np.arange(n_blocks), np.arange(n_inputs), indexing="ij"), axis=-1).reshape(-1, 2)
+    units = units.astype(np.int64)
+    arrays = (state_matrix, action_matrix, next_matrix)
+    if backend_name == "ray":
+        from focus_rs.distributed.ray_backend import run_units
+
+        moments = run_units(arrays, target, subtract_own_state, size, fits, units)
+    else:
+        moments = _core.large_n_units(
+            *arrays, target, subtract_own_state, size, fits, units, n_jobs=n_jobs, progress=progress
+        )
+    moments = np.ascontiguousarray(moments.reshape(n_blocks, n_inputs * n_outputs, 3))
+    agg = _core.large_n_aggregate(moments, n_inputs, n_outputs)
+    pvalues = agg["pvalues"]
+    thr = float(_core.choose_threshold(np.ascontiguousarray(pvalues.ravel()), threshold_rule, threshold_level))
+    mask = pvalues <= thr
+    raw = {
+        "pvalues": pvalues,
+        "statistics": agg["statistics"],
+        "edge_frequency": mask.astype(np.float64),
+        "mask": mask,
+        "threshold": thr,
+        "repeat_pvalues": pvalues[None].copy(),
+        "repeat_thresholds": [thr],
+        "samples_per_sweep": n_rows,
+        "sweeps": 1,
+        "inflation": agg["inflation"],
+        "effective_samples": n_rows / agg["inflation"],
+    }
+    return raw, BlockPlan(block_size=size, pilot_size=pilot, n_blocks=int(n_blocks), backend=backend_name)
+
+
+def block_kci_test(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray | None, *, block_size: int | None, seed: int, n_jobs: int | None
+) -> tuple[float, float, float, int]:
+    """(pvalue, statistic, inflation, n_blocks) of the block test of x and y given z."""
+    n_rows = x.shape[0]
+    size = check.integer("block_size", block_size, minimum=20) if block_size is not None else (
+        default_block_size(n_rows, KCI_TEST_EXACT_LIMIT)
+    )
+    pilot = default_pilot_size(n_rows, size)
+    p, stat, inflation, n_blocks = _core.large_n_kci_test(x, y, z, size, pilot, seed, n_jobs=n_jobs)
+    return float(p), float(stat), float(inflation), int(n_blocks)
+
+
+def block_memory_bytes(block_size: int, workers: int) -> int:
+    """Bytes of the block matrices the route holds with `workers` threads (what it checks)."""
+    return int(_core.large_n_block_bytes(block_size, workers))
+
+
+def units_summary(plan: BlockPlan, n_inputs: int) -> Sequence[int]:
+    """(blocks, inputs, units) of a plan, for reports."""
+    return (plan.n_blocks, n_inputs, plan.n_blocks * n_inputs)

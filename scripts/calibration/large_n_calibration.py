@@ -1,0 +1,127 @@
+"""Calibration and power of the large-n (block) KCI route, with iid and serially dependent rows.
+
+    python scripts/calibration/large_n_calibration.py null  [--n 20000] [--dz 1 3 6 12] [--repeats 200]
+    python scripts/calibration/large_n_calibration.py ar    [--n 2000 20000] [--phi 0.9 0.99] [--episode 100 1000]
+    python scripts/calibration/large_n_calibration.py power [--dependence 0.05] [--repeats 50]
+
+null:  rejection rate at alpha of `kci_test(..., large_n="block")` on the iid nonlinear nulls of
+       benches/synthetic.ci_triple (x and y nonlinear in a correlated z).
+ar:    the same null laid out in time: within each episode z, and the noises of x and y, follow
+       AR(1) processes with coefficient phi (rows are consecutive time steps); n <= 5000 runs the
+       exact test on all rows (what discover_structure does at n <= max_samples), larger n the
+       block route.
+power: y += dependence * sin(2 x): the exact test at n = 2000 against the block route at --n.
+Every rate is printed with its Clopper-Pearson 95% interval (scipy.stats.binomtest).
+Seeds: problem r of a cell uses Generator(PCG64([seed, tag, n, dz, r])).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+from scipy.stats import binomtest  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "benches"))
+import synthetic  # noqa: E402
+
+import focus_rs  # noqa: E402
+
+
+def interval(k: int, r: int) -> str:
+    ci = binomtest(k, r).proportion_ci(0.95, method="exact")
+    return f"{k / r:.3f} [{ci.low:.3f}, {ci.high:.3f}]"
+
+
+def ar_noise(rng: np.random.Generator, n: int, d: int, phi: float, episode: int) -> np.ndarray:
+    """(n, d) stationary AR(1) columns with unit variance, restarted at every episode start."""
+    e = rng.standard_normal((n, d))
+    out = np.empty((n, d))
+    scale = np.sqrt(1.0 - phi * phi)
+    for t in range(n):
+        if t % episode == 0:
+            out[t] = e[t]
+        else:
+            out[t] = phi * out[t - 1] + scale * e[t]
+    return out
+
+
+def ar_triple(rng: np.random.Generator, n: int, d_z: int, phi: float, episode: int, dependence: float = 0.0):
+    """The nonlinear null of ci_triple with AR(1)-in-time z and AR(1)-in-time noises."""
+    base = ar_noise(rng, n, d_z, phi, episode)
+    mix = np.full((d_z, d_z), 0.5) + 0.5 * np.eye(d_z)
+    z = base @ np.linalg.cholesky(mix).T
+    w_x = rng.normal(size=d_z) / np.sqrt(d_z)
+    w_y = rng.normal(size=d_z) / np.sqrt(d_z)
+    noise = ar_noise(rng, n, 2, phi, episode)
+    x = np.sin(1.5 * z @ w_x) + 0.5 * np.tanh(z[:, -1]) + 0.3 * noise[:, 0]
+    y = np.cos(1.2 * z @ w_y) + 0.3 * z[:, 0] ** 2 + 0.3 * noise[:, 1] + dependence * np.sin(2.0 * x)
+    return x[:, None], y[:, None], z
+
+
+def pvalue(x, y, z, n: int, seed: int) -> float:
+    route = "block" if n > 5000 else "subsample"
+    return float(focus_rs.kci_test(x, y, z, seed=seed, large_n=route).pvalue)
+
+
+def run_cell(label: str, make, n: int, repeats: int, alpha: float) -> None:
+    start = time.perf_counter()
+    rejections = 0
+    for r in range(repeats):
+        x, y, z = make(r)
+        rejections += pvalue(x, y, z, n, seed=r) <= alpha
+    secs = time.perf_counter() - start
+    print(f"| {label} | {n} | {repeats} | {interval(rejections, repeats)} | {secs / repeats:.2f} |", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("mode", choices=["null", "ar", "power"])
+    parser.add_argument("--n", type=int, nargs="+", default=None)
+    parser.add_argument("--dz", type=int, nargs="+", default=None)
+    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--phi", type=float, nargs="+", default=[0.9, 0.99])
+    parser.add_argument("--episode", type=int, nargs="+", default=[100, 1000])
+    parser.add_argument("--dependence", type=float, nargs="+", default=[0.05])
+    parser.add_argument("--alpha", type=float, default=0.05)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
+    print("| cell | n | repeats | rejection rate [95% CI] | s/test |\n| --- | --- | --- | --- | --- |")
+    if args.mode == "null":
+        for n in args.n or [20000]:
+            for dz in args.dz or [1, 3, 6, 12]:
+                def make(r, n=n, dz=dz):
+                    rng = np.random.Generator(np.random.PCG64([args.seed, 1, n, dz, r]))
+                    return synthetic.ci_triple(rng, n, dz)
+
+                run_cell(f"iid null, dz={dz}", make, n, args.repeats, args.alpha)
+    elif args.mode == "ar":
+        for n in args.n or [2000, 20000]:
+            for phi in args.phi:
+                for episode in args.episode:
+                    dz = (args.dz or [3])[0]
+
+                    def make(r, n=n, phi=phi, episode=episode, dz=dz):
+                        rng = np.random.Generator(np.random.PCG64([args.seed, 2, n, dz, r, int(phi * 1000), episode]))
+                        return ar_triple(rng, n, dz, phi, episode)
+
+                    run_cell(f"AR(1) null, phi={phi}, episode={episode}, dz={dz}", make, n, args.repeats, args.alpha)
+    else:
+        dz = (args.dz or [3])[0]
+        for dep in args.dependence:
+            for n in args.n or [2000, 20000]:
+                def make(r, n=n, dep=dep):
+                    rng = np.random.Generator(np.random.PCG64([args.seed, 3, n, dz, r]))
+                    return synthetic.ci_triple(rng, n, dz, dependence=dep)
+
+                run_cell(f"power, dependence={dep}, dz={dz}", make, n, args.repeats, args.alpha)
+
+
+if __name__ == "__main__":
+    main()

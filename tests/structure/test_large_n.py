@@ -1,0 +1,133 @@
+"""The large-n (block KCI) route: route choice, determinism across threads, calibration smoke
+test, power floor, episode_starts validation."""
+
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+import focus_rs
+from focus_rs import discover_structure, kci_test
+from focus_rs import large_n
+from focus_rs._core import InvalidInputError, InvalidOptionError
+
+# Rows = inputs (s0, s1, a0), columns = s0', s1'.
+TRUE_MASK = np.array([[True, False], [True, True], [True, False]])
+
+
+def small_system(n, seed):
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(-1.5, 1.5, size=(n, 2))
+    a = rng.uniform(-1, 1, size=(n, 1))
+    nxt = np.column_stack(
+        [
+            0.8 * s[:, 0] + np.sin(1.5 * s[:, 1]) + 0.8 * a[:, 0] + 0.2 * rng.standard_normal(n),
+            0.9 * s[:, 1] + 0.2 * rng.standard_normal(n),
+        ]
+    )
+    return s, a, nxt
+
+
+def test_block_route_is_chosen_above_max_samples_and_recovers_the_graph():
+    s, a, nxt = small_system(3000, 0)
+    st = discover_structure(s, a, nxt, max_samples=500, block_size=150, seed=1)
+    assert st.options["large_n"] == "block"
+    assert st.options["blocks"] == 20
+    assert st.samples_per_sweep == 3000  # every row is used
+    assert np.array_equal(st.mask, TRUE_MASK), st.pvalues
+    assert 0 < st.effective_samples <= 3000
+    # At or below max_samples the exact sweep runs; repeats > 1 keeps the subsample vote.
+    assert discover_structure(s[:400], a[:400], nxt[:400], max_samples=500).options["large_n"] == "subsample"
+    vote = discover_structure(s, a, nxt, max_samples=500, repeats=3, seed=1)
+    assert vote.options["large_n"] == "subsample" and vote.sweeps == 3
+
+
+def test_block_route_is_bit_identical_for_one_and_two_threads():
+    s, a, nxt = small_system(2400, 3)
+    one = discover_structure(s, a, nxt, large_n="block", block_size=150, seed=5, n_jobs=1)
+    two = discover_structure(s, a, nxt, large_n="block", block_size=150, seed=5, n_jobs=2)
+    assert np.array_equal(one.pvalues, two.pvalues)
+    assert np.array_equal(one.statistics, two.statistics)
+    other_seed = discover_structure(s, a, nxt, large_n="block", block_size=150, seed=6, n_jobs=1)
+    assert not np.array_equal(one.pvalues, other_seed.pvalues)  # the seed picks the pilot
+
+
+def test_block_option_errors_name_the_option():
+    s, a, nxt = small_system(600, 0)
+    with pytest.raises(InvalidOptionError, match="large_n"):
+        discover_structure(s, a, nxt, large_n="fast")
+    with pytest.raises(InvalidOptionError, match="block_size"):
+        discover_structure(s, a, nxt, large_n="block", block_size=200)  # 3 blocks < 8
+    with pytest.raises(InvalidOptionError, match="large_n='block' needs test='kci'"):
+        discover_structure(s, a, nxt, large_n="block", test="fisherz")
+    with pytest.raises(InvalidOptionError, match="backend"):
+        discover_structure(s, a, nxt, backend="spark")
+
+
+@pytest.mark.parametrize(
+    "starts, error, match",
+    [
+        ([[0, 10]], InvalidInputError, "episode_starts must be a 1-D"),
+        ([], InvalidInputError, "episode_starts must not be empty"),
+        ([5, 10], InvalidInputError, "episode_starts must start with row 0"),
+        ([0, 10, 10], InvalidInputError, "episode_starts must be strictly increasing"),
+        ([0, 700], InvalidInputError, "episode_starts holds row 700"),
+        (["a"], TypeError, "episode_starts must hold integer"),
+        ([0, 1.5], TypeError, "episode_starts must hold integer"),
+    ],
+)
+def test_episode_starts_errors_name_the_argument(starts, error, match):
+    s, a, nxt = small_system(600, 0)
+    with pytest.raises(error, match=match):
+        discover_structure(s, a, nxt, episode_starts=starts)
+
+
+def test_episode_starts_are_recorded():
+    s, a, nxt = small_system(600, 0)
+    st = discover_structure(s, a, nxt, episode_starts=np.arange(0, 600, 100))
+    assert st.episode_starts.tolist() == [0, 100, 200, 300, 400, 500]
+    assert st.effective_samples == 600
+
+
+def null_problem(n, seed, dependence=0.0):
+    rng = np.random.default_rng([7, seed])
+    z = rng.standard_normal((n, 2))
+    x = np.sin(1.5 * z[:, 0]) + 0.3 * rng.standard_normal(n)
+    y = np.cos(1.2 * z[:, 1]) + 0.3 * z[:, 0] ** 2 + 0.3 * rng.standard_normal(n) + dependence * np.sin(2 * x)
+    return x, y, z
+
+
+def test_block_test_calibration_smoke():
+    """100 seeded nulls, 1600 rows in 16 blocks of 100: rejections at alpha 0.05 stay within
+    the binomial 99.5% bound (a miscalibrated sum of block statistics rejects far more)."""
+    repeats, alpha = 100, 0.05
+    rejections = sum(
+        kci_test(*null_problem(1600, r), large_n="block", block_size=100, seed=r).pvalue <= alpha
+        for r in range(repeats)
+    )
+    assert rejections <= binom.ppf(0.995, repeats, alpha), rejections
+
+
+def test_block_test_power_floor():
+    """A dependence the exact test on 400 rows mostly misses is found by the blocks of 4000 rows."""
+    hits_block = sum(
+        kci_test(*null_problem(4000, 100 + r, 0.15), large_n="block", block_size=200, seed=r).pvalue <= 0.05
+        for r in range(10)
+    )
+    hits_exact = sum(kci_test(*null_problem(400, 100 + r, 0.15), seed=r).pvalue <= 0.05 for r in range(10))
+    assert hits_block >= 9, hits_block
+    assert hits_exact <= 6, hits_exact
+
+
+def test_kci_test_takes_the_block_route_above_its_limit():
+    x, y, z = null_problem(large_n.KCI_TEST_EXACT_LIMIT + 1000, 1)
+    auto = kci_test(x, y, z, seed=0)
+    block = kci_test(x, y, z, seed=0, large_n="block")
+    assert auto == block
+    with pytest.raises(InvalidOptionError, match="large_n='block' needs kernel_width"):
+        kci_test(x[:500], y[:500], z[:500], large_n="block", kernel_width="empirical")
+
+
+def test_block_memory_is_stated_per_worker():
+    assert large_n.block_memory_bytes(500, 2) == 2 * large_n.block_memory_bytes(500, 1)
+    assert large_n.block_memory_bytes(500, 1) == 6 * 501 * 501 * 8
+    assert focus_rs.discover_structure is discover_structure

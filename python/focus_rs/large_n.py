@@ -11,7 +11,7 @@ result depends on the seed only, not on n_jobs or the backend.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,6 +32,12 @@ DEFAULT_TARGET_BLOCKS = 100
 MIN_BLOCK_SIZE = 100
 # kci_test takes the block route above this many rows (the exact test costs 36 s at 5000).
 KCI_TEST_EXACT_LIMIT = 5000
+# Whether large_n="auto" takes the block route above max_samples (kci_test: above
+# KCI_TEST_EXACT_LIMIT). Off: on the iid nonlinear null with |z| = 3 at n = 20,000 (100 blocks of
+# 200 rows) the block test rejected 8 of 25 at alpha 0.05 (|z| = 1: 1 of 25). Each block's
+# regression on z leaves a small bias in its statistic and the sum over B blocks amplifies it by
+# sqrt(B) (docs/LARGE_N.md); until that is fixed the block route is opt-in (large_n="block").
+AUTO_BLOCK_ROUTE = False
 
 
 def default_block_size(n_rows: int, max_samples: int) -> int:
@@ -101,8 +107,9 @@ def choose_route(
 ) -> str:
     """"block" or "subsample" (which also covers n <= max_samples: one sweep on all rows).
 
-    "auto" takes the block route above max_samples for the default calibrated test (KCI, rule
-    "temporal", kernel_width "auto" or "gp") unless `repeats` > 1 asks for the subsample vote.
+    "auto" takes the block route (when AUTO_BLOCK_ROUTE is on) above max_samples for the default
+    calibrated test (KCI, rule "temporal", kernel_width "auto" or "gp") unless `repeats` > 1 asks
+    for the subsample vote.
     "block" raises `InvalidOptionError` naming `large_n` when the route does not apply.
     """
     route = check.choice("large_n", large_n, LARGE_N_ROUTES)
@@ -123,7 +130,7 @@ def choose_route(
                 f"give {n_rows // size}; use a smaller block_size or large_n='subsample'"
             )
         return route
-    if n_rows > max_samples and supported and enough_rows and repeats == 1:
+    if AUTO_BLOCK_ROUTE and n_rows > max_samples and supported and enough_rows and repeats == 1:
         return "block"
     return "subsample"
 
@@ -205,8 +212,3 @@ def block_kci_test(
 def block_memory_bytes(block_size: int, workers: int) -> int:
     """Bytes of the block matrices the route holds with `workers` threads (what it checks)."""
     return int(_core.large_n_block_bytes(block_size, workers))
-
-
-def units_summary(plan: BlockPlan, n_inputs: int) -> Sequence[int]:
-    """(blocks, inputs, units) of a plan, for reports."""
-    return (plan.n_blocks, n_inputs, plan.n_blocks * n_inputs)

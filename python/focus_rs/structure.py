@@ -103,9 +103,9 @@ def kci_test(
         n_jobs: threads for the test's independent blocks (the z and x factorisations, column
             blocks of the solves, row blocks of R K R; None or -1: all cores). The blocks are
             fixed, so the result is bit-identical for any n_jobs.
-        large_n: "auto" (above 5000 rows, the block KCI test over every row for kernel_width
-            "auto"/"gp" with the Gamma null; docs/LARGE_N.md), "block" (always) or "subsample"
-            (never: the exact test on all rows, O(n^3)).
+        large_n: "auto" (the exact test; above 5000 rows the block test once
+            `focus_rs.large_n.AUTO_BLOCK_ROUTE` is on, docs/LARGE_N.md), "block" (the block KCI
+            test over every row, kernel_width "auto"/"gp", Gamma null) or "subsample" (exact).
         block_size: rows per block of the block test (None: n / 100 within [100, 500]).
 
     With `kernel_width="empirical", null="gamma"` this reproduces causal-learn 0.1.4.8's
@@ -133,7 +133,8 @@ def kci_test(
         raise InvalidOptionError(
             "large_n='block' needs kernel_width 'auto' or 'gp', null='gamma' and exact_reference=False"
         )
-    if route == "block" or (route == "auto" and block_ok and n_rows > _large_n.KCI_TEST_EXACT_LIMIT):
+    auto_block = _large_n.AUTO_BLOCK_ROUTE and n_rows > _large_n.KCI_TEST_EXACT_LIMIT
+    if route == "block" or (route == "auto" and block_ok and auto_block):
         pvalue, statistic, _, _ = _large_n.block_kci_test(
             x_matrix, y_matrix, z_matrix, block_size=block_size, seed=seed_value, n_jobs=jobs
         )
@@ -242,9 +243,9 @@ def discover_structure(
         subtract_own_state: for i != j test s'_j - s_j instead of s'_j (the same hypothesis when
             s_j is conditioned on, an easier regression; spec/kci.md). Needs target "next" and
             rule "temporal" or "all".
-        large_n: "auto" (above max_samples rows, the block KCI test over every row for the
-            default KCI/temporal/auto-width sweep with repeats=1; docs/LARGE_N.md), "block"
-            (always; an error where it does not apply) or "subsample" (the seeded subsample vote).
+        large_n: "auto" (the subsample vote; the block route above max_samples once
+            `focus_rs.large_n.AUTO_BLOCK_ROUTE` is on, see docs/LARGE_N.md), "block" (the block
+            KCI test over every row; an error where it does not apply) or "subsample".
         block_size: rows per block of the block route (None: n / 100 within [100, 500]).
         episode_starts: first row of each episode (sorted, starting at 0), when the rows are
             time steps of episodes laid end to end; checked and recorded. The block route's

@@ -64,9 +64,12 @@ def ar_triple(rng: np.random.Generator, n: int, d_z: int, phi: float, episode: i
     return x[:, None], y[:, None], z
 
 
+BLOCK_SIZE: int | None = None
+
+
 def pvalue(x, y, z, n: int, seed: int) -> float:
     route = "block" if n > 5000 else "subsample"
-    return float(focus_rs.kci_test(x, y, z, seed=seed, large_n=route).pvalue)
+    return float(focus_rs.kci_test(x, y, z, seed=seed, large_n=route, block_size=BLOCK_SIZE).pvalue)
 
 
 def run_cell(label: str, make, n: int, repeats: int, alpha: float) -> None:
@@ -90,7 +93,10 @@ def main() -> None:
     parser.add_argument("--dependence", type=float, nargs="+", default=[0.05])
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--block-size", type=int, default=None, help="rows per block (default: the route's)")
     args = parser.parse_args()
+    global BLOCK_SIZE
+    BLOCK_SIZE = args.block_size
     print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
     print("| cell | n | repeats | rejection rate [95% CI] | s/test |\n| --- | --- | --- | --- | --- |")
     if args.mode == "null":

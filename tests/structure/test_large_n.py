@@ -27,8 +27,11 @@ def small_system(n, seed):
     return s, a, nxt
 
 
-def test_block_route_is_chosen_above_max_samples_and_recovers_the_graph():
+def test_block_route_is_chosen_above_max_samples_and_recovers_the_graph(monkeypatch):
     s, a, nxt = small_system(3000, 0)
+    off = discover_structure(s, a, nxt, max_samples=500, seed=1)
+    assert off.options["large_n"] == ("block" if large_n.AUTO_BLOCK_ROUTE else "subsample")
+    monkeypatch.setattr(large_n, "AUTO_BLOCK_ROUTE", True)
     st = discover_structure(s, a, nxt, max_samples=500, block_size=150, seed=1)
     assert st.options["large_n"] == "block"
     assert st.options["blocks"] == 20
@@ -118,7 +121,8 @@ def test_block_test_power_floor():
     assert hits_exact <= 6, hits_exact
 
 
-def test_kci_test_takes_the_block_route_above_its_limit():
+def test_kci_test_takes_the_block_route_above_its_limit(monkeypatch):
+    monkeypatch.setattr(large_n, "AUTO_BLOCK_ROUTE", True)
     x, y, z = null_problem(large_n.KCI_TEST_EXACT_LIMIT + 1000, 1)
     auto = kci_test(x, y, z, seed=0)
     block = kci_test(x, y, z, seed=0, large_n="block")

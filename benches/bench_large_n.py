@@ -25,6 +25,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
+def load_average() -> list[str]:
+    """The 1, 5 and 15 minute load averages (other processes share the CPU)."""
+    with open("/proc/loadavg") as handle:
+        return handle.read().split()[:3]
+
+
 def load_transitions(dataset: str, rows: int):
     from focus_rs.data import load_dataset, make_dataset
 
@@ -37,9 +43,8 @@ def load_transitions(dataset: str, rows: int):
 
 
 def run_one(args: argparse.Namespace, route: str) -> dict:
-    import numpy as np
-
     import focus_rs
+    import numpy as np
     from focus_rs.envs import true_mask
 
     s, a, nxt, env_id = load_transitions(args.dataset, args.rows)
@@ -73,7 +78,7 @@ def main() -> None:
     if args.child:
         print(json.dumps(run_one(args, args.child)))
         return
-    print(f"load average before: {open('/proc/loadavg').read().split()[:3]}")
+    print(f"load average before: {load_average()}")
     results = []
     for route in args.routes:
         cmd = [sys.executable, __file__, "--child", route, "--dataset", args.dataset, "--rows", str(args.rows),
@@ -89,7 +94,7 @@ def main() -> None:
         ess = f"{r['effective_samples']:.0f}" if r["effective_samples"] is not None else "-"
         print(f"| {r['route']} | {r['samples_per_sweep']} | {r['seconds']:.1f} | {ratio} | {r['peak_rss_mib']:.0f} | "
               f"{r['accuracy']:.3f} | {r['edges']} | {layout} | {ess} |")
-    print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
+    print(f"load average after: {load_average()}")
 
 
 if __name__ == "__main__":

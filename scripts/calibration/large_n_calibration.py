@@ -24,13 +24,18 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
-from scipy.stats import binomtest  # noqa: E402
+import numpy as np
+from scipy.stats import binomtest
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "benches"))
-import synthetic  # noqa: E402
+import focus_rs
+import synthetic
 
-import focus_rs  # noqa: E402
+
+def load_average() -> list[str]:
+    """The 1, 5 and 15 minute load averages (other processes share the CPU)."""
+    with open("/proc/loadavg") as handle:
+        return handle.read().split()[:3]
 
 
 def interval(k: int, r: int) -> str:
@@ -97,7 +102,7 @@ def main() -> None:
     args = parser.parse_args()
     global BLOCK_SIZE
     BLOCK_SIZE = args.block_size
-    print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
+    print(f"load average: {load_average()}")
     print("| cell | n | repeats | rejection rate [95% CI] | s/test |\n| --- | --- | --- | --- | --- |")
     if args.mode == "null":
         for n in args.n or [20000]:

@@ -602,6 +602,11 @@ fn _matrix_checksum(array: PyReadonlyArray2<'_, f64>) -> (usize, usize, f64) {
     (mat.nrows(), mat.ncols(), weighted)
 }
 
+// large-n route: begin
+#[path = "large_n/binding.rs"]
+mod large_n_binding;
+// large-n route: end
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
@@ -629,5 +634,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
         m.add_function(wrap_pyfunction!(_raise_for_tests, m)?)?;
         m.add_function(wrap_pyfunction!(_matrix_checksum, m)?)?;
     }
+    large_n_binding::register(m)?;
     Ok(())
 }

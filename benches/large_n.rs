@@ -15,7 +15,9 @@ fn triple(n: usize, d_z: usize, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let z = Mat::from_fn(n, d_z, |_, _| rng.random::<f64>() * 4.0 - 2.0);
     let x = Mat::from_fn(n, 1, |r, _| z[(r, 0)].sin() + 0.3 * rng.random::<f64>());
-    let y = Mat::from_fn(n, 1, |r, _| z[(r, d_z - 1)].tanh() + 0.3 * rng.random::<f64>());
+    let y = Mat::from_fn(n, 1, |r, _| {
+        z[(r, d_z - 1)].tanh() + 0.3 * rng.random::<f64>()
+    });
     (x, y, z)
 }
 
@@ -37,7 +39,11 @@ fn benches(c: &mut Criterion) {
     let (x, y, z) = triple(20_000, 3, 1);
     let opts = BlockOptions::new(200, 0);
     g.bench_function("block_kci_test_n20000_dz3_b200", |b| {
-        b.iter(|| black_box(large_n::block_kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap()))
+        b.iter(|| {
+            black_box(
+                large_n::block_kci_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap(),
+            )
+        })
     });
     let (s, a, ns) = toy_system(20_000, 2);
     let data = SweepData::new(s.as_ref(), a.as_ref(), ns.as_ref(), Target::Next, false).unwrap();
@@ -46,7 +52,10 @@ fn benches(c: &mut Criterion) {
     let fits = large_n::fit_sweep(&data, n_blocks, &sweep_opts).unwrap();
     g.bench_function("sweep_unit_7x6_b500", |b| {
         b.iter(|| {
-            black_box(large_n::moments_for_units(&data, &fits, n_blocks, &[(3, 2)], &|| false, &|| {}).unwrap())
+            black_box(
+                large_n::moments_for_units(&data, &fits, n_blocks, &[(3, 2)], &|| false, &|| {})
+                    .unwrap(),
+            )
         })
     });
     g.finish();

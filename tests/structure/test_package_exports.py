@@ -34,6 +34,14 @@ def test_import_does_not_load_torch_and_train_is_lazy():
     assert completed.returncode == 0, completed.stderr
 
 
-def test_car_environment_is_registered_with_gymnasium():
-    gymnasium = __import__("gymnasium")
-    assert "focus_rs/CarDriving-v0" in gymnasium.registry
+def test_car_environment_is_registered_when_focus_rs_envs_is_imported():
+    # `import focus_rs` leaves gymnasium alone; `import focus_rs.envs` registers the car.
+    code = (
+        "import sys, focus_rs\n"
+        "assert 'gymnasium' not in sys.modules\n"
+        "import focus_rs.envs, gymnasium\n"
+        "assert 'focus_rs/CarDriving-v0' in gymnasium.registry\n"
+        "gymnasium.make('focus_rs/CarDriving-v0').reset(seed=0)\n"
+    )
+    completed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr

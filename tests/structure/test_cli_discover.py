@@ -30,8 +30,19 @@ def test_discover_prints_the_matrix_and_writes_json_and_plot(tmp_path, capsys):
     out, plot = tmp_path / "structure.json", tmp_path / "structure.png"
     code = main(
         [
-            "discover", str(data), "--out", str(out), "--plot", str(plot), "--names", "x,v,throttle",
-            "--kernel-width", "empirical", "--threshold", "fdr:0.1", "--no-progress",
+            "discover",
+            str(data),
+            "--out",
+            str(out),
+            "--plot",
+            str(plot),
+            "--names",
+            "x,v,throttle",
+            "--kernel-width",
+            "empirical",
+            "--threshold",
+            "fdr:0.1",
+            "--no-progress",
         ]
     )
     assert code == 0
@@ -74,7 +85,7 @@ def test_bad_files_exit_with_a_message(tmp_path, capsys):
     assert main(["discover", str(tmp_path / "partial.npz"), "--no-progress"]) == 2
     assert "missing array(s) next_observations" in capsys.readouterr().err
     assert main(["discover", str(tmp_path / "absent.npz"), "--no-progress"]) == 2
-    assert "cannot read" in capsys.readouterr().err
+    assert "does not exist" in capsys.readouterr().err
     bad = write_npz(tmp_path / "data.npz")
     assert main(["discover", str(bad), "--threshold", "bonferroni", "--no-progress"]) == 2
     assert "threshold must be one of" in capsys.readouterr().err
@@ -85,3 +96,29 @@ def test_bad_files_exit_with_a_message(tmp_path, capsys):
 )
 def test_parse_threshold(text, parsed):
     assert parse_threshold(text) == parsed
+
+
+@pytest.mark.parametrize("kind", ["hdf5", "minari-id"])
+def test_discover_reads_every_dataset_format_and_names_the_env_variables(tmp_path, monkeypatch, capsys, kind):
+    pytest.importorskip("h5py")
+    pytest.importorskip("minari")
+    from focus_rs.data import make_dataset
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    ds = make_dataset("car", "random", size=400, seed=0)
+    target = str(tmp_path / "car.hdf5") if kind == "hdf5" else "tests/car-random-v0"
+    ds.save(target)
+    code = main(["discover", target, "--kernel-width", "empirical", "--no-progress", "--max-samples", "400"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("400 transitions")
+    # The car's own variable names label the rows and the primed columns.
+    assert "p_x'" in printed and any(line.startswith("a ") for line in printed.splitlines())
+
+
+def test_discover_names_a_mistyped_dataset_id(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    assert main(["discover", "focus_rs/car-randm-v0", "--no-progress"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("focus-rs discover: error:") and "car-randm-v0" in error and len(error.splitlines()) == 1

@@ -1,12 +1,16 @@
-"""`focus-rs discover DATA.npz`: learn the causal mask of a transition dataset and print it.
+"""`focus-rs discover DATA`: learn the causal mask of a transition dataset and print it.
 
-The npz file holds `observations` (n, n_s), `actions` (n, n_a; may be absent or have 0 columns
-for autonomous systems) and `next_observations` (n, n_s), e.g. as written by `numpy.savez`.
+DATA is anything `focus_rs.data.load_dataset` takes (a Minari id, a D4RL-style .hdf5 or .npz file,
+a Minari folder), or a bare .npz with `observations` (n, n_s), `actions` (n, n_a; may be absent
+or have 0 columns for autonomous systems) and `next_observations` (n, n_s), e.g. as written by
+`numpy.savez`. A bare .npz is read with numpy alone, so structure learning on one needs neither
+h5py nor minari.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,7 +25,7 @@ class DiscoverConfig:
     """Options of `focus-rs discover` (they mirror `focus_rs.discover_structure`).
 
     Attributes:
-        data: path of the .npz file with observations, actions, next_observations.
+        data: a dataset id or file (see the module docstring).
         test: "kci" or "fisherz".
         rule: conditioning rule, "temporal", "all" or "none".
         threshold: "auto", "gap", "fdr", "alpha", a level such as "0.01", or "fdr:Q" / "alpha:A".
@@ -36,6 +40,11 @@ class DiscoverConfig:
         plot: where to write the heat map figure (None: not drawn).
         progress: draw a progress bar on stderr.
         subtract_own_state: for i != j test s'_j - s_j instead of s'_j (see discover_structure).
+        large_n: above max_samples rows, "auto" / "subsample" (the seeded subsample vote) or
+            "block" (every row, in blocks; see discover_structure).
+        block_size: rows per block of the block route (None: its default).
+        backend: "local" or "ray" (the block route's units as Ray tasks).
+        address: the Ray cluster to connect to with backend "ray" (None: a local Ray instance).
     """
 
     data: str
@@ -53,6 +62,10 @@ class DiscoverConfig:
     plot: str | None = None
     progress: bool = True
     subtract_own_state: bool = False
+    large_n: str = "auto"
+    block_size: int | None = None
+    backend: str = "local"
+    address: str | None = None
 
 
 def parse_threshold(text: str) -> Any:
@@ -82,12 +95,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     defaults = DiscoverConfig(data="")
     parser = subparsers.add_parser(
         "discover",
-        help="learn the causal mask of a transition dataset (.npz)",
+        help="learn the causal mask of a transition dataset (id, .hdf5, .npz)",
         description="Run the FOCUS structure sweep (one CI test per input at t and state at t+1) on "
-        "DATA.npz with arrays observations, actions, next_observations, and print the p-value matrix "
-        "(* marks an edge).",
+        "DATA (a Minari id, a D4RL-style .hdf5 or .npz, or an .npz with arrays observations, actions, "
+        "next_observations) and print the p-value matrix (* marks an edge).",
     )
-    parser.add_argument("data", help="the .npz file")
+    parser.add_argument("data", help="dataset id or file")
     parser.add_argument(
         "--test", default=defaults.test, choices=["kci", "fisherz"], help="CI test (default: %(default)s)"
     )
@@ -123,6 +136,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--plot", default=None, help="write the heat map (png, pdf, ...) here")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--subtract-own-state", action="store_true", help="test s'_j - s_j for inputs other than s_j")
+    parser.add_argument(
+        "--large-n",
+        default=defaults.large_n,
+        choices=["auto", "subsample", "block"],
+        help="route above --max-samples rows (default: %(default)s)",
+    )
+    parser.add_argument("--block-size", type=int, default=None, help="rows per block of the block route")
+    parser.add_argument(
+        "--backend", default=defaults.backend, choices=["local", "ray"], help="where the block route runs"
+    )
+    parser.add_argument("--address", default=None, help="Ray cluster address for --backend ray")
     parser.set_defaults(func=run)
 
 
@@ -145,11 +169,17 @@ def config_from_args(args: argparse.Namespace) -> DiscoverConfig:
         plot=args.plot,
         progress=not args.no_progress,
         subtract_own_state=args.subtract_own_state,
+        large_n=args.large_n,
+        block_size=args.block_size,
+        backend=args.backend,
+        address=args.address,
     )
 
 
 def load_transitions(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """observations, actions (possibly 0 columns) and next_observations of an .npz file."""
+    """observations, actions (possibly 0 columns) and next_observations of a dataset id or file."""
+    if not (path.endswith(".npz") and os.path.isfile(path)):
+        return _load_with_the_data_layer(path)
     try:
         archive = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
@@ -171,11 +201,37 @@ def load_transitions(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return observations, actions, next_observations
 
 
+def _load_with_the_data_layer(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    from focus_rs.data import load_dataset
+
+    dataset = load_dataset(path)
+    return dataset.observations, dataset.actions, dataset.next_observations
+
+
+def variable_names(path: str, width: int) -> list[str] | None:
+    """The env's state and action names when DATA is a dataset of a shipped env, else None."""
+    if path.endswith(".npz") and os.path.isfile(path):
+        return None
+    from focus_rs.data import load_dataset
+    from focus_rs.graph import env_variable_names
+
+    env_id = (load_dataset(path).metadata or {}).get("env_id")
+    return None if env_id is None else env_variable_names(env_id, n_inputs=width)
+
+
 def discover(config: DiscoverConfig) -> Any:
     """Run the sweep of `config`; writes `out`/`plot` when set and returns the `CausalStructure`."""
     from focus_rs.structure import discover_structure
 
     observations, actions, next_observations = load_transitions(config.data)
+    if config.backend == "ray":
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(address=config.address)
+    names = config.names
+    if names is None:
+        names = variable_names(config.data, observations.shape[1] + actions.shape[1])
     structure = discover_structure(
         observations,
         actions,
@@ -189,9 +245,12 @@ def discover(config: DiscoverConfig) -> Any:
         repeats=config.repeats,
         seed=config.seed,
         n_jobs=config.n_jobs,
-        names=config.names,
+        names=names,
         progress=config.progress,
         subtract_own_state=config.subtract_own_state,
+        large_n=config.large_n,
+        block_size=config.block_size,
+        backend=config.backend,
     )
     if config.out is not None:
         structure.save(config.out)
@@ -207,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     try:
         structure = discover(config)
-    except (FocusError, TypeError, ValueError, OSError) as exc:
+    except (FocusError, TypeError, ValueError, OSError, ImportError) as exc:
         print(f"focus-rs discover: error: {exc}", file=sys.stderr)
         return 2
     print(

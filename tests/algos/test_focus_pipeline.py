@@ -347,7 +347,7 @@ def test_resume_refuses_changed_data_and_keeps_the_record(car_random, tmp_path):
     run_pipeline(config)
     resolved = (tmp_path / "run" / "resolved.json").read_bytes()
     assert len(json.loads(resolved)["dataset_sha256"]) == 64
-    save_dataset(car_random.select(np.arange(400, 800)), data_path)  # same id, other transitions
+    save_dataset(car_random.select(np.arange(400, 800)), data_path, overwrite=True)  # same file, other transitions
     with pytest.raises(ValueError, match="has changed since the run started"):
         run_pipeline(config, resume=True)
     assert (tmp_path / "run" / "resolved.json").read_bytes() == resolved

@@ -123,7 +123,7 @@ def test_dataset_make_refuses_an_existing_id_before_building(tmp_path, monkeypat
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     monkeypatch.setattr(data, "datasets_root", lambda: tmp_path)
-    (tmp_path / "focus_rs" / "car-random-v0").mkdir(parents=True)
+    data.make_dataset("car", "random", size=100, seed=0).save("focus_rs/car-random-v0")
 
     def no_build(*args, **kwargs):
         raise AssertionError("the dataset was built before the id was checked")
@@ -132,7 +132,7 @@ def test_dataset_make_refuses_an_existing_id_before_building(tmp_path, monkeypat
     assert main(["dataset", "make", "--env", "car", "--kind", "random", "--size", "100"]) == 2
     assert "pass --overwrite" in capsys.readouterr().err
     assert main(["dataset", "make", "--env", "car", "--id", "../escape-random-v0"]) == 2
-    assert "no '..'" in capsys.readouterr().err
+    assert "'..' part" in capsys.readouterr().err
 
 
 def test_sac_into_an_existing_run_without_resume_refuses(tmp_path, capsys):

@@ -163,7 +163,7 @@ def test_methods_map_onto_the_pipeline_settings():
 
 
 def test_fingerprints_follow_settings_defaults_and_seeds(monkeypatch):
-    from focus_rs.algos import pipeline
+    from focus_rs.algos import config as algo_config
 
     spec = parse_spec(with_(methods=["focus"], seeds=[0, 1], overrides={"mopo": {"epochs": 3}}))
     ref = spec.datasets[0]
@@ -173,9 +173,9 @@ def test_fingerprints_follow_settings_defaults_and_seeds(monkeypatch):
     other = parse_spec(with_(methods=["focus"], seeds=[0], overrides={"mopo": {"epochs": 4}}))
     assert fingerprint(cell_plan(other, Cell("t", "policy", "focus", ref, 0), CAR)) != fingerprint(seed0)
     # A changed default (the car random H / lambda entry) changes the plan: the result goes stale.
-    changed = dict(pipeline.DATASET_DEFAULTS)
+    changed = dict(algo_config.DATASET_DEFAULTS)
     changed[("focus_rs/CarDriving-v0", "random")] = {"rollout_horizon": 5, "penalty_coef": 2.5}
-    monkeypatch.setattr(pipeline, "DATASET_DEFAULTS", changed)
+    monkeypatch.setattr(algo_config, "DATASET_DEFAULTS", changed)
     assert fingerprint(cell_plan(spec, Cell("t", "policy", "focus", ref, 0), CAR)) != fingerprint(seed0)
 
 

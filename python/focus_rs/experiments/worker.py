@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime
-import fcntl
 import json
 import os
 import socket
@@ -110,21 +109,16 @@ def _json_default(value: Any) -> Any:
 
 @contextlib.contextmanager
 def _cell_lock(run_dir: Path) -> Iterator[None]:
-    """An exclusive advisory lock beside the run directory, so an orphaned worker of a killed runner
-    and a new runner never write one run directory at once (released by the kernel on exit)."""
-    lock_path = run_dir.parent / f".{run_dir.name}.lock"
-    with open(lock_path, "a+") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "unknown"
-            raise CellBusyError(f"run directory {run_dir} is in use by another process ({holder})") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
-        handle.flush()
-        yield
+    """The run directory's exclusive lock (the one the pipeline takes too, re-entrant within a
+    process), so an orphaned worker of a killed runner and a new runner never write one run
+    directory at once (released by the kernel on exit)."""
+    from focus_rs.utils.locking import LockedError, exclusive_lock
+
+    try:
+        with exclusive_lock(run_dir, "run directory"):
+            yield
+    except LockedError as exc:
+        raise CellBusyError(str(exc)) from None
 
 
 def _prepare_run_dir(run_dir: Path, task: CellTask) -> None:

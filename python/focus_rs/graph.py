@@ -213,9 +213,7 @@ def format_matrix_text(
     ends where the numbers of that column end, so the marks hang to the right of both.
     """
     row_width = max(len(name) for name in input_names)
-    widths = [
-        max(len(target_names[j]), *(len(row[j]) for row in cells)) for j in range(len(target_names))
-    ]
+    widths = [max(len(target_names[j]), *(len(row[j]) for row in cells)) for j in range(len(target_names))]
     gap = "  "
     header = " " * row_width + "".join(gap + name.rjust(width) + " " for name, width in zip(target_names, widths))
     lines = [header.rstrip()]
@@ -245,7 +243,12 @@ def mark_mask_errors(axes: Any, mask: np.ndarray, true_mask: np.ndarray) -> tupl
         for i, j in zip(*np.nonzero(cells)):
             axes.add_patch(
                 Rectangle(
-                    (j - 0.45, i - 0.45), 0.9, 0.9, fill=False, edgecolor=colour, linewidth=2.2,
+                    (j - 0.45, i - 0.45),
+                    0.9,
+                    0.9,
+                    fill=False,
+                    edgecolor=colour,
+                    linewidth=2.2,
                     linestyle=line_style,
                 )
             )

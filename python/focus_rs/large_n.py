@@ -105,7 +105,7 @@ def choose_route(
     kernel_width: Any,
     block_size: int | None,
 ) -> str:
-    """"block" or "subsample" (which also covers n <= max_samples: one sweep on all rows).
+    """ "block" or "subsample" (which also covers n <= max_samples: one sweep on all rows).
 
     "auto" takes the block route (when AUTO_BLOCK_ROUTE is on) above max_samples for the default
     calibrated test (KCI, rule "temporal", kernel_width "auto" or "gp") unless `repeats` > 1 asks
@@ -154,8 +154,10 @@ def block_discover(
     """The block sweep; returns the raw result (as `_core.discover`'s, plus `inflation` and
     `effective_samples` matrices) and the plan. Arrays are validated float64 matrices."""
     n_rows = state_matrix.shape[0]
-    size = check.integer("block_size", block_size, minimum=20) if block_size is not None else (
-        default_block_size(n_rows, max_samples)
+    size = (
+        check.integer("block_size", block_size, minimum=20)
+        if block_size is not None
+        else (default_block_size(n_rows, max_samples))
     )
     backend_name = check.choice("backend", backend, BACKENDS)
     pilot = default_pilot_size(n_rows, size)
@@ -201,8 +203,10 @@ def block_kci_test(
 ) -> tuple[float, float, float, int]:
     """(pvalue, statistic, inflation, n_blocks) of the block test of x and y given z."""
     n_rows = x.shape[0]
-    size = check.integer("block_size", block_size, minimum=20) if block_size is not None else (
-        default_block_size(n_rows, KCI_TEST_EXACT_LIMIT)
+    size = (
+        check.integer("block_size", block_size, minimum=20)
+        if block_size is not None
+        else (default_block_size(n_rows, KCI_TEST_EXACT_LIMIT))
     )
     pilot = default_pilot_size(n_rows, size)
     p, stat, inflation, n_blocks = _core.large_n_kci_test(x, y, z, size, pilot, seed, n_jobs=n_jobs)

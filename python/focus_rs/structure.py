@@ -138,9 +138,7 @@ def kci_test(
         pvalue, statistic, _, _ = _large_n.block_kci_test(
             x_matrix, y_matrix, z_matrix, block_size=block_size, seed=seed_value, n_jobs=jobs
         )
-        return KCIResult(
-            pvalue=pvalue, statistic=statistic, null=null_name, kernel_width=width, n_samples=n_rows
-        )
+        return KCIResult(pvalue=pvalue, statistic=statistic, null=null_name, kernel_width=width, n_samples=n_rows)
     # large-n route: end
     pvalue, statistic = _core.kci_test(
         x_matrix, y_matrix, z_matrix, width, null_name, epsilon_value, draws, seed_value, exact_reference, jobs
@@ -162,7 +160,9 @@ def fisher_z_test(x: Any, y: Any, z: Any = None) -> KCIResult:
             raise InvalidInputError(f"fisher_z_test needs one column in {name}, got {matrix.shape[1]}")
     check.check_min_rows(n_rows, what="fisher_z_test")
     pvalue, statistic = _core.fisher_z_test(x_matrix, y_matrix, z_matrix)
-    return KCIResult(pvalue=float(pvalue), statistic=float(statistic), null="normal", kernel_width="linear", n_samples=n_rows)
+    return KCIResult(
+        pvalue=float(pvalue), statistic=float(statistic), null="normal", kernel_width="linear", n_samples=n_rows
+    )
 
 
 def auto_threshold_rule() -> tuple[str, float | None]:
@@ -279,9 +279,7 @@ def discover_structure(
         "threshold": threshold,
         "target": check.choice("target", target, check.TARGETS),
         "kernel_width": width,
-        "max_samples": check.integer(
-            "max_samples", max_samples, minimum=check.MIN_SAMPLES, maximum=check.MAX_SAMPLES
-        ),
+        "max_samples": check.integer("max_samples", max_samples, minimum=check.MIN_SAMPLES, maximum=check.MAX_SAMPLES),
         "repeats": check.integer("repeats", repeats, minimum=1, maximum=check.MAX_REPEATS),
         "seed": check.seed(seed),
         "subtract_own_state": subtract_own_state,
@@ -303,8 +301,14 @@ def discover_structure(
     episodes = _large_n.check_episode_starts(episode_starts, n_rows)
     backend_name = check.choice("backend", backend, _large_n.BACKENDS)
     route = _large_n.choose_route(
-        large_n=large_n, n_rows=n_rows, max_samples=options["max_samples"], repeats=options["repeats"],
-        test=options["test"], rule=options["rule"], kernel_width=width, block_size=block_size,
+        large_n=large_n,
+        n_rows=n_rows,
+        max_samples=options["max_samples"],
+        repeats=options["repeats"],
+        test=options["test"],
+        rule=options["rule"],
+        kernel_width=width,
+        block_size=block_size,
     )
     if backend_name == "ray" and route != "block":
         raise InvalidOptionError(
@@ -332,10 +336,19 @@ def discover_structure(
         # large-n route: begin
         if route == "block":
             raw, plan = _large_n.block_discover(
-                state_matrix, action_matrix, next_matrix, target=options["target"],
-                subtract_own_state=subtract_own_state, threshold_rule=threshold_rule, threshold_level=threshold_level,
-                max_samples=options["max_samples"], block_size=block_size, seed=options["seed"], n_jobs=jobs,
-                backend=backend_name, progress=callback,
+                state_matrix,
+                action_matrix,
+                next_matrix,
+                target=options["target"],
+                subtract_own_state=subtract_own_state,
+                threshold_rule=threshold_rule,
+                threshold_level=threshold_level,
+                max_samples=options["max_samples"],
+                block_size=block_size,
+                seed=options["seed"],
+                n_jobs=jobs,
+                backend=backend_name,
+                progress=callback,
             )
             options.update(block_size=plan.block_size, pilot_size=plan.pilot_size, blocks=plan.n_blocks)
         else:
@@ -524,9 +537,7 @@ class CausalStructure:
             f"p* = {self.threshold:.3g}, n = {self.n_samples})"
         )
 
-    def plot(
-        self, path: str | os.PathLike[str], names: Sequence[str] | None = None, *, true_mask: Any = None
-    ) -> str:
+    def plot(self, path: str | os.PathLike[str], names: Sequence[str] | None = None, *, true_mask: Any = None) -> str:
         """Save a figure: -log10 p-value heat map (left) and the mask with edge frequencies (right).
 
         `names` overrides the input names (n_s + n_a of them, states then actions); the targets
@@ -561,7 +572,12 @@ class CausalStructure:
         for i in range(n_inputs):
             for j in range(n_targets):
                 heat_axes.text(
-                    j, i, f"{self.pvalues[i, j]:.1e}", ha="center", va="center", fontsize=7,
+                    j,
+                    i,
+                    f"{self.pvalues[i, j]:.1e}",
+                    ha="center",
+                    va="center",
+                    fontsize=7,
                     color="k" if bright[i, j] else "w",
                 )
         mask_axes.imshow(self.mask.astype(float), cmap="Greys", vmin=0.0, vmax=1.0, aspect="auto")
@@ -680,9 +696,7 @@ class CausalStructure:
         data.update(input_names=input_names, target_names=target_names)
         return CausalStructure.from_dict(data, source="with_names")
 
-    def to_pandas(
-        self, values: Literal["pvalues", "mask", "edge_frequency", "statistics", "edges"] = "pvalues"
-    ) -> Any:
+    def to_pandas(self, values: Literal["pvalues", "mask", "edge_frequency", "statistics", "edges"] = "pvalues") -> Any:
         """A matrix as a pandas DataFrame named by variables, or the long edge table (see focus_rs.graph)."""
         from focus_rs.graph import to_pandas
 
@@ -719,4 +733,3 @@ def _matrix_of_shape(values: Any, name: str, shape: tuple[int, ...], dtype: type
     if not np.all(np.isfinite(converted)):
         raise InvalidInputError(f"{name} contains non-finite values")
     return converted
-

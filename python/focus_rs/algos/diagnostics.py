@@ -87,7 +87,9 @@ def penalty_breakdown(model: EnsembleDynamics, observations: Any, actions: Any) 
     return breakdown_from_std(torch.exp(0.5 * logvar).numpy(), model.obs_dim)
 
 
-def compare_penalties(models: Mapping[str, EnsembleDynamics], observations: Any, actions: Any) -> dict[str, PenaltyBreakdown]:
+def compare_penalties(
+    models: Mapping[str, EnsembleDynamics], observations: Any, actions: Any
+) -> dict[str, PenaltyBreakdown]:
     """Each model's `penalty_breakdown` on the same rows (e.g. {"focus": m1, "mopo": m2})."""
     if not models:
         raise ValueError("compare_penalties needs at least one model")
@@ -279,7 +281,9 @@ def value_overestimation(agent: SACAgent, env: Any, episodes: int = 5, seed: int
             discounted[t] = running
         with torch.inference_mode():
             obs_t = torch.as_tensor(np.stack(states), device=agent.device)
-            action = torch.as_tensor(agent.act(np.stack(states), deterministic=True), dtype=torch.float32, device=agent.device)
+            action = torch.as_tensor(
+                agent.act(np.stack(states), deterministic=True), dtype=torch.float32, device=agent.device
+            )
             q1, q2 = agent.critic(obs_t, action)
             q_values.append(torch.min(q1, q2).cpu().numpy().astype(np.float64))
         returns.append(discounted)

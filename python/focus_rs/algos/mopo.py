@@ -59,7 +59,15 @@ class MOPOConfig:
     penalty_source: Literal["all", "state"] = "all"
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "steps_per_epoch", "rollout_freq", "rollout_batch_size", "model_retain_rounds", "batch_size", "eval_episodes"):
+        for name in (
+            "epochs",
+            "steps_per_epoch",
+            "rollout_freq",
+            "rollout_batch_size",
+            "model_retain_rounds",
+            "batch_size",
+            "eval_episodes",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"mopo.{name} must be >= 1, got {getattr(self, name)}")
         if self.rollout_horizon is not None and self.rollout_horizon < 1:
@@ -87,7 +95,9 @@ def penalized_reward(reward: np.ndarray, member_std: np.ndarray, penalty_coef: f
     """
     member_std = np.asarray(member_std)
     if member_std.ndim != 3 or member_std.shape[1] != np.shape(reward)[0]:
-        raise ValueError(f"member_std must be (members, B, outputs) with B={np.shape(reward)[0]}, got {member_std.shape}")
+        raise ValueError(
+            f"member_std must be (members, B, outputs) with B={np.shape(reward)[0]}, got {member_std.shape}"
+        )
     return np.asarray(reward) - penalty_coef * np.linalg.norm(member_std, axis=2).max(axis=0)
 
 
@@ -130,7 +140,13 @@ class MOPOTrainer:
     ):
         if config.rollout_horizon is None or config.penalty_coef is None:
             raise ValueError("MOPOTrainer needs mopo.rollout_horizon and mopo.penalty_coef resolved (not None)")
-        self.agent, self.model, self.real, self.termination, self.config = agent, model, real_buffer, termination, config
+        self.agent, self.model, self.real, self.termination, self.config = (
+            agent,
+            model,
+            real_buffer,
+            termination,
+            config,
+        )
         self.rollout_batch = min(config.rollout_batch_size, len(real_buffer))
         capacity = self.rollout_batch * config.rollout_horizon * config.model_retain_rounds
         self.model_buffer = ReplayBuffer(agent.obs_dim, agent.act_dim, capacity, seed=seed + 1)
@@ -150,13 +166,17 @@ class MOPOTrainer:
             next_obs = pred.next_obs
             finite = np.isfinite(next_obs).all(axis=1) & np.isfinite(pred.reward)
             # "all" uses the model's own penalty (computed in torch), so the default is unchanged.
-            penalty = pred.penalty if cfg.penalty_source == "all" else uncertainty_penalty(
-                pred.member_std, self.agent.obs_dim, cfg.penalty_source
+            penalty = (
+                pred.penalty
+                if cfg.penalty_source == "all"
+                else uncertainty_penalty(pred.member_std, self.agent.obs_dim, cfg.penalty_source)
             )
             reward = pred.reward - cfg.penalty_coef * penalty
             done = np.asarray(self.termination(obs, act, next_obs), dtype=bool)
             keep = finite  # a non-finite prediction is never stored (it would poison SAC)
-            self.model_buffer.add_batch(obs[keep], act[keep], reward[keep], next_obs[keep], done[keep].astype(np.float32))
+            self.model_buffer.add_batch(
+                obs[keep], act[keep], reward[keep], next_obs[keep], done[keep].astype(np.float32)
+            )
             added += int(keep.sum())
             rewards.append(pred.reward[keep])
             penalties.append(penalty[keep])

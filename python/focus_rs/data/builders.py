@@ -197,9 +197,15 @@ def medium_source(
         return return_thr is not None and row["eval_return_mean"] >= return_thr
 
     train_cfg = SACTrainConfig(
-        env=env_id, steps=config.max_steps, seed=seed, eval_every=config.eval_every,
-        eval_episodes=config.eval_episodes, start_steps=config.start_steps,
-        update_after=config.update_after, checkpoint_every=0, progress=progress,
+        env=env_id,
+        steps=config.max_steps,
+        seed=seed,
+        eval_every=config.eval_every,
+        eval_episodes=config.eval_episodes,
+        start_steps=config.start_steps,
+        update_after=config.update_after,
+        checkpoint_every=0,
+        progress=progress,
         sac=SACConfig(**config.sac),
     )
     result = run_sac(train_cfg, out_dir=None, stop_when=reached)
@@ -224,9 +230,12 @@ def _eval_summary(source: MediumSource) -> dict[str, float]:
 def _replay_dataset(source: MediumSource, seed: int) -> TransitionDataset:
     r = source.replay
     arrays = {
-        "observations": r["observations"], "actions": r["actions"], "rewards": r["rewards"],
+        "observations": r["observations"],
+        "actions": r["actions"],
+        "rewards": r["rewards"],
         "next_observations": r["next_observations"],
-        "terminals": r["terminals"].astype(bool), "timeouts": r["timeouts"].astype(bool),
+        "terminals": r["terminals"].astype(bool),
+        "timeouts": r["timeouts"].astype(bool),
     }
     if len(arrays["rewards"]):
         arrays["timeouts"] = arrays["timeouts"].copy()
@@ -280,8 +289,14 @@ def mix_datasets(medium: TransitionDataset, replay: TransitionDataset, percent: 
     replay_part = TransitionDataset(**part, metadata={})
     meta = dict(medium.metadata)
     kind = f"mixed-{percent:g}"
-    meta.update(kind=kind, size=len(medium) + target, medium_size=len(medium), replay_size=target,
-                replay_source_size=len(replay), mix_percent=float(percent))
+    meta.update(
+        kind=kind,
+        size=len(medium) + target,
+        medium_size=len(medium),
+        replay_size=target,
+        replay_source_size=len(replay),
+        mix_percent=float(percent),
+    )
     return concatenate([medium, replay_part], meta)
 
 

@@ -24,7 +24,14 @@ FLOAT_KEYS: tuple[str, ...] = ("observations", "actions", "rewards", "next_obser
 BOOL_KEYS: tuple[str, ...] = ("terminals", "timeouts")
 ARRAY_KEYS: tuple[str, ...] = FLOAT_KEYS + BOOL_KEYS
 METADATA_KEYS: tuple[str, ...] = (
-    "env_id", "kind", "seed", "size", "random_return", "expert_return", "spec_version", "package_version",
+    "env_id",
+    "kind",
+    "seed",
+    "size",
+    "random_return",
+    "expert_return",
+    "spec_version",
+    "package_version",
 )
 
 
@@ -120,7 +127,9 @@ class TransitionDataset:
             if arr.dtype != np.bool_:
                 bad = (arr != 0) & (arr != 1)
                 if bad.any():
-                    raise DatasetValidationError(f"{key} must hold only 0/1, got {arr[_first_index(bad)].item()!r} at index {_first_index(bad)}")
+                    raise DatasetValidationError(
+                        f"{key} must hold only 0/1, got {arr[_first_index(bad)].item()!r} at index {_first_index(bad)}"
+                    )
             converted[key] = np.ascontiguousarray(arr, dtype=np.bool_)
         return cls(**converted, metadata=dict(metadata or {}))
 
@@ -169,8 +178,10 @@ class TransitionDataset:
     def select(self, index: np.ndarray, metadata: Mapping[str, Any] | None = None) -> TransitionDataset:
         """A new dataset of the rows `index` (their episode flags must still describe valid episodes)."""
         idx = np.asarray(index)
-        return TransitionDataset(**{k: v[idx].copy() for k, v in self.arrays().items()},
-                                 metadata=dict(self.metadata if metadata is None else metadata))
+        return TransitionDataset(
+            **{k: v[idx].copy() for k, v in self.arrays().items()},
+            metadata=dict(self.metadata if metadata is None else metadata),
+        )
 
     def to_torch_batch(self, device: str = "cpu") -> dict[str, Any]:
         """All transitions as a SAC batch dict of float32 tensors (terminals as 0/1 floats)."""
@@ -214,7 +225,11 @@ class TransitionDataset:
             "episode_return_std": float(returns.std()) if returns.size else float("nan"),
             "reward_mean": float(self.rewards.mean()) if len(self) else float("nan"),
         }
-        if returns.size and self.metadata.get("random_return") is not None and self.metadata.get("expert_return") is not None:
+        if (
+            returns.size
+            and self.metadata.get("random_return") is not None
+            and self.metadata.get("expert_return") is not None
+        ):
             out["normalized_score_mean"] = float(self.normalized_score(returns).mean())
         return out
 

@@ -21,9 +21,7 @@ def density_axes(env_id: str | None) -> tuple[int, int, str, str]:
     return _DENSITY_AXES.get(env_id or "", (0, 1, "observation[0]", "observation[1]"))
 
 
-def plot_density(
-    ds: TransitionDataset, path: str | os.PathLike[str], bins: int = 60, title: str | None = None
-) -> Path:
+def plot_density(ds: TransitionDataset, path: str | os.PathLike[str], bins: int = 60, title: str | None = None) -> Path:
     """2-D histogram (log colour scale) of the dataset's observations, written atomically as an image.
 
     Draws on its own `Figure` with an Agg canvas, so the caller's pyplot state and backend (an

@@ -218,8 +218,9 @@ def _load_npz(path: Path) -> TransitionDataset:
             f"pickled data is never loaded): {_one_line(exc)}"
         ) from None
     except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
-        raise DatasetValidationError(f"{path} is not a readable .npz file (empty, truncated or corrupt): "
-                                     f"{_one_line(exc)}") from None
+        raise DatasetValidationError(
+            f"{path} is not a readable .npz file (empty, truncated or corrupt): {_one_line(exc)}"
+        ) from None
     if isinstance(data, np.ndarray):
         raise DatasetValidationError(
             f"{path} holds a single array (.npy content), not an .npz archive of the arrays {list(ARRAY_KEYS)} "
@@ -231,8 +232,9 @@ def _load_npz(path: Path) -> TransitionDataset:
             try:
                 shape, dtype, stored = _npz_header(data, key)
             except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
-                raise DatasetValidationError(f"{path}: array {key!r} has no readable .npy header: "
-                                             f"{_one_line(exc)}") from None
+                raise DatasetValidationError(
+                    f"{path}: array {key!r} has no readable .npy header: {_one_line(exc)}"
+                ) from None
             if not dtype.hasobject:
                 _check_declared_size(path, key, shape, dtype, stored)
             try:
@@ -247,8 +249,9 @@ def _load_npz(path: Path) -> TransitionDataset:
                 ) from None
     raw = arrays.pop(_METADATA_KEY, None)
     if raw is not None and not (raw.ndim == 0 and raw.dtype.kind == "U"):
-        raise DatasetValidationError(f"{path}: {_METADATA_KEY!r} must be a JSON string, got a {raw.dtype} array "
-                                     f"of shape {raw.shape}")
+        raise DatasetValidationError(
+            f"{path}: {_METADATA_KEY!r} must be a JSON string, got a {raw.dtype} array of shape {raw.shape}"
+        )
     metadata = _parse_metadata(None if raw is None else str(raw), path)
     return _from_file_arrays(arrays, metadata, path)
 
@@ -311,15 +314,17 @@ def _parse_metadata(raw: str | bytes | None, source: Any) -> dict[str, Any]:
         except UnicodeDecodeError as exc:
             raise DatasetValidationError(f"{source}: metadata {_METADATA_KEY!r} is not UTF-8 text ({exc})") from None
     if not isinstance(raw, str):
-        raise DatasetValidationError(f"{source}: metadata {_METADATA_KEY!r} must be a JSON string, "
-                                     f"got {type(raw).__name__}")
+        raise DatasetValidationError(
+            f"{source}: metadata {_METADATA_KEY!r} must be a JSON string, got {type(raw).__name__}"
+        )
     try:
         metadata = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise DatasetValidationError(f"{source}: metadata {_METADATA_KEY!r} is not valid JSON ({exc})") from None
     if not isinstance(metadata, dict):
-        raise DatasetValidationError(f"{source}: metadata {_METADATA_KEY!r} must be a JSON object, "
-                                     f"got {type(metadata).__name__}")
+        raise DatasetValidationError(
+            f"{source}: metadata {_METADATA_KEY!r} must be a JSON object, got {type(metadata).__name__}"
+        )
     return metadata
 
 
@@ -329,8 +334,9 @@ def _load_hdf5(path: Path) -> TransitionDataset:
     try:
         handle = h5py.File(path, "r")
     except OSError as exc:
-        raise DatasetValidationError(f"{path} is not a readable HDF5 file (empty, truncated or another format): "
-                                     f"{_one_line(exc)}") from None
+        raise DatasetValidationError(
+            f"{path} is not a readable HDF5 file (empty, truncated or another format): {_one_line(exc)}"
+        ) from None
     with handle:
         arrays: dict[str, np.ndarray] = {}
         for key in (k for k in ARRAY_KEYS if k in handle):
@@ -503,8 +509,9 @@ def _open_minari(dataset_id_or_dir: str | Path) -> tuple[Any, str]:
     try:
         return opener(), name
     except Exception as exc:  # Minari raises JSONDecodeError, KeyError, AttributeError, OSError, ...
-        raise DatasetValidationError(f"Minari dataset {name} is unreadable (corrupt metadata or data): "
-                                     f"{_one_line(exc)}") from None
+        raise DatasetValidationError(
+            f"Minari dataset {name} is unreadable (corrupt metadata or data): {_one_line(exc)}"
+        ) from None
 
 
 def _repair_if_idle(root: Path, dataset_id: str) -> None:
@@ -523,8 +530,15 @@ def _repair_if_idle(root: Path, dataset_id: str) -> None:
 def _latest_version(root: Path, dataset_id: str) -> str:
     """An id without "-vN" names its latest local version (unchanged if there is none)."""
     folder = _dataset_folder(root, dataset_id)
-    versions = [int(p.parent.name.rsplit("-v", 1)[1]) for p in folder.parent.glob(f"{glob.escape(folder.name)}-v*/data")
-                if p.parent.name.rsplit("-v", 1)[1].isdigit()] if folder.parent.is_dir() else []
+    versions = (
+        [
+            int(p.parent.name.rsplit("-v", 1)[1])
+            for p in folder.parent.glob(f"{glob.escape(folder.name)}-v*/data")
+            if p.parent.name.rsplit("-v", 1)[1].isdigit()
+        ]
+        if folder.parent.is_dir()
+        else []
+    )
     return f"{dataset_id}-v{max(versions)}" if versions else dataset_id
 
 

@@ -21,9 +21,7 @@ def _import_ray() -> Any:
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "backend='ray' needs Ray: pip install 'focus-rs[distributed]' (or pip install ray)"
-        ) from exc
+        raise ImportError("backend='ray' needs Ray: pip install 'focus-rs[distributed]' (or pip install ray)") from exc
     return ray
 
 

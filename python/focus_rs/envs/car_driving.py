@@ -56,7 +56,9 @@ TRUE_MASK.setflags(write=False)
 def _as_state_batch(states: Any, name: str) -> np.ndarray:
     arr = np.asarray(states, dtype=np.float64)
     if arr.shape[-1:] != (STATE_DIM,):
-        raise ValueError(f"{name} must have last dimension {STATE_DIM} (d, v, v_x, v_y, p_x, p_y), got shape {arr.shape}")
+        raise ValueError(
+            f"{name} must have last dimension {STATE_DIM} (d, v, v_x, v_y, p_x, p_y), got shape {arr.shape}"
+        )
     return arr
 
 
@@ -151,7 +153,9 @@ class CarDrivingEnv(gym.Env):
     def state(self, value: Any) -> None:
         arr = np.asarray(value, dtype=np.float64)
         if arr.shape != (STATE_DIM,):
-            raise ValueError(f"state must be a length-{STATE_DIM} array (d, v, v_x, v_y, p_x, p_y), got shape {arr.shape}")
+            raise ValueError(
+                f"state must be a length-{STATE_DIM} array (d, v, v_x, v_y, p_x, p_y), got shape {arr.shape}"
+            )
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"state must be finite, got {arr.tolist()}")
         self._state = arr.copy()
@@ -165,7 +169,9 @@ class CarDrivingEnv(gym.Env):
         return TRUE_MASK.copy()
 
     # -- gymnasium API -----------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         rng = self.np_random
         heading = rng.uniform(-np.pi, np.pi)
@@ -181,7 +187,9 @@ class CarDrivingEnv(gym.Env):
             raise RuntimeError("CarDrivingEnv.step called before reset()")
         act = np.asarray(action, dtype=np.float64).reshape(-1)
         if act.shape != (ACTION_DIM,):
-            raise ValueError(f"action must hold exactly {ACTION_DIM} value (the steering), got shape {np.shape(action)}")
+            raise ValueError(
+                f"action must hold exactly {ACTION_DIM} value (the steering), got shape {np.shape(action)}"
+            )
         steer = float(act[0])
         if not math.isfinite(steer):
             raise ValueError(f"action must be finite, got {steer}")
@@ -195,7 +203,16 @@ class CarDrivingEnv(gym.Env):
         next_v = min(V_MAX, max(0.0, v + ALPHA * (V_MAX * (1.0 - BETA * abs(steer)) - v) + SIGMA_V * e2))
         next_px = p_x + v_x + SIGMA_P * e5
         next_py = p_y + v_y + SIGMA_P * e6
-        next_state = np.array([next_d, next_v, v * math.cos(next_d) + SIGMA_VEL * e3, v * math.sin(next_d) + SIGMA_VEL * e4, next_px, next_py])
+        next_state = np.array(
+            [
+                next_d,
+                next_v,
+                v * math.cos(next_d) + SIGMA_VEL * e3,
+                v * math.sin(next_d) + SIGMA_VEL * e4,
+                next_px,
+                next_py,
+            ]
+        )
         dist = math.hypot(p_x - _GOAL_X, p_y - _GOAL_Y)
         next_dist = math.hypot(next_px - _GOAL_X, next_py - _GOAL_Y)
         terminated = next_dist < GOAL_RADIUS
@@ -329,6 +346,12 @@ def _render_frame(state: np.ndarray, trail: np.ndarray, size: int) -> np.ndarray
         ]
     )
     _fill_polygon(image, _world_to_pixel(body, size), _CAR)
-    nose = np.array([centre + half_len * forward, centre + 0.4 * half_len * forward + half_wid * left, centre + 0.4 * half_len * forward - half_wid * left])
+    nose = np.array(
+        [
+            centre + half_len * forward,
+            centre + 0.4 * half_len * forward + half_wid * left,
+            centre + 0.4 * half_len * forward - half_wid * left,
+        ]
+    )
     _fill_polygon(image, _world_to_pixel(nose, size), _CAR_NOSE)
     return image

@@ -195,7 +195,9 @@ def masks_from_samples(
     if act.shape == (obs.shape[0], 1):
         act = act[:, 0]
     if act.shape != (obs.shape[0],):
-        raise ValueError(f"actions must have shape ({obs.shape[0]},) or ({obs.shape[0]}, 1) to match observations, got {act.shape}")
+        raise ValueError(
+            f"actions must have shape ({obs.shape[0]},) or ({obs.shape[0]}, 1) to match observations, got {act.shape}"
+        )
     if not (np.isfinite(obs).all() and np.isfinite(act).all()):
         raise ValueError("observations and actions must be finite")
     if np.any(np.abs(act) > 3.0):
@@ -304,9 +306,7 @@ def parse_mask(spec: Any, shape: tuple[int, int], source: str = "mask") -> np.nd
         bad = ~np.isin(mask, (0, 1))
         if bad.any():
             i, j = (int(v) for v in np.argwhere(bad)[0])
-            raise MaskFileError(
-                f"{source}: the mask must hold only 0/1 or booleans, got {mask[i, j]!r} at [{i}][{j}]"
-            )
+            raise MaskFileError(f"{source}: the mask must hold only 0/1 or booleans, got {mask[i, j]!r} at [{i}][{j}]")
     return mask.astype(bool)
 
 
@@ -330,12 +330,10 @@ def load_mask_file(path: Any, shape: tuple[int, int]) -> np.ndarray:
         raise MaskFileError(f"{source}: not valid JSON ({exc})") from None
     if isinstance(content, dict):
         if "mask" not in content:
-            raise MaskFileError(
-                f"{source}: a mask file object needs a \"mask\" key, got keys {sorted(content)[:10]}"
-            )
+            raise MaskFileError(f'{source}: a mask file object needs a "mask" key, got keys {sorted(content)[:10]}')
         content = content["mask"]
     if not isinstance(content, list):
         raise MaskFileError(
-            f"{source}: expected a list of lists (or an object with \"mask\"), got {type(content).__name__}"
+            f'{source}: expected a list of lists (or an object with "mask"), got {type(content).__name__}'
         )
     return parse_mask(content, shape, source)

@@ -32,8 +32,18 @@ REFERENCE_SEED = 0
 
 #: Stored (random, expert) means from compute_reference_returns(env_id, 200, 0), with their std.
 STORED_REFERENCES: dict[str, dict[str, float]] = {
-    CAR_ENV_ID: {"random": -256.53476751568405, "random_std": 93.44554098969684, "expert": 119.00241650106531, "expert_std": 2.904714165930284},
-    PENDULUM_ENV_ID: {"random": 5.055, "random_std": 3.4441218038855705, "expert": PENDULUM_MAX_RETURN, "expert_std": 0.0},
+    CAR_ENV_ID: {
+        "random": -256.53476751568405,
+        "random_std": 93.44554098969684,
+        "expert": 119.00241650106531,
+        "expert_std": 2.904714165930284,
+    },
+    PENDULUM_ENV_ID: {
+        "random": 5.055,
+        "random_std": 3.4441218038855705,
+        "expert": PENDULUM_MAX_RETURN,
+        "expert_std": 0.0,
+    },
 }
 
 
@@ -45,7 +55,9 @@ def stored_reference_returns(env_id: str) -> tuple[float, float]:
     return float(ref["random"]), float(ref["expert"])
 
 
-def rollout_returns(env_id: str, policy: Callable[[np.ndarray], np.ndarray] | None, episodes: int, seed: int) -> np.ndarray:
+def rollout_returns(
+    env_id: str, policy: Callable[[np.ndarray], np.ndarray] | None, episodes: int, seed: int
+) -> np.ndarray:
     """Returns of ``episodes`` episodes (episode k reset with ``seed + k``).
 
     ``policy`` maps an observation to an action; None is the uniform random policy, whose draws
@@ -77,7 +89,9 @@ def rollout_returns(env_id: str, policy: Callable[[np.ndarray], np.ndarray] | No
     return returns
 
 
-def compute_reference_returns(env_id: str, episodes: int = REFERENCE_EPISODES, seed: int = REFERENCE_SEED) -> dict[str, float]:
+def compute_reference_returns(
+    env_id: str, episodes: int = REFERENCE_EPISODES, seed: int = REFERENCE_SEED
+) -> dict[str, float]:
     """Recompute the references of a resolved env id: means and stds over ``episodes``."""
     if env_id == CAR_ENV_ID:
         from focus_rs.envs.car_driving import CarExpert
@@ -92,7 +106,12 @@ def compute_reference_returns(env_id: str, episodes: int = REFERENCE_EPISODES, s
         }
     if env_id == PENDULUM_ENV_ID:
         random_returns = rollout_returns(env_id, None, episodes, seed)
-        return {"random": float(random_returns.mean()), "random_std": float(random_returns.std()), "expert": PENDULUM_MAX_RETURN, "expert_std": 0.0}
+        return {
+            "random": float(random_returns.mean()),
+            "random_std": float(random_returns.std()),
+            "expert": PENDULUM_MAX_RETURN,
+            "expert_std": 0.0,
+        }
     raise ValueError(f"no reference procedure for env id {env_id!r}; known: {sorted(STORED_REFERENCES)}")
 
 

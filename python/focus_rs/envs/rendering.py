@@ -41,7 +41,9 @@ def make_pendulum_render_env(render_mode: str = "rgb_array", **kwargs: Any):
     import gymnasium
 
     if render_mode not in ("rgb_array", "depth_array", "rgbd_tuple", "human"):
-        raise ValueError(f"render_mode must be one of 'rgb_array', 'depth_array', 'rgbd_tuple', 'human', got {render_mode!r}")
+        raise ValueError(
+            f"render_mode must be one of 'rgb_array', 'depth_array', 'rgbd_tuple', 'human', got {render_mode!r}"
+        )
     backend_was_set = "MUJOCO_GL" in os.environ
     backend = os.environ.setdefault("MUJOCO_GL", DEFAULT_MUJOCO_GL).lower()
     if backend in HEADLESS_BACKENDS:
@@ -60,12 +62,18 @@ def make_pendulum_render_env(render_mode: str = "rgb_array", **kwargs: Any):
     except Exception as exc:  # the GL stack raises many types (FatalError, AttributeError, ImportError)
         if env is not None:
             env.close()
-        note = " (MUJOCO_GL was set by focus_rs after mujoco had been imported; set it in the shell before starting Python)" if late else ""
+        note = (
+            " (MUJOCO_GL was set by focus_rs after mujoco had been imported; set it in the shell before starting Python)"
+            if late
+            else ""
+        )
         raise HeadlessRenderingError(
             f"cannot render {PENDULUM_ENV_ID} headlessly with MUJOCO_GL={backend!r}{note}: {type(exc).__name__}: {exc}. "
             f"This needs {_install_hint(backend)}; or pick another backend with MUJOCO_GL=egl|osmesa."
         ) from exc
     if render_mode == "rgb_array" and (frame is None or getattr(frame, "ndim", 0) != 3):
         env.close()
-        raise HeadlessRenderingError(f"MUJOCO_GL={backend!r} returned no RGB frame for {PENDULUM_ENV_ID}: got {type(frame).__name__}")
+        raise HeadlessRenderingError(
+            f"MUJOCO_GL={backend!r} returned no RGB frame for {PENDULUM_ENV_ID}: got {type(frame).__name__}"
+        )
     return env

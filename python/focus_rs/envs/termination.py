@@ -35,7 +35,9 @@ def _check_next_obs(next_obs: Any, state_dim: int, env_name: str) -> Any:
     if not (_is_torch(next_obs) or isinstance(next_obs, np.ndarray)):
         next_obs = np.asarray(next_obs, dtype=np.float64)
     if next_obs.ndim < 1 or next_obs.shape[-1] != state_dim:
-        raise ValueError(f"next_obs for {env_name} must have last dimension {state_dim}, got shape {tuple(next_obs.shape)}")
+        raise ValueError(
+            f"next_obs for {env_name} must have last dimension {state_dim}, got shape {tuple(next_obs.shape)}"
+        )
     if _is_torch(next_obs):
         if not next_obs.is_floating_point():
             next_obs = next_obs.double()
@@ -143,8 +145,14 @@ def locomotion_rule(base_name: str, state_dim: int, env_name: str) -> Terminatio
     def mountain_car(next_obs: Any) -> Any:
         return (next_obs[..., 0] >= 0.45) & (next_obs[..., 1] >= 0.0)
 
-    bodies = {"Hopper": hopper, "Walker2d": walker, "Ant": ant, "Humanoid": humanoid,
-              "InvertedDoublePendulum": double_pendulum, "MountainCarContinuous": mountain_car}
+    bodies = {
+        "Hopper": hopper,
+        "Walker2d": walker,
+        "Ant": ant,
+        "Humanoid": humanoid,
+        "InvertedDoublePendulum": double_pendulum,
+        "MountainCarContinuous": mountain_car,
+    }
     body = bodies[base_name]
 
     def rule(obs: Any, act: Any, next_obs: Any) -> Any:
@@ -157,7 +165,12 @@ def locomotion_rule(base_name: str, state_dim: int, env_name: str) -> Terminatio
 
 #: Gymnasium envs (by name without version) that terminate by a rule of their state.
 LOCOMOTION_RULES: tuple[str, ...] = (
-    "Hopper", "Walker2d", "Ant", "Humanoid", "InvertedDoublePendulum", "MountainCarContinuous",
+    "Hopper",
+    "Walker2d",
+    "Ant",
+    "Humanoid",
+    "InvertedDoublePendulum",
+    "MountainCarContinuous",
 )
 #: Gymnasium envs (by name without version) that never terminate, only truncate.
 NEVER_TERMINATING: tuple[str, ...] = ("HalfCheetah", "Swimmer", "Reacher", "Pusher", "HumanoidStandup", "Pendulum")
@@ -175,4 +188,3 @@ def termination_fn_for(env_id: str) -> TerminationFn:
         return _RULES[env_id]
     except KeyError:
         raise ValueError(f"no termination rule for env id {env_id!r}; known: {sorted(_RULES)}") from None
-

@@ -15,7 +15,8 @@ def _call_policy(act_fn: Callable[..., Any]) -> Callable[[np.ndarray, bool], np.
     """Adapt `act_fn(obs, deterministic)` or `act_fn(obs)` to the two-argument form."""
     try:
         params = [
-            p for p in inspect.signature(act_fn).parameters.values()
+            p
+            for p in inspect.signature(act_fn).parameters.values()
             if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.VAR_POSITIONAL)
         ]
     except (TypeError, ValueError):  # builtins without a signature

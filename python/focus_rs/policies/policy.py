@@ -137,9 +137,7 @@ class Policy:
         except (TypeError, ValueError) as exc:
             raise TypeError(f"obs must be a numeric array, got {type(obs).__name__}: {exc}") from exc
         if obs_array.ndim not in (1, 2) or obs_array.shape[-1] != self.obs_dim:
-            raise ValueError(
-                f"obs must have shape ({self.obs_dim},) or (N, {self.obs_dim}), got {obs_array.shape}"
-            )
+            raise ValueError(f"obs must have shape ({self.obs_dim},) or (N, {self.obs_dim}), got {obs_array.shape}")
         if not np.all(np.isfinite(obs_array)):
             raise ValueError("obs contains NaN or infinite values")
         single = obs_array.ndim == 1
@@ -229,7 +227,14 @@ class Policy:
                 f"(this focus-rs reads {POLICY_FORMAT_VERSION})"
             )
         required = (
-            "obs_dim", "act_dim", "action_low", "action_high", "hidden_sizes", "env_id", "metadata_json", "actor"
+            "obs_dim",
+            "act_dim",
+            "action_low",
+            "action_high",
+            "hidden_sizes",
+            "env_id",
+            "metadata_json",
+            "actor",
         )
         missing = [key for key in required if key not in state]
         if missing:
@@ -271,9 +276,7 @@ class Policy:
         )
 
     @classmethod
-    def _build(
-        cls, source: str, device: str | torch.device, *, actor: Any, seed: Any = 0, **fields: Any
-    ) -> Policy:
+    def _build(cls, source: str, device: str | torch.device, *, actor: Any, seed: Any = 0, **fields: Any) -> Policy:
         try:
             policy = cls(**fields, seed=int(seed), device=device)
         except (TypeError, ValueError) as exc:
@@ -362,4 +365,3 @@ def load_policy(run_dir_or_file: str | os.PathLike[str], *, device: str | torch.
     elif not path.exists():
         raise PolicyFileError(f"{str(path)!r} does not exist (expected a run directory or a policy file)")
     return Policy.load(path, device=device)
-

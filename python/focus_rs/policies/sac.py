@@ -116,9 +116,7 @@ class SquashedGaussianActor(nn.Module):
         self.register_buffer("action_scale", (high - low) / 2.0)
         self.register_buffer("action_bias", (high + low) / 2.0)
 
-    def forward(
-        self, obs: torch.Tensor, noise: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Action and its log-probability; `noise` None gives the deterministic (mean) action."""
         mean, log_std = self.trunk(obs).chunk(2, dim=-1)
         log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
@@ -297,10 +295,16 @@ class SACAgent:
             torch._foreach_mul_(self._target_params, 1.0 - cfg.tau)
             torch._foreach_add_(self._target_params, self._critic_params, alpha=cfg.tau)
             # One transfer for all diagnostics instead of one synchronising .item() each.
-            values = torch.stack([
-                critic_loss.detach(), actor_loss.detach(), alpha_loss.detach(), self.log_alpha.exp(),
-                q1.mean(), -log_prob.mean(),
-            ]).tolist()
+            values = torch.stack(
+                [
+                    critic_loss.detach(),
+                    actor_loss.detach(),
+                    alpha_loss.detach(),
+                    self.log_alpha.exp(),
+                    q1.mean(),
+                    -log_prob.mean(),
+                ]
+            ).tolist()
         self.num_updates += 1
         return dict(zip(("critic_loss", "actor_loss", "alpha_loss", "alpha", "q_mean", "entropy"), values))
 
@@ -316,23 +320,25 @@ class SACAgent:
         A deep copy: later updates of this agent do not change it (optimiser state_dicts alone would
         share their moment tensors with the live optimiser).
         """
-        return copy.deepcopy({
-            "obs_dim": self.obs_dim,
-            "act_dim": self.act_dim,
-            "action_low": self.action_low.copy(),
-            "action_high": self.action_high.copy(),
-            "config": self.config.to_dict(),
-            "seed": self.seed,
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "log_alpha": self.log_alpha.detach().clone(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "alpha_optimizer": self.alpha_optimizer.state_dict(),
-            "generator": self.generator.get_state(),
-            "num_updates": self.num_updates,
-        })
+        return copy.deepcopy(
+            {
+                "obs_dim": self.obs_dim,
+                "act_dim": self.act_dim,
+                "action_low": self.action_low.copy(),
+                "action_high": self.action_high.copy(),
+                "config": self.config.to_dict(),
+                "seed": self.seed,
+                "actor": self.actor.state_dict(),
+                "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
+                "log_alpha": self.log_alpha.detach().clone(),
+                "actor_optimizer": self.actor_optimizer.state_dict(),
+                "critic_optimizer": self.critic_optimizer.state_dict(),
+                "alpha_optimizer": self.alpha_optimizer.state_dict(),
+                "generator": self.generator.get_state(),
+                "num_updates": self.num_updates,
+            }
+        )
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore a `state_dict()`; dimensions must match this agent."""
@@ -359,8 +365,13 @@ class SACAgent:
         """Rebuild an agent (config and bounds included) from `state_dict()`."""
         config = SACConfig(**dict(state["config"]))
         agent = cls(
-            int(state["obs_dim"]), int(state["act_dim"]), state["action_low"], state["action_high"],
-            config, seed=int(state["seed"]), device=device,
+            int(state["obs_dim"]),
+            int(state["act_dim"]),
+            state["action_low"],
+            state["action_high"],
+            config,
+            seed=int(state["seed"]),
+            device=device,
         )
         agent.load_state_dict(state)
         return agent

@@ -104,7 +104,5 @@ def load_checkpoint(path: str | os.PathLike[str], expected_keys: Iterable[str] =
         raise CheckpointError(f"checkpoint {str(path)!r} holds a {type(obj).__name__}, expected a dict")
     missing = [key for key in expected_keys if key not in obj]
     if missing:
-        raise CheckpointError(
-            f"checkpoint {str(path)!r} lacks keys {missing}; it has {sorted(obj)} (another format?)"
-        )
+        raise CheckpointError(f"checkpoint {str(path)!r} lacks keys {missing}; it has {sorted(obj)} (another format?)")
     return obj

@@ -243,7 +243,9 @@ class EnsembleDynamics(nn.Module):
             self.architecture: Literal["shared", "per_output"] = "shared"
             self.mask = None
             self.reward_mask = None
-            self.network = BatchedMLP(cfg.ensemble_size, self.in_dim, cfg.hidden_dims, 2 * self.out_dim, cfg.weight_decays)
+            self.network = BatchedMLP(
+                cfg.ensemble_size, self.in_dim, cfg.hidden_dims, 2 * self.out_dim, cfg.weight_decays
+            )
         else:
             self.architecture = "per_output"
             self.mask = _check_mask("mask", mask, (self.in_dim, self.obs_dim))
@@ -491,7 +493,9 @@ class EnsembleDynamics(nn.Module):
     def predict(self, obs: np.ndarray | torch.Tensor, act: np.ndarray | torch.Tensor) -> Prediction:
         """`step` for numpy or torch inputs; numpy in gives numpy (float32) out."""
         if isinstance(obs, torch.Tensor):
-            return self.step(obs.to(self.device, torch.float32), torch.as_tensor(act, dtype=torch.float32, device=self.device))
+            return self.step(
+                obs.to(self.device, torch.float32), torch.as_tensor(act, dtype=torch.float32, device=self.device)
+            )
         obs_t = torch.as_tensor(_check_2d("obs", obs, self.obs_dim), dtype=torch.float32, device=self.device)
         act_t = torch.as_tensor(_check_2d("act", act, self.act_dim), dtype=torch.float32, device=self.device)
         pred = self.step(obs_t, act_t)
@@ -530,7 +534,9 @@ class EnsembleDynamics(nn.Module):
         meta_path, weights_path = directory / _META_FILE, directory / _WEIGHTS_FILE
         for path in (meta_path, weights_path):
             if not path.is_file():
-                raise FileNotFoundError(f"world model file {path} not found (expected {_META_FILE} and {_WEIGHTS_FILE})")
+                raise FileNotFoundError(
+                    f"world model file {path} not found (expected {_META_FILE} and {_WEIGHTS_FILE})"
+                )
         try:
             meta = json.loads(meta_path.read_text())
         except json.JSONDecodeError as exc:

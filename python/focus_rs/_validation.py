@@ -17,9 +17,6 @@ import numpy as np
 
 from focus_rs._core import (
     MAX_JOBS,
-    MAX_NULL_SAMPLES,
-    MAX_REPEATS,
-    MAX_SAMPLES,
     MIN_ROWS,
     InvalidInputError,
     InvalidOptionError,

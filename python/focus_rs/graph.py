@@ -215,7 +215,9 @@ def format_matrix_text(
     row_width = max(len(name) for name in input_names)
     widths = [max(len(target_names[j]), *(len(row[j]) for row in cells)) for j in range(len(target_names))]
     gap = "  "
-    header = " " * row_width + "".join(gap + name.rjust(width) + " " for name, width in zip(target_names, widths))
+    header = " " * row_width + "".join(
+        gap + name.rjust(width) + " " for name, width in zip(target_names, widths, strict=True)
+    )
     lines = [header.rstrip()]
     for i, name in enumerate(input_names):
         row = name.ljust(row_width) + "".join(
@@ -240,7 +242,7 @@ def mark_mask_errors(axes: Any, mask: np.ndarray, true_mask: np.ndarray) -> tupl
         "missing edge": (missing_edges, "tab:orange", "dashed"),
     }
     for cells, colour, line_style in styles.values():
-        for i, j in zip(*np.nonzero(cells)):
+        for i, j in zip(*np.nonzero(cells), strict=True):
             axes.add_patch(
                 Rectangle(
                     (j - 0.45, i - 0.45),

@@ -21,7 +21,6 @@ from focus_rs.policies.replay_buffer import ReplayBuffer
 from focus_rs.policies.sac import SACAgent
 from focus_rs.world_models.ensemble import EnsembleDynamics
 
-
 PENALTY_SOURCES = ("all", "state")
 
 

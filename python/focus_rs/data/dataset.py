@@ -162,7 +162,7 @@ class TransitionDataset:
         """One slice per episode, in storage order."""
         ends = self.episode_ends()
         starts = np.concatenate([[0], ends[:-1] + 1]) if ends.size else np.zeros(0, dtype=int)
-        return [slice(int(s), int(e) + 1) for s, e in zip(starts, ends)]
+        return [slice(int(s), int(e) + 1) for s, e in zip(starts, ends, strict=True)]
 
     def episode_returns(self) -> np.ndarray:
         """Undiscounted return of every episode (cut episodes included), float64."""

@@ -571,14 +571,16 @@ def _minari_to_dataset(dataset: Any, name: str) -> TransitionDataset:
         ep_id = episode["id"]
         if not isinstance(obs, np.ndarray):
             raise DatasetValidationError(
-                f"Minari dataset {name}: episode {ep_id} has {type(obs).__name__} observations; only Box spaces are supported"
+                f"Minari dataset {name}: episode {ep_id} has {type(obs).__name__} observations; "
+                "only Box spaces are supported"
             )
         rewards = np.asarray(episode["rewards"])
         terminations = np.asarray(episode["terminations"], dtype=bool)
         steps = len(rewards)
         if obs.shape[0] != steps + 1:
             raise DatasetValidationError(
-                f"Minari dataset {name}: episode {ep_id} has {obs.shape[0]} observations for {steps} steps (expected {steps + 1})"
+                f"Minari dataset {name}: episode {ep_id} has {obs.shape[0]} observations for {steps} steps "
+                f"(expected {steps + 1})"
             )
         parts["observations"].append(obs[:-1].reshape(steps, -1))
         parts["next_observations"].append(obs[1:].reshape(steps, -1))

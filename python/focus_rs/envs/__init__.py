@@ -50,7 +50,8 @@ def resolve_env_id(name_or_id: str) -> str:
     """Map a short name ("car", "pendulum") or a full id to the gymnasium id; ValueError otherwise."""
     if not isinstance(name_or_id, str):
         raise TypeError(
-            f"env must be a str (one of {sorted(ENV_IDS)} or {sorted(ENV_IDS.values())}), got {type(name_or_id).__name__}"
+            f"env must be a str (one of {sorted(ENV_IDS)} or {sorted(ENV_IDS.values())}), "
+            f"got {type(name_or_id).__name__}"
         )
     if name_or_id in ENV_IDS:
         return ENV_IDS[name_or_id]

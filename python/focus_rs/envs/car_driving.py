@@ -289,7 +289,7 @@ def _fill_polygon(image: np.ndarray, vertices_px: np.ndarray, color: np.ndarray)
     inside = np.zeros(cols.shape, dtype=bool)
     x0, y0 = vertices_px[:, 0], vertices_px[:, 1]
     x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
-    for xa, ya, xb, yb in zip(x0, y0, x1, y1):
+    for xa, ya, xb, yb in zip(x0, y0, x1, y1, strict=True):
         crosses = (ya > rows) != (yb > rows)
         with np.errstate(divide="ignore", invalid="ignore"):
             x_at = xa + (rows - ya) * (xb - xa) / (yb - ya)
@@ -302,7 +302,7 @@ def _draw_polyline(image: np.ndarray, points_px: np.ndarray, color: np.ndarray) 
     size = image.shape[0]
     if len(points_px) == 1:
         points_px = np.repeat(points_px, 2, axis=0)
-    for start, end in zip(points_px[:-1], points_px[1:]):
+    for start, end in zip(points_px[:-1], points_px[1:], strict=True):
         n = max(2, int(np.ceil(np.abs(end - start).max())) + 1)
         samples = start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
         for dc in (0, 1):  # two pixels thick

@@ -87,7 +87,7 @@ def _sample_pendulum_inputs(n_states: int, seed: int) -> tuple[np.ndarray, np.nd
                 episode += 1
             pools.append((observations, actions))
         chosen_obs, chosen_act = [], []
-        for (observations, actions), quota in zip(pools, quotas):
+        for (observations, actions), quota in zip(pools, quotas, strict=True):
             pick = rng.choice(len(observations), size=quota, replace=False)
             chosen_obs.append(np.asarray(observations)[pick])
             chosen_act.append(np.asarray(actions)[pick])

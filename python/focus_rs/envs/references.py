@@ -19,7 +19,7 @@ recomputes and prints them); a test checks them against a recomputation.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

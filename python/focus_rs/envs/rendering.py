@@ -63,12 +63,14 @@ def make_pendulum_render_env(render_mode: str = "rgb_array", **kwargs: Any):
         if env is not None:
             env.close()
         note = (
-            " (MUJOCO_GL was set by focus_rs after mujoco had been imported; set it in the shell before starting Python)"
+            " (MUJOCO_GL was set by focus_rs after mujoco had been imported;"
+            " set it in the shell before starting Python)"
             if late
             else ""
         )
         raise HeadlessRenderingError(
-            f"cannot render {PENDULUM_ENV_ID} headlessly with MUJOCO_GL={backend!r}{note}: {type(exc).__name__}: {exc}. "
+            f"cannot render {PENDULUM_ENV_ID} headlessly with MUJOCO_GL={backend!r}{note}: "
+            f"{type(exc).__name__}: {exc}. "
             f"This needs {_install_hint(backend)}; or pick another backend with MUJOCO_GL=egl|osmesa."
         ) from exc
     if render_mode == "rgb_array" and (frame is None or getattr(frame, "ndim", 0) != 3):

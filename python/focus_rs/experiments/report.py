@@ -478,7 +478,7 @@ def _generalisation_figure(name: str, results: list[dict[str, Any]], target: Pat
         axes[0][0].fill_between(xs, lows, highs, alpha=0.2, color=line.get_color())
         for i, source in enumerate(error_sets, start=1):
             if errors[source]:
-                ex, em, es = (np.array(v) for v in zip(*errors[source]))
+                ex, em, es = (np.array(v) for v in zip(*errors[source], strict=True))
                 axes[0][i].errorbar(ex, em, yerr=es, marker="o", capsize=3, label=method, color=line.get_color())
     axes[0][0].set_xlabel("X (% of medium-replay added to medium)")
     axes[0][0].set_ylabel("final normalised return (mean, 95% CI)")

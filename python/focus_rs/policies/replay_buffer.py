@@ -143,7 +143,8 @@ class ReplayBuffer:
         never_wrapped = int(state["total_added"]) == size
         if saved_capacity != self.capacity and (not never_wrapped or size > self.capacity):
             raise ValueError(
-                f"buffer state (capacity {saved_capacity}, {size} stored) cannot be loaded into capacity {self.capacity}"
+                f"buffer state (capacity {saved_capacity}, {size} stored) "
+                f"cannot be loaded into capacity {self.capacity}"
             )
         for key in _KEYS:
             getattr(self, key)[:size] = state[key]

@@ -306,7 +306,7 @@ class SACAgent:
                 ]
             ).tolist()
         self.num_updates += 1
-        return dict(zip(("critic_loss", "actor_loss", "alpha_loss", "alpha", "q_mean", "entropy"), values))
+        return dict(zip(("critic_loss", "actor_loss", "alpha_loss", "alpha", "q_mean", "entropy"), values, strict=True))
 
     def _set_critic_requires_grad(self, flag: bool) -> None:
         # A flat parameter list: nn.Module.requires_grad_ walks the module tree on every call.

@@ -98,7 +98,8 @@ class WorldModelConfig:
             raise ValueError(f"num_elites must be in 1..ensemble_size={self.ensemble_size}, got {self.num_elites}")
         if len(self.weight_decays) != len(self.hidden_dims) + 1:
             raise ValueError(
-                f"weight_decays needs len(hidden_dims) + 1 = {len(self.hidden_dims) + 1} values, got {len(self.weight_decays)}"
+                f"weight_decays needs len(hidden_dims) + 1 = {len(self.hidden_dims) + 1} values, "
+                f"got {len(self.weight_decays)}"
             )
         if not 0.0 < self.holdout_ratio < 1.0:
             raise ValueError(f"holdout_ratio must be in (0, 1), got {self.holdout_ratio}")
@@ -424,7 +425,7 @@ class EnsembleDynamics(nn.Module):
                 best = torch.where(improved, mse, best)
                 members = torch.nonzero(improved).flatten().tolist()
                 with torch.no_grad():
-                    for (param, rows), saved in zip(self._member_params(), snapshot):
+                    for (param, rows), saved in zip(self._member_params(), snapshot, strict=True):
                         for m in members:
                             saved[m * rows : (m + 1) * rows] = param[m * rows : (m + 1) * rows]
                 epochs_since_update = 0
@@ -447,7 +448,7 @@ class EnsembleDynamics(nn.Module):
         if bar is not None:
             bar.close()
         with torch.no_grad():
-            for (param, _), saved in zip(self._member_params(), snapshot):
+            for (param, _), saved in zip(self._member_params(), snapshot, strict=True):
                 param.copy_(saved)
         mse = self._holdout_mse(x_hold, y_hold).cpu()
         elites = torch.argsort(mse)[: cfg.num_elites]

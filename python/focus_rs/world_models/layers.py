@@ -74,7 +74,8 @@ class BatchedMLP(nn.Module):
         super().__init__()
         if len(weight_decays) != len(hidden_dims) + 1:
             raise ValueError(
-                f"weight_decays must have len(hidden_dims) + 1 = {len(hidden_dims) + 1} values, got {len(weight_decays)}"
+                f"weight_decays must have len(hidden_dims) + 1 = {len(hidden_dims) + 1} values, "
+                f"got {len(weight_decays)}"
             )
         widths = (in_features, *hidden_dims, out_features)
         self.layers = nn.ModuleList(

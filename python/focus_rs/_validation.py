@@ -15,12 +15,16 @@ from typing import Any
 
 import numpy as np
 
+# The MAX_* bounds are re-exported (`as` form): the public functions check options against them here.
 from focus_rs._core import (
     MAX_JOBS,
     MIN_ROWS,
     InvalidInputError,
     InvalidOptionError,
 )
+from focus_rs._core import MAX_NULL_SAMPLES as MAX_NULL_SAMPLES
+from focus_rs._core import MAX_REPEATS as MAX_REPEATS
+from focus_rs._core import MAX_SAMPLES as MAX_SAMPLES
 
 # The fewest rows a test accepts (the core's limit: z-scoring and the Gamma moments need spread).
 MIN_SAMPLES = MIN_ROWS

@@ -13,6 +13,7 @@ MAX_NULL_SAMPLES: int
 MAX_SAMPLES: int
 MAX_REPEATS: int
 MAX_JOBS: int
+LARGE_N_MIN_BLOCKS: int
 
 class FocusError(Exception): ...
 class InvalidInputError(FocusError, ValueError): ...
@@ -67,6 +68,55 @@ def discover(
 ) -> dict[str, Any]:
     """The FOCUS sweep: pvalues, statistics, edge_frequency, mask, threshold, repeat_pvalues,
     repeat_thresholds, samples_per_sweep, sweeps."""
+
+# The large-n block route (focus_rs.large_n): per-block GP fits, per-unit moments, aggregation.
+def large_n_fit(
+    states: npt.NDArray[np.float64],
+    actions: npt.NDArray[np.float64],
+    next_states: npt.NDArray[np.float64],
+    target: str,
+    subtract_own_state: bool,
+    block_size: int,
+    pilot_size: int,
+    seed: int,
+    gp_max_iter: int = 100,
+    n_jobs: int | None = None,
+) -> tuple[npt.NDArray[np.float64], int]:
+    """(encoded per-problem fits, number of blocks)."""
+
+def large_n_units(
+    states: npt.NDArray[np.float64],
+    actions: npt.NDArray[np.float64],
+    next_states: npt.NDArray[np.float64],
+    target: str,
+    subtract_own_state: bool,
+    block_size: int,
+    fits: npt.NDArray[np.float64],
+    units: npt.NDArray[np.int64],
+    n_jobs: int | None = None,
+    progress: Callable[[int, int], Any] | None = None,
+) -> npt.NDArray[np.float64]:
+    """Moments of shape (len(units), n_outputs, 3) for the (block, input) units."""
+
+def large_n_aggregate(
+    moments: npt.NDArray[np.float64], n_inputs: int, n_outputs: int
+) -> dict[str, npt.NDArray[np.float64]]:
+    """pvalues, statistics and inflation matrices (n_inputs, n_outputs) from per-block moments."""
+
+def large_n_kci_test(
+    x: npt.NDArray[np.float64],
+    y: npt.NDArray[np.float64],
+    z: npt.NDArray[np.float64] | None,
+    block_size: int,
+    pilot_size: int,
+    seed: int,
+    gp_max_iter: int = 100,
+    n_jobs: int | None = None,
+) -> tuple[float, float, float, int]:
+    """(pvalue, statistic, inflation, number of blocks) of one block KCI test."""
+
+def large_n_block_bytes(block_size: int, workers: int) -> int:
+    """Memory of the block matrices for `workers` workers, in bytes."""
 
 # Test hooks (not API).
 # Present only in a build with the `test-hooks` cargo feature (scripts/test.sh).

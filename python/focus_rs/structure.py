@@ -444,6 +444,11 @@ class CausalStructure:
         version: focus-rs version that produced it.
     """
 
+    # Set by discover_structure after construction (rows the p-values are worth; episode boundaries).
+    effective_samples: float
+    effective_samples_matrix: np.ndarray
+    episode_starts: np.ndarray | None
+
     def __init__(
         self,
         *,
@@ -729,7 +734,7 @@ def _matrix_of_shape(values: Any, name: str, shape: tuple[int, ...], dtype: type
         return array.astype(bool)
     if array.dtype.kind not in "iuf":
         raise InvalidInputError(f"{name} must hold numbers, got dtype {array.dtype}")
-    converted = array.astype(dtype)
+    converted: np.ndarray = array.astype(dtype)
     if not np.all(np.isfinite(converted)):
         raise InvalidInputError(f"{name} contains non-finite values")
     return converted

@@ -213,7 +213,8 @@ def true_next_observations(env_id: str, observations: Any, actions: Any) -> tupl
         env = gymnasium.make(env_id)
         try:
             env.reset(seed=0)
-            base = env.unwrapped
+            # A MujocoEnv; gymnasium types `unwrapped` as a plain Env, without `set_state`.
+            base: Any = env.unwrapped
             nxt = np.zeros_like(obs)
             rew = np.zeros(obs.shape[0])
             for i in range(obs.shape[0]):

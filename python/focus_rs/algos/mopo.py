@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -159,7 +159,8 @@ class MOPOTrainer:
         starts = self.rng.integers(0, len(self.real), size=self.rollout_batch)
         obs = self.real.observations[starts].astype(np.float32)
         added, rewards, penalties, terminated = 0, [], [], 0
-        for _ in range(cfg.rollout_horizon):
+        # __init__ refuses a config whose rollout_horizon is still None.
+        for _ in range(cast(int, cfg.rollout_horizon)):
             act = self.agent.act(obs).astype(np.float32)
             pred = self.model.predict(obs, act)
             next_obs = pred.next_obs

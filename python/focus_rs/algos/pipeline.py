@@ -222,7 +222,7 @@ def _record_start(config: TrainConfig, data: PreparedData, run: RunDirectory, re
 
 def _trained_policy(agent: Any) -> Any:
     try:
-        from focus_rs.policies import Policy  # type: ignore[attr-defined]
+        from focus_rs.policies import Policy
     except ImportError:
         return agent
     return Policy.from_agent(agent)

@@ -176,9 +176,9 @@ def execute(cfg: DatasetCommandConfig) -> int:
                 progress=cfg.progress,
             )
             written = [str(data.save_dataset(ds, dataset_id, overwrite=cfg.overwrite))]
-            for extra in (cfg.npz, cfg.hdf5):
-                if extra:
-                    written.append(str(data.save_dataset(ds, extra, overwrite=cfg.overwrite)))
+            for extra_path in (cfg.npz, cfg.hdf5):
+                if extra_path:
+                    written.append(str(data.save_dataset(ds, extra_path, overwrite=cfg.overwrite)))
         print(json.dumps({"id": dataset_id, "written": written, **ds.summary(), "metadata": ds.metadata}, indent=2))
         return 0
     if cfg.action == "list":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ class EvalConfig:
 
 def _policy_act(run_dir: Path, policy_path: Path) -> Any:
     """The run's policy as ``act(obs, deterministic)``: `focus_rs.load_policy` where available, else the SAC agent."""
+    load_policy: Callable[..., Any] | None
     try:
         from focus_rs import load_policy
     except ImportError:

@@ -246,7 +246,8 @@ def dataset_fingerprint(ds: TransitionDataset) -> str:
     for key in ARRAY_KEYS:
         arr = np.ascontiguousarray(getattr(ds, key))
         digest.update(f"{key}:{arr.dtype.str}:{arr.shape};".encode())
-        digest.update(memoryview(arr).cast("B"))
+        # numpy declares ndarray.__buffer__ only for Python >= 3.12 in its stubs; ndarrays are buffers on 3.10+.
+        digest.update(memoryview(arr).cast("B"))  # type: ignore[arg-type]
     return digest.hexdigest()
 
 

@@ -189,7 +189,10 @@ def save_npz(ds: TransitionDataset, path: str | os.PathLike[str], overwrite: boo
     path = Path(path)
     with _file_writer(path, overwrite) as tmp:
         with open(tmp, "wb") as handle:
-            np.savez(handle, **ds.arrays(), **{_METADATA_KEY: np.array(json.dumps(ds.metadata, sort_keys=True))})
+            # Typed as Any values: with ndarray values mypy assumes **kwargs could fill savez's `allow_pickle: bool`.
+            arrays: dict[str, Any] = ds.arrays()
+            metadata: dict[str, Any] = {_METADATA_KEY: np.array(json.dumps(ds.metadata, sort_keys=True))}
+            np.savez(handle, **arrays, **metadata)
     return path
 
 

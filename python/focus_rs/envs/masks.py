@@ -119,7 +119,8 @@ def pendulum_jacobians(observations: np.ndarray, actions: np.ndarray, eps: float
 
     env = gymnasium.make(PENDULUM_ENV_ID)
     try:
-        base = env.unwrapped
+        # A MujocoEnv; gymnasium types `unwrapped` as a plain Env, without `model` and `frame_skip`.
+        base: Any = env.unwrapped
         model, frame_skip = base.model, base.frame_skip
         data = mujoco.MjData(model)
         n = len(observations)

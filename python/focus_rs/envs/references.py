@@ -20,6 +20,7 @@ recomputes and prints them); a test checks them against a recomputation.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -72,7 +73,9 @@ def rollout_returns(
     register_envs()
     env = gymnasium.make(env_id)
     rng = np.random.default_rng(seed)
-    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    # A Box for every env here; gymnasium types `action_space` as a plain Space, without bounds.
+    action_space: Any = env.action_space
+    low, high = action_space.low.astype(np.float64), action_space.high.astype(np.float64)
     returns = np.empty(episodes)
     try:
         for k in range(episodes):

@@ -17,7 +17,7 @@ import json
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -234,8 +234,9 @@ def cell_plan(spec: ExperimentSpec, cell: Cell, info: DatasetInfo) -> dict[str, 
     train = config_json(config)
     mopo = resolve_rollout_settings(config.mopo, info.env_id, info.kind)
     plan["train"] = train
-    plan["rollout_horizon"] = int(mopo.rollout_horizon)
-    plan["penalty_coef"] = float(mopo.penalty_coef)
+    # resolve_rollout_settings fills both (None only ever means "not resolved yet").
+    plan["rollout_horizon"] = int(cast(int, mopo.rollout_horizon))
+    plan["penalty_coef"] = float(cast(float, mopo.penalty_coef))
     plan["model_error_datasets"] = [ref.source for ref in spec.model_error_datasets]
     plan["model_error_rows"] = spec.model_error_rows if spec.model_error_datasets else None
     return _plain(plan)

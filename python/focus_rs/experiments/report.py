@@ -22,7 +22,7 @@ import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -347,7 +347,8 @@ def _policy_report(
             if "note" in row:
                 lines.append(f"| {row['method']} | {row['note']} | |")
                 continue
-            poi = "" if "poi" not in row else _interval(*row["poi"], 2)
+            # row["poi"] is probability_of_improvement's (point, low, high).
+            poi = "" if "poi" not in row else _interval(*cast(tuple[float, float, float], row["poi"]), 2)
             lines.append(f"| {row['method']} | {_interval(row['iqm'], row['iqm_low'], row['iqm_high'])} | {poi} |")
     flagged = [f"{r['dataset']} / {r['method']}: {r['flags']}" for r in rows if r["flags"]]
     files.flags += [f"{name}: {f}" for f in flagged]
@@ -448,7 +449,7 @@ def _mix_ratio(result: dict[str, Any]) -> float | None:
 def _generalisation_figure(name: str, results: list[dict[str, Any]], target: Path, reps: int, seed: int) -> Path | None:
     """Return and world-model error against the mixing ratio X of mixed-X datasets (>= 2 ratios)."""
     mixed = [r for r in results if _mix_ratio(r) is not None]
-    ratios = sorted({_mix_ratio(r) for r in mixed})
+    ratios = sorted({ratio for r in mixed if (ratio := _mix_ratio(r)) is not None})
     if len(ratios) < 2:
         return None
     error_sets = sorted({k for r in mixed for k in (r.get("model_error") or {})})

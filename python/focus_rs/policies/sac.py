@@ -100,6 +100,10 @@ class TwinCritic(nn.Module):
 class SquashedGaussianActor(nn.Module):
     """Gaussian policy squashed by tanh and scaled to the action bounds."""
 
+    # Buffers registered in __init__ (declared so they type as tensors, not `Tensor | Module`).
+    action_scale: torch.Tensor
+    action_bias: torch.Tensor
+
     def __init__(
         self,
         obs_dim: int,
@@ -186,8 +190,8 @@ class SACAgent:
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, foreach=True)
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
+        self._critic_params: list[torch.Tensor] = list(self.critic.parameters())
+        self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(self.seed)
         self.num_updates = 0

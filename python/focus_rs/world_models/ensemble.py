@@ -24,13 +24,13 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
 from torch import nn
 
-from focus_rs.world_models.layers import BatchedMLP
+from focus_rs.world_models.layers import BatchedLinear, BatchedMLP
 
 FORMAT_VERSION = 1
 _WEIGHTS_FILE = "weights.pt"
@@ -157,7 +157,7 @@ class FitReport:
     history: list[dict[str, float]] = field(default_factory=list)
 
 
-def _check_2d(name: str, array: np.ndarray, columns: int | None = None) -> np.ndarray:
+def _check_2d(name: str, array: np.ndarray | torch.Tensor, columns: int | None = None) -> np.ndarray:
     array = np.asarray(array)
     if array.ndim != 2:
         raise ValueError(f"{name} must be 2-D (N, dim), got shape {array.shape}")
@@ -209,6 +209,13 @@ class EnsembleDynamics(nn.Module):
         seed: seeds the initialisation, the bootstrap batches and the sampling generator.
         device: torch device.
     """
+
+    # Buffers registered in __init__ (declared so they type as tensors, not `Tensor | Module`);
+    # input_masks exists only in the causal (per-output) architecture.
+    input_masks: torch.Tensor
+    input_mean: torch.Tensor
+    input_std: torch.Tensor
+    elites: torch.Tensor
 
     def __init__(
         self,
@@ -339,8 +346,10 @@ class EnsembleDynamics(nn.Module):
     def _member_params(self) -> list[tuple[torch.Tensor, int]]:
         """Each network parameter with its number of rows per member (to snapshot members)."""
         rows = 1 if self.architecture == "shared" else self.out_dim
-        params = []
-        for layer in self.network.layers:
+        params: list[tuple[torch.Tensor, int]] = []
+        for module in self.network.layers:
+            # nn.ModuleList types its items as Module; every layer of a BatchedMLP is a BatchedLinear.
+            layer = cast(BatchedLinear, module)
             params.append((layer.weight, rows))
             params.append((layer.bias, rows))
         return params

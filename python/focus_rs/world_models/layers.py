@@ -8,6 +8,7 @@ causal model) costs one kernel call per layer instead of a Python loop.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import nn
@@ -82,8 +83,12 @@ class BatchedMLP(nn.Module):
             BatchedLinear(num_networks, widths[k], widths[k + 1], weight_decays[k]) for k in range(len(widths) - 1)
         )
 
+    def _linear_layers(self) -> list[BatchedLinear]:
+        # nn.ModuleList types its items as Module; every item here is a BatchedLinear.
+        return [cast(BatchedLinear, layer) for layer in self.layers]
+
     def reset_parameters(self, generator: torch.Generator) -> None:
-        for layer in self.layers:
+        for layer in self._linear_layers():
             layer.reset_parameters(generator)
 
     def forward(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
@@ -93,4 +98,4 @@ class BatchedMLP(nn.Module):
         return self.layers[-1](x, index)
 
     def decay_loss(self) -> torch.Tensor:
-        return sum((layer.decay_loss() for layer in self.layers), torch.zeros(()))
+        return sum((layer.decay_loss() for layer in self._linear_layers()), torch.zeros(()))

@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Lint gates for the Python package: ruff (lint + format check, line length 120) and mypy.
+# Lint gates for the Python package: ruff (lint + format check, line length 120), mypy, and stubtest of
+# the compiled core against its stub (python/focus_rs/_core.pyi; reasons for each exception in
+# stubtest-allowlist.txt).
 # Usage: scripts/lint.sh [PATH ...]   (default: the whole package; the settings are in pyproject.toml)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,3 +12,5 @@ fi
 python3 -m ruff check "${targets[@]}"
 python3 -m ruff format --check "${targets[@]}"
 python3 -m mypy "${targets[@]}"
+# The repository stub (mypy_path in pyproject.toml) must match what the importable compiled module exports.
+python3 -m mypy.stubtest focus_rs._core --mypy-config-file pyproject.toml --allowlist stubtest-allowlist.txt

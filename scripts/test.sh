@@ -8,8 +8,10 @@ export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREAD
 python3 -m pip install --quiet --upgrade pip maturin
 # The tested build adds the `test-hooks` feature (private functions the Python tests call; the
 # published wheel leaves them out); the tests that need them fail instead of skipping here.
-MATURIN_PEP517_ARGS="--features test-hooks" python3 -m pip install --quiet ".[rl,test,graph,experiments,distributed]"
+MATURIN_PEP517_ARGS="--features test-hooks" python3 -m pip install --quiet ".[rl,test,graph,experiments,distributed,lint]"
 export FOCUS_RS_REQUIRE_TEST_HOOKS=1
+# ruff, ruff format, mypy and stubtest on the whole package (stubtest checks the installed core).
+bash scripts/lint.sh
 cargo fmt --check
 cargo clippy --all-targets -- -D warnings
 cargo clippy --all-targets --features python -- -D warnings

@@ -189,7 +189,10 @@ def save_npz(ds: TransitionDataset, path: str | os.PathLike[str], overwrite: boo
     path = Path(path)
     with _file_writer(path, overwrite) as tmp:
         with open(tmp, "wb") as handle:
-            np.savez(handle, **ds.arrays(), **{_METADATA_KEY: np.array(json.dumps(ds.metadata, sort_keys=True))})
+            # Typed as Any values: with ndarray values mypy assumes **kwargs could fill savez's `allow_pickle: bool`.
+            arrays: dict[str, Any] = ds.arrays()
+            metadata: dict[str, Any] = {_METADATA_KEY: np.array(json.dumps(ds.metadata, sort_keys=True))}
+            np.savez(handle, **arrays, **metadata)
     return path
 
 
@@ -218,8 +221,9 @@ def _load_npz(path: Path) -> TransitionDataset:
             f"pickled data is never loaded): {_one_line(exc)}"
         ) from None
     except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
-        raise DatasetValidationError(f"{path} is not a readable .npz file (empty, truncated or corrupt): "
-                                     f"{_one_line(exc)}") from None
+        raise DatasetValidationError(
+            f"{path} is not a readable .npz file (empty, truncated or corrupt): {_one_line(exc)}"
+        ) from None
     if isinstance(data, np.ndarray):
         raise DatasetValidationError(
             f"{path} holds a single array (.npy content), not an .npz archive of the arrays {list(ARRAY_KEYS)} "
@@ -231,8 +235,9 @@ def _load_npz(path: Path) -> TransitionDataset:
             try:
                 shape, dtype, stored = _npz_header(data, key)
             except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
-                raise DatasetValidationError(f"{path}: array {key!r} has no readable .npy header: "
-                                             f"{_one_line(exc)}") from None
+                raise DatasetValidationError(
+                    f"{path}: array {key!r} has no readable .npy header: {_one_line(exc)}"
+                ) from None
             if not dtype.hasobject:
                 _check_declared_size(path, key, shape, dtype, stored)
             try:
@@ -247,8 +252,9 @@ def _load_npz(path: Path) -> TransitionDataset:
                 ) from None
     raw = arrays.pop(_METADATA_KEY, None)
     if raw is not None and not (raw.ndim == 0 and raw.dtype.kind == "U"):
-        raise DatasetValidationError(f"{path}: {_METADATA_KEY!r} must be a JSON string, got a {raw.dtype} array "
-                                     f"of shape {raw.shape}")
+        raise DatasetValidationError(
+            f"{path}: {_METADATA_KEY!r} must be a JSON string, got a {raw.dtype} array of shape {raw.shape}"
+        )
     metadata = _parse_metadata(None if raw is None else str(raw), path)
     return _from_file_arrays(arrays, metadata, path)
 
@@ -311,15 +317,17 @@ def _parse_metadata(raw: str | bytes | None, source: Any) -> dict[str, Any]:
         except UnicodeDecodeError as exc:
             raise DatasetValidationError(f"{source}: metadata {_METADATA_KEY!r} is not UTF-8 text ({exc})") from None
     if not isinstance(raw, str):
-        raise DatasetValidationError(f"{source}: metadata {_METADATA_KEY!r} must be a JSON string, "
-                                     f"got {type(raw).__name__}")
+        raise DatasetValidationError(
+            f"{source}: metadata {_METADATA_KEY!r} must be a JSON string, got {type(raw).__name__}"
+        )
     try:
         metadata = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise DatasetValidationError(f"{source}: metadata {_METADATA_KEY!r} is not valid JSON ({exc})") from None
     if not isinstance(metadata, dict):
-        raise DatasetValidationError(f"{source}: metadata {_METADATA_KEY!r} must be a JSON object, "
-                                     f"got {type(metadata).__name__}")
+        raise DatasetValidationError(
+            f"{source}: metadata {_METADATA_KEY!r} must be a JSON object, got {type(metadata).__name__}"
+        )
     return metadata
 
 
@@ -329,8 +337,9 @@ def _load_hdf5(path: Path) -> TransitionDataset:
     try:
         handle = h5py.File(path, "r")
     except OSError as exc:
-        raise DatasetValidationError(f"{path} is not a readable HDF5 file (empty, truncated or another format): "
-                                     f"{_one_line(exc)}") from None
+        raise DatasetValidationError(
+            f"{path} is not a readable HDF5 file (empty, truncated or another format): {_one_line(exc)}"
+        ) from None
     with handle:
         arrays: dict[str, np.ndarray] = {}
         for key in (k for k in ARRAY_KEYS if k in handle):
@@ -503,8 +512,9 @@ def _open_minari(dataset_id_or_dir: str | Path) -> tuple[Any, str]:
     try:
         return opener(), name
     except Exception as exc:  # Minari raises JSONDecodeError, KeyError, AttributeError, OSError, ...
-        raise DatasetValidationError(f"Minari dataset {name} is unreadable (corrupt metadata or data): "
-                                     f"{_one_line(exc)}") from None
+        raise DatasetValidationError(
+            f"Minari dataset {name} is unreadable (corrupt metadata or data): {_one_line(exc)}"
+        ) from None
 
 
 def _repair_if_idle(root: Path, dataset_id: str) -> None:
@@ -523,8 +533,15 @@ def _repair_if_idle(root: Path, dataset_id: str) -> None:
 def _latest_version(root: Path, dataset_id: str) -> str:
     """An id without "-vN" names its latest local version (unchanged if there is none)."""
     folder = _dataset_folder(root, dataset_id)
-    versions = [int(p.parent.name.rsplit("-v", 1)[1]) for p in folder.parent.glob(f"{glob.escape(folder.name)}-v*/data")
-                if p.parent.name.rsplit("-v", 1)[1].isdigit()] if folder.parent.is_dir() else []
+    versions = (
+        [
+            int(p.parent.name.rsplit("-v", 1)[1])
+            for p in folder.parent.glob(f"{glob.escape(folder.name)}-v*/data")
+            if p.parent.name.rsplit("-v", 1)[1].isdigit()
+        ]
+        if folder.parent.is_dir()
+        else []
+    )
     return f"{dataset_id}-v{max(versions)}" if versions else dataset_id
 
 
@@ -557,14 +574,16 @@ def _minari_to_dataset(dataset: Any, name: str) -> TransitionDataset:
         ep_id = episode["id"]
         if not isinstance(obs, np.ndarray):
             raise DatasetValidationError(
-                f"Minari dataset {name}: episode {ep_id} has {type(obs).__name__} observations; only Box spaces are supported"
+                f"Minari dataset {name}: episode {ep_id} has {type(obs).__name__} observations; "
+                "only Box spaces are supported"
             )
         rewards = np.asarray(episode["rewards"])
         terminations = np.asarray(episode["terminations"], dtype=bool)
         steps = len(rewards)
         if obs.shape[0] != steps + 1:
             raise DatasetValidationError(
-                f"Minari dataset {name}: episode {ep_id} has {obs.shape[0]} observations for {steps} steps (expected {steps + 1})"
+                f"Minari dataset {name}: episode {ep_id} has {obs.shape[0]} observations for {steps} steps "
+                f"(expected {steps + 1})"
             )
         parts["observations"].append(obs[:-1].reshape(steps, -1))
         parts["next_observations"].append(obs[1:].reshape(steps, -1))

@@ -87,7 +87,7 @@ def _sample_pendulum_inputs(n_states: int, seed: int) -> tuple[np.ndarray, np.nd
                 episode += 1
             pools.append((observations, actions))
         chosen_obs, chosen_act = [], []
-        for (observations, actions), quota in zip(pools, quotas):
+        for (observations, actions), quota in zip(pools, quotas, strict=True):
             pick = rng.choice(len(observations), size=quota, replace=False)
             chosen_obs.append(np.asarray(observations)[pick])
             chosen_act.append(np.asarray(actions)[pick])
@@ -119,7 +119,8 @@ def pendulum_jacobians(observations: np.ndarray, actions: np.ndarray, eps: float
 
     env = gymnasium.make(PENDULUM_ENV_ID)
     try:
-        base = env.unwrapped
+        # A MujocoEnv; gymnasium types `unwrapped` as a plain Env, without `model` and `frame_skip`.
+        base: Any = env.unwrapped
         model, frame_skip = base.model, base.frame_skip
         data = mujoco.MjData(model)
         n = len(observations)
@@ -195,7 +196,9 @@ def masks_from_samples(
     if act.shape == (obs.shape[0], 1):
         act = act[:, 0]
     if act.shape != (obs.shape[0],):
-        raise ValueError(f"actions must have shape ({obs.shape[0]},) or ({obs.shape[0]}, 1) to match observations, got {act.shape}")
+        raise ValueError(
+            f"actions must have shape ({obs.shape[0]},) or ({obs.shape[0]}, 1) to match observations, got {act.shape}"
+        )
     if not (np.isfinite(obs).all() and np.isfinite(act).all()):
         raise ValueError("observations and actions must be finite")
     if np.any(np.abs(act) > 3.0):
@@ -304,9 +307,7 @@ def parse_mask(spec: Any, shape: tuple[int, int], source: str = "mask") -> np.nd
         bad = ~np.isin(mask, (0, 1))
         if bad.any():
             i, j = (int(v) for v in np.argwhere(bad)[0])
-            raise MaskFileError(
-                f"{source}: the mask must hold only 0/1 or booleans, got {mask[i, j]!r} at [{i}][{j}]"
-            )
+            raise MaskFileError(f"{source}: the mask must hold only 0/1 or booleans, got {mask[i, j]!r} at [{i}][{j}]")
     return mask.astype(bool)
 
 
@@ -330,12 +331,10 @@ def load_mask_file(path: Any, shape: tuple[int, int]) -> np.ndarray:
         raise MaskFileError(f"{source}: not valid JSON ({exc})") from None
     if isinstance(content, dict):
         if "mask" not in content:
-            raise MaskFileError(
-                f"{source}: a mask file object needs a \"mask\" key, got keys {sorted(content)[:10]}"
-            )
+            raise MaskFileError(f'{source}: a mask file object needs a "mask" key, got keys {sorted(content)[:10]}')
         content = content["mask"]
     if not isinstance(content, list):
         raise MaskFileError(
-            f"{source}: expected a list of lists (or an object with \"mask\"), got {type(content).__name__}"
+            f'{source}: expected a list of lists (or an object with "mask"), got {type(content).__name__}'
         )
     return parse_mask(content, shape, source)

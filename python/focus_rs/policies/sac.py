@@ -100,6 +100,10 @@ class TwinCritic(nn.Module):
 class SquashedGaussianActor(nn.Module):
     """Gaussian policy squashed by tanh and scaled to the action bounds."""
 
+    # Buffers registered in __init__ (declared so they type as tensors, not `Tensor | Module`).
+    action_scale: torch.Tensor
+    action_bias: torch.Tensor
+
     def __init__(
         self,
         obs_dim: int,
@@ -116,9 +120,7 @@ class SquashedGaussianActor(nn.Module):
         self.register_buffer("action_scale", (high - low) / 2.0)
         self.register_buffer("action_bias", (high + low) / 2.0)
 
-    def forward(
-        self, obs: torch.Tensor, noise: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Action and its log-probability; `noise` None gives the deterministic (mean) action."""
         mean, log_std = self.trunk(obs).chunk(2, dim=-1)
         log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
@@ -188,8 +190,8 @@ class SACAgent:
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, foreach=True)
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
+        self._critic_params: list[torch.Tensor] = list(self.critic.parameters())
+        self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(self.seed)
         self.num_updates = 0
@@ -297,12 +299,18 @@ class SACAgent:
             torch._foreach_mul_(self._target_params, 1.0 - cfg.tau)
             torch._foreach_add_(self._target_params, self._critic_params, alpha=cfg.tau)
             # One transfer for all diagnostics instead of one synchronising .item() each.
-            values = torch.stack([
-                critic_loss.detach(), actor_loss.detach(), alpha_loss.detach(), self.log_alpha.exp(),
-                q1.mean(), -log_prob.mean(),
-            ]).tolist()
+            values = torch.stack(
+                [
+                    critic_loss.detach(),
+                    actor_loss.detach(),
+                    alpha_loss.detach(),
+                    self.log_alpha.exp(),
+                    q1.mean(),
+                    -log_prob.mean(),
+                ]
+            ).tolist()
         self.num_updates += 1
-        return dict(zip(("critic_loss", "actor_loss", "alpha_loss", "alpha", "q_mean", "entropy"), values))
+        return dict(zip(("critic_loss", "actor_loss", "alpha_loss", "alpha", "q_mean", "entropy"), values, strict=True))
 
     def _set_critic_requires_grad(self, flag: bool) -> None:
         # A flat parameter list: nn.Module.requires_grad_ walks the module tree on every call.
@@ -316,23 +324,25 @@ class SACAgent:
         A deep copy: later updates of this agent do not change it (optimiser state_dicts alone would
         share their moment tensors with the live optimiser).
         """
-        return copy.deepcopy({
-            "obs_dim": self.obs_dim,
-            "act_dim": self.act_dim,
-            "action_low": self.action_low.copy(),
-            "action_high": self.action_high.copy(),
-            "config": self.config.to_dict(),
-            "seed": self.seed,
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "log_alpha": self.log_alpha.detach().clone(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "alpha_optimizer": self.alpha_optimizer.state_dict(),
-            "generator": self.generator.get_state(),
-            "num_updates": self.num_updates,
-        })
+        return copy.deepcopy(
+            {
+                "obs_dim": self.obs_dim,
+                "act_dim": self.act_dim,
+                "action_low": self.action_low.copy(),
+                "action_high": self.action_high.copy(),
+                "config": self.config.to_dict(),
+                "seed": self.seed,
+                "actor": self.actor.state_dict(),
+                "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
+                "log_alpha": self.log_alpha.detach().clone(),
+                "actor_optimizer": self.actor_optimizer.state_dict(),
+                "critic_optimizer": self.critic_optimizer.state_dict(),
+                "alpha_optimizer": self.alpha_optimizer.state_dict(),
+                "generator": self.generator.get_state(),
+                "num_updates": self.num_updates,
+            }
+        )
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore a `state_dict()`; dimensions must match this agent."""
@@ -359,8 +369,13 @@ class SACAgent:
         """Rebuild an agent (config and bounds included) from `state_dict()`."""
         config = SACConfig(**dict(state["config"]))
         agent = cls(
-            int(state["obs_dim"]), int(state["act_dim"]), state["action_low"], state["action_high"],
-            config, seed=int(state["seed"]), device=device,
+            int(state["obs_dim"]),
+            int(state["act_dim"]),
+            state["action_low"],
+            state["action_high"],
+            config,
+            seed=int(state["seed"]),
+            device=device,
         )
         agent.load_state_dict(state)
         return agent

@@ -24,13 +24,13 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
 from torch import nn
 
-from focus_rs.world_models.layers import BatchedMLP
+from focus_rs.world_models.layers import BatchedLinear, BatchedMLP
 
 FORMAT_VERSION = 1
 _WEIGHTS_FILE = "weights.pt"
@@ -98,7 +98,8 @@ class WorldModelConfig:
             raise ValueError(f"num_elites must be in 1..ensemble_size={self.ensemble_size}, got {self.num_elites}")
         if len(self.weight_decays) != len(self.hidden_dims) + 1:
             raise ValueError(
-                f"weight_decays needs len(hidden_dims) + 1 = {len(self.hidden_dims) + 1} values, got {len(self.weight_decays)}"
+                f"weight_decays needs len(hidden_dims) + 1 = {len(self.hidden_dims) + 1} values, "
+                f"got {len(self.weight_decays)}"
             )
         if not 0.0 < self.holdout_ratio < 1.0:
             raise ValueError(f"holdout_ratio must be in (0, 1), got {self.holdout_ratio}")
@@ -156,7 +157,7 @@ class FitReport:
     history: list[dict[str, float]] = field(default_factory=list)
 
 
-def _check_2d(name: str, array: np.ndarray, columns: int | None = None) -> np.ndarray:
+def _check_2d(name: str, array: np.ndarray | torch.Tensor, columns: int | None = None) -> np.ndarray:
     array = np.asarray(array)
     if array.ndim != 2:
         raise ValueError(f"{name} must be 2-D (N, dim), got shape {array.shape}")
@@ -209,6 +210,13 @@ class EnsembleDynamics(nn.Module):
         device: torch device.
     """
 
+    # Buffers registered in __init__ (declared so they type as tensors, not `Tensor | Module`);
+    # input_masks exists only in the causal (per-output) architecture.
+    input_masks: torch.Tensor
+    input_mean: torch.Tensor
+    input_std: torch.Tensor
+    elites: torch.Tensor
+
     def __init__(
         self,
         obs_dim: int,
@@ -243,7 +251,9 @@ class EnsembleDynamics(nn.Module):
             self.architecture: Literal["shared", "per_output"] = "shared"
             self.mask = None
             self.reward_mask = None
-            self.network = BatchedMLP(cfg.ensemble_size, self.in_dim, cfg.hidden_dims, 2 * self.out_dim, cfg.weight_decays)
+            self.network = BatchedMLP(
+                cfg.ensemble_size, self.in_dim, cfg.hidden_dims, 2 * self.out_dim, cfg.weight_decays
+            )
         else:
             self.architecture = "per_output"
             self.mask = _check_mask("mask", mask, (self.in_dim, self.obs_dim))
@@ -336,8 +346,10 @@ class EnsembleDynamics(nn.Module):
     def _member_params(self) -> list[tuple[torch.Tensor, int]]:
         """Each network parameter with its number of rows per member (to snapshot members)."""
         rows = 1 if self.architecture == "shared" else self.out_dim
-        params = []
-        for layer in self.network.layers:
+        params: list[tuple[torch.Tensor, int]] = []
+        for module in self.network.layers:
+            # nn.ModuleList types its items as Module; every layer of a BatchedMLP is a BatchedLinear.
+            layer = cast(BatchedLinear, module)
             params.append((layer.weight, rows))
             params.append((layer.bias, rows))
         return params
@@ -422,7 +434,7 @@ class EnsembleDynamics(nn.Module):
                 best = torch.where(improved, mse, best)
                 members = torch.nonzero(improved).flatten().tolist()
                 with torch.no_grad():
-                    for (param, rows), saved in zip(self._member_params(), snapshot):
+                    for (param, rows), saved in zip(self._member_params(), snapshot, strict=True):
                         for m in members:
                             saved[m * rows : (m + 1) * rows] = param[m * rows : (m + 1) * rows]
                 epochs_since_update = 0
@@ -445,7 +457,7 @@ class EnsembleDynamics(nn.Module):
         if bar is not None:
             bar.close()
         with torch.no_grad():
-            for (param, _), saved in zip(self._member_params(), snapshot):
+            for (param, _), saved in zip(self._member_params(), snapshot, strict=True):
                 param.copy_(saved)
         mse = self._holdout_mse(x_hold, y_hold).cpu()
         elites = torch.argsort(mse)[: cfg.num_elites]
@@ -491,7 +503,9 @@ class EnsembleDynamics(nn.Module):
     def predict(self, obs: np.ndarray | torch.Tensor, act: np.ndarray | torch.Tensor) -> Prediction:
         """`step` for numpy or torch inputs; numpy in gives numpy (float32) out."""
         if isinstance(obs, torch.Tensor):
-            return self.step(obs.to(self.device, torch.float32), torch.as_tensor(act, dtype=torch.float32, device=self.device))
+            return self.step(
+                obs.to(self.device, torch.float32), torch.as_tensor(act, dtype=torch.float32, device=self.device)
+            )
         obs_t = torch.as_tensor(_check_2d("obs", obs, self.obs_dim), dtype=torch.float32, device=self.device)
         act_t = torch.as_tensor(_check_2d("act", act, self.act_dim), dtype=torch.float32, device=self.device)
         pred = self.step(obs_t, act_t)
@@ -530,7 +544,9 @@ class EnsembleDynamics(nn.Module):
         meta_path, weights_path = directory / _META_FILE, directory / _WEIGHTS_FILE
         for path in (meta_path, weights_path):
             if not path.is_file():
-                raise FileNotFoundError(f"world model file {path} not found (expected {_META_FILE} and {_WEIGHTS_FILE})")
+                raise FileNotFoundError(
+                    f"world model file {path} not found (expected {_META_FILE} and {_WEIGHTS_FILE})"
+                )
         try:
             meta = json.loads(meta_path.read_text())
         except json.JSONDecodeError as exc:

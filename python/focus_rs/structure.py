@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -322,13 +323,14 @@ def discover_structure(
     if report is True:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=None, desc="CI tests", unit="test", leave=False)
+        tty = sys.stderr.isatty()
+        # Off a terminal (a log file, CI): a redraw at most every 30 s, and the final count kept.
+        bar = tqdm(total=None, desc="CI tests", unit="test", leave=not tty, mininterval=0.1 if tty else 30.0)
 
         def callback(done: int, total: int) -> None:
             if bar.total != total:
                 bar.total = total
-            bar.n = done
-            bar.refresh()
+            bar.update(done - bar.n)  # update, not refresh: honours mininterval
 
     elif callable(report):
         callback = report

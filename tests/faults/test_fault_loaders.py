@@ -248,8 +248,7 @@ def test_corrupt_world_model_dirs(tmp_path, fault_log):
                     unnamed.append(f"{file_name} {name}: {str(exc)[:80]}")
             fault_log.probe()
     assert not marker.exists()
-    if unnamed:  # a clear ValueError, but one that does not say which file of the model folder is wrong
-        pytest.xfail(f"EnsembleDynamics.load errors that do not name the file: {unnamed}")
+    assert not unnamed, unnamed
 
 
 def test_crafted_checkpoints_run_nothing(tmp_path, fault_log):
@@ -356,10 +355,7 @@ def test_corrupt_mask_files_given_to_the_pipeline(small, tmp_path, fault_log, mo
     """A mask file (`structure.mask`, the format of a run's mask.json) that is corrupt or not a
     boolean (7, 6) matrix must be refused with an error naming the file, before the model stage."""
     pytest.importorskip("torch")
-    from focus_rs.algos import pipeline
-
-    if not hasattr(pipeline, "EnsembleDynamics"):
-        pytest.skip("the pipeline no longer builds its model through pipeline.EnsembleDynamics")
+    from focus_rs.algos import pipeline, stages
 
     class ReachedModelStage(Exception):
         pass
@@ -367,7 +363,7 @@ def test_corrupt_mask_files_given_to_the_pipeline(small, tmp_path, fault_log, mo
     def stop(*args, **kwargs):
         raise ReachedModelStage
 
-    monkeypatch.setattr(pipeline, "EnsembleDynamics", stop)
+    monkeypatch.setattr(stages, "EnsembleDynamics", stop)
     good = json.dumps({"mask": np.ones((7, 6), int).tolist()}).encode()
     problems = []
     for name, data in [*corruptions(good, SEED, flips=4), *MASK_CRAFTED]:
@@ -387,5 +383,4 @@ def test_corrupt_mask_files_given_to_the_pipeline(small, tmp_path, fault_log, mo
         except Exception as exc:  # noqa: BLE001 - any other type is a finding
             problems.append(f"{name}: raw {type(exc).__name__}: {str(exc)[:60]}")
         fault_log.probe()
-    if problems:  # until the pipeline reads mask files through focus_rs.envs.masks.load_mask_file
-        pytest.xfail(f"pipeline mask-file loading: {problems}")
+    assert not problems, problems

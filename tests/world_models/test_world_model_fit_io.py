@@ -1,6 +1,7 @@
 """Training (holdout, elites, early stopping), prediction, and save/load round trips of the ensemble."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -159,3 +160,14 @@ def test_fit_rejects_bad_input():
         model.fit(obs[:, 0], act, nxt, rew)
     with pytest.raises(ValueError, match="unknown world_model option"):
         WorldModelConfig.from_dict({"hiden_dims": [3]})
+
+
+def test_saved_files_get_the_permissions_of_a_plain_open(fitted, tmp_path):
+    model, *_ = fitted
+    old = os.umask(0o022)
+    try:
+        model.save(tmp_path / "wm")
+    finally:
+        os.umask(old)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in (tmp_path / "wm").iterdir()}
+    assert modes == {"weights.pt": 0o644, "model.json": 0o644}

@@ -136,16 +136,16 @@ def dataset_content_hash_of(ds: Any) -> str:
 # ---------------------------------------------------------------------------------------------
 # stage 1: the mask
 def load_given_mask(spec: Any, shape: tuple[int, int]) -> np.ndarray:
-    """`structure.mask` as a bool array: a JSON file (a list of lists or {"mask": ...}) or a nested list."""
-    if isinstance(spec, (str, Path)):
-        from focus_rs.utils.io import read_json
+    """`structure.mask` as a bool array: a JSON file (a list of lists or {"mask": ...}) or a nested list.
 
-        content = read_json(spec, "structure.mask file")
-        spec = content["mask"] if isinstance(content, dict) and "mask" in content else content
-    mask = np.asarray(spec)
-    if mask.shape != shape:
-        raise ValueError(f"structure.mask must have shape {shape} (n_s + n_a inputs, n_s outputs), got {mask.shape}")
-    return mask.astype(bool)
+    Strings, numbers other than 0/1, ragged rows and a wrong shape are refused with an error naming
+    the file (or `structure.mask`): reading them as True would fit a model on a mask nobody gave.
+    """
+    from focus_rs.envs.masks import load_mask_file, parse_mask
+
+    if isinstance(spec, (str, Path)):
+        return load_mask_file(spec, shape)
+    return parse_mask(spec, shape, source="structure.mask")
 
 
 def mask_accuracy(mask: np.ndarray, truth: np.ndarray) -> float:

@@ -102,7 +102,7 @@ def _base_metadata(env_id: str, kind: str, seed: int, size: int) -> dict[str, An
 
 def _rollout(env: Any, policy: Any, size: int, seed: int, label: str, progress: bool) -> dict[str, np.ndarray]:
     """`size` transitions from episodes reset with seeds derived from (seed, label, episode)."""
-    from tqdm.auto import tqdm
+    from focus_rs.utils.logs import progress_bar
 
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
@@ -115,7 +115,8 @@ def _rollout(env: Any, policy: Any, size: int, seed: int, label: str, progress: 
         "timeouts": np.zeros(size, bool),
     }
     episode, t = 0, 0
-    with tqdm(total=size, disable=not progress, desc=f"rollout {label}", unit="step") as bar:
+    bar = progress_bar(size, f"rollout {label}", enabled=progress, unit="step")
+    try:
         while t < size:
             obs, _ = env.reset(seed=derive_seed(seed, label, episode))
             done = False
@@ -131,6 +132,8 @@ def _rollout(env: Any, policy: Any, size: int, seed: int, label: str, progress: 
                 obs, done, t = next_obs, bool(terminated or truncated), t + 1
                 bar.update(1)
             episode += 1
+    finally:
+        bar.close()
     if size:
         out["timeouts"][-1] |= not out["terminals"][-1]  # the size cut truncates the last episode
     return out

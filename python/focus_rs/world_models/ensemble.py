@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -30,6 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from focus_rs.utils.io import atomic_write_with
+from focus_rs.utils.logs import progress_bar
 from focus_rs.world_models.layers import BatchedLinear, BatchedMLP
 
 FORMAT_VERSION = 1
@@ -408,11 +409,8 @@ class EnsembleDynamics(nn.Module):
         epochs_since_update, epoch, steps = 0, 0, 0
         history: list[dict[str, float]] = []
         start = time.perf_counter()
-        bar = None
-        if progress:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(desc=f"world model ({self.architecture})", unit="epoch", leave=False)
+        # One log line now and then off a terminal (a run's log, CI), tqdm on one.
+        bar = progress_bar(cfg.max_epochs or 0, f"world model ({self.architecture})", enabled=progress, unit="epoch")
         while True:
             self.train()
             # Bootstrap: every member draws its own resample of the training split.
@@ -443,9 +441,8 @@ class EnsembleDynamics(nn.Module):
             # One conversion per epoch instead of one synchronising .item() per step (same floats).
             train_loss = float(np.mean(torch.stack(losses).tolist()))
             history.append({"epoch": epoch, "train_loss": train_loss, "holdout_mse": float(mse.mean())})
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(holdout_mse=f"{float(mse.mean()):.4g}")
+            bar.update(1)
+            bar.set_postfix(holdout_mse=f"{float(mse.mean()):.4g}")
             elapsed = time.perf_counter() - start
             if (
                 epochs_since_update >= cfg.max_epochs_since_update
@@ -454,8 +451,7 @@ class EnsembleDynamics(nn.Module):
                 or (cfg.max_train_seconds is not None and elapsed >= cfg.max_train_seconds)
             ):
                 break
-        if bar is not None:
-            bar.close()
+        bar.close()
         with torch.no_grad():
             for (param, _), saved in zip(self._member_params(), snapshot, strict=True):
                 param.copy_(saved)
@@ -532,9 +528,9 @@ class EnsembleDynamics(nn.Module):
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        _atomic_write(directory / _WEIGHTS_FILE, lambda f: torch.save(state, f))
+        atomic_write_with(directory / _WEIGHTS_FILE, lambda f: torch.save(state, f))
         text = json.dumps(self.metadata(), indent=2).encode()
-        _atomic_write(directory / _META_FILE, lambda f: f.write(text))
+        atomic_write_with(directory / _META_FILE, lambda f: f.write(text))
         return directory
 
     @classmethod
@@ -548,15 +544,22 @@ class EnsembleDynamics(nn.Module):
                     f"world model file {path} not found (expected {_META_FILE} and {_WEIGHTS_FILE})"
                 )
         try:
-            meta = json.loads(meta_path.read_text())
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{meta_path} is not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
         except json.JSONDecodeError as exc:
             raise ValueError(f"{meta_path} is not valid JSON ({exc})") from exc
+        if not isinstance(meta, dict):
+            raise ValueError(f"{meta_path} holds a JSON {type(meta).__name__}, expected an object")
         missing = {"format_version", "obs_dim", "act_dim", "config", "mask", "reward_mask", "seed"} - set(meta)
         if missing:
             raise ValueError(f"{meta_path} lacks key(s) {sorted(missing)}")
         if meta["format_version"] != FORMAT_VERSION:
             raise ValueError(f"{meta_path}: format_version {meta['format_version']}, this code reads {FORMAT_VERSION}")
-        config = WorldModelConfig.from_dict(meta["config"])
+        try:
+            config = WorldModelConfig.from_dict(meta["config"])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{meta_path}: {exc}") from exc
         mask = None if meta["mask"] is None else np.asarray(meta["mask"], dtype=bool)
         reward_mask = None if meta["reward_mask"] is None else np.asarray(meta["reward_mask"], dtype=bool)
         model = cls(meta["obs_dim"], meta["act_dim"], config, mask, reward_mask, seed=meta["seed"], device=device)
@@ -580,21 +583,6 @@ class EnsembleDynamics(nn.Module):
         if problems:
             raise ValueError(f"{source} does not match this world model: " + "; ".join(problems))
         self.load_state_dict(state)
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write via a temporary file in the same folder, fsync, rename (never a half-written file)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def ones_mask(obs_dim: int, act_dim: int) -> np.ndarray:

@@ -391,3 +391,32 @@ def test_widths_that_do_not_fit_the_env_are_refused_before_the_model_fit(car_ran
     monkeypatch.setattr(EnsembleDynamics, "fit", no_fit)
     with pytest.raises(ValueError, match="observations of width 3 .* env focus_rs/CarDriving-v0 has 6"):
         run_pipeline(build_config("cpu", {**TINY, "out": str(tmp_path / "run")}), dataset_obj=narrow)
+
+
+def test_a_dataset_that_names_no_env_needs_env_and_runs_with_it(tmp_path):
+    from focus_rs.algos.pipeline import run_pipeline
+    from focus_rs.data import TransitionDataset
+
+    pendulum = make_dataset("Pendulum-v1", "random", size=300, seed=0)
+    bare = TransitionDataset(
+        pendulum.observations,
+        pendulum.actions,
+        pendulum.rewards,
+        pendulum.next_observations,
+        pendulum.terminals,
+        pendulum.timeouts,
+        metadata={},
+    )
+    path = tmp_path / "mine.npz"
+    save_dataset(bare, path)
+    config = build_config("cpu", {**TINY, "dataset": str(path)})
+    # No env anywhere: refused before any work, naming the flag.
+    with pytest.raises(ValueError, match=r"names no env.*--env"):
+        run_pipeline(config)
+    # A contradicting env is refused too (the car has other widths as well).
+    pendulum_path = tmp_path / "pendulum.npz"
+    save_dataset(pendulum, pendulum_path)
+    with pytest.raises(ValueError, match="was recorded in"):
+        run_pipeline(build_config("cpu", {**TINY, "dataset": str(pendulum_path), "env": "car"}))
+    result = run_pipeline(build_config("cpu", {**TINY, "dataset": str(path), "env": "Pendulum-v1"}))
+    assert result.env_id == "Pendulum-v1" and np.isfinite(result.final_return_mean)

@@ -74,6 +74,10 @@ class TrainConfig:
     Attributes:
         algo: "focus" (learned mask) or "mopo" (all-ones mask).
         dataset: a dataset id (e.g. "focus_rs/car-random-v0") or a path (see focus_rs.data).
+        env: the gymnasium env the policy is evaluated in and whose termination rule the model
+            rollouts use (a shipped name such as "car", a MuJoCo id such as "Hopper-v5", or any
+            id with a known rule); None = the env the dataset's metadata names. Needed for a
+            dataset that names no env; must agree with the one it names.
         seed: root seed of every random stream of the run.
         out: run directory (None = no files, for quick experiments and tests).
         preset: "cpu" (a 2-core machine, well under an hour), "paper" (full budget, GPU) or
@@ -99,6 +103,7 @@ class TrainConfig:
 
     algo: Literal["focus", "mopo"] = "focus"
     dataset: str = "focus_rs/car-random-v0"
+    env: str | None = None
     seed: int = 0
     out: str | None = None
     preset: Literal["cpu", "paper", "smoke"] = "cpu"

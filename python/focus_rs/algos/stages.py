@@ -35,6 +35,7 @@ class PreparedData:
     metadata: dict[str, Any]
     arrays: dict[str, np.ndarray]
     env_id: str
+    env: Any  # focus_rs.envs.ResolvedEnv: how to make the env, and its termination rule
     obs_dim: int
     act_dim: int
     mopo: MOPOConfig
@@ -78,31 +79,44 @@ def reference_returns_for(env_id: str, meta: dict[str, Any]) -> tuple[float, flo
         return float(meta["random_return"]), float(meta["expert_return"])
     from focus_rs.envs import reference_returns
 
-    low, high = reference_returns(env_id)
+    try:
+        low, high = reference_returns(env_id)
+    except (KeyError, ValueError):  # an env without reference returns: raw returns only
+        return float("nan"), float("nan")
     return float(low), float(high)
 
 
-def check_env_widths(env_id: str, obs_dim: int, act_dim: int, dataset: str) -> None:
+def check_env_widths(env: Any, obs_dim: int, act_dim: int, dataset: str) -> None:
     """The dataset's observation / action widths must be the env's, before any model is fitted."""
-    from focus_rs.envs import make_env
-
-    env = make_env(env_id)
-    try:
-        env_obs = int(np.prod(env.observation_space.shape))
-        env_act = int(np.prod(env.action_space.shape))
-    finally:
-        env.close()
-    if (env_obs, env_act) != (obs_dim, act_dim):
+    if (env.obs_dim, env.act_dim) != (obs_dim, act_dim):
         raise ValueError(
             f"dataset {dataset!r} has observations of width {obs_dim} and actions of width {act_dim}, but env "
-            f"{env_id} has {env_obs} and {env_act}: the dataset was not recorded in this env"
+            f"{env.env_id} has {env.obs_dim} and {env.act_dim}: the dataset was not recorded in this env"
         )
+
+
+def resolve_run_env(config: TrainConfig, meta: dict[str, Any]) -> Any:
+    """The env of a run: `config.env`, else the dataset's; a clear error when neither names one."""
+    from focus_rs.envs import resolve_any_env
+
+    named = meta.get("env_id")
+    if config.env is None and named is None:
+        raise ValueError(
+            f"dataset {config.dataset!r} names no env; say which env to evaluate in with env=... "
+            "(--env ID, e.g. --env Pendulum-v1)"
+        )
+    env = resolve_any_env(config.env if config.env is not None else named)
+    if config.env is not None and named is not None and resolve_any_env(named).env_id != env.env_id:
+        raise ValueError(
+            f"dataset {config.dataset!r} was recorded in {named!r} but env={config.env!r} was given; "
+            "leave env unset or pass the dataset's env"
+        )
+    return env
 
 
 def prepare(config: TrainConfig, dataset_obj: Any) -> PreparedData:
     """Load the dataset, resolve its env and H / lambda, and check it fits the env, before any stage runs."""
     from focus_rs.algos.config import resolve_rollout_settings
-    from focus_rs.envs import resolve_env_id
 
     ds = dataset_obj if dataset_obj is not None else load_dataset_arg(config.dataset)
     meta = dict(getattr(ds, "metadata", None) or {})
@@ -111,14 +125,16 @@ def prepare(config: TrainConfig, dataset_obj: Any) -> PreparedData:
         raise ValueError(
             f"dataset {config.dataset!r} has {arrays['observations'].shape[0]} usable transitions; need more"
         )
-    env_id = resolve_env_id(meta.get("env_id", "car"))
+    env = resolve_run_env(config, meta)
+    env_id = env.env_id
     obs_dim, act_dim = arrays["observations"].shape[1], arrays["actions"].shape[1]
-    check_env_widths(env_id, obs_dim, act_dim, config.dataset)
+    check_env_widths(env, obs_dim, act_dim, config.dataset)
     return PreparedData(
         dataset=ds,
         metadata=meta,
         arrays=arrays,
         env_id=env_id,
+        env=env,
         obs_dim=obs_dim,
         act_dim=act_dim,
         mopo=resolve_rollout_settings(config.mopo, env_id, meta.get("kind")),
@@ -350,7 +366,6 @@ def stage_policy(
     start: float,
 ) -> PolicyStageResult:
     """SAC on real + model rollouts, one evaluation, metrics row and checkpoint per epoch."""
-    from focus_rs.envs import make_env, termination_fn
     from focus_rs.policies.evaluation import evaluate_policy
     from focus_rs.policies.replay_buffer import ReplayBuffer
     from focus_rs.policies.sac import SACAgent, SACConfig
@@ -359,7 +374,7 @@ def stage_policy(
 
     arrays, mopo_cfg = data.arrays, data.mopo
     obs_dim, act_dim = data.obs_dim, data.act_dim
-    env = make_env(data.env_id)
+    env = data.env.make()
     agent = SACAgent(
         obs_dim,
         act_dim,
@@ -373,9 +388,7 @@ def stage_policy(
     real.add_batch(
         arrays["observations"], arrays["actions"], arrays["rewards"], arrays["next_observations"], arrays["terminals"]
     )
-    trainer = MOPOTrainer(
-        agent, model, real, termination_fn(data.env_id), mopo_cfg, seed=derive_seed(config.seed, "mopo")
-    )
+    trainer = MOPOTrainer(agent, model, real, data.env.termination_fn, mopo_cfg, seed=derive_seed(config.seed, "mopo"))
     metrics: list[dict[str, float]] = []
     first_epoch, prior_wall = 0, 0.0
     if resume and run.has_checkpoint():
@@ -399,7 +412,7 @@ def stage_policy(
         enabled=config.progress,
         initial=first_epoch * mopo_cfg.steps_per_epoch,
     )
-    eval_env = make_env(data.env_id)
+    eval_env = data.env.make()
     try:
         for epoch in range(first_epoch, mopo_cfg.epochs):
             info = trainer.train_steps(mopo_cfg.steps_per_epoch, on_step=bar.update if config.progress else None)

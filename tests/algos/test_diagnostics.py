@@ -152,7 +152,8 @@ def test_load_run_and_the_penalty_sources_script(tiny_run, tmp_path):
     assert run.env_id == "focus_rs/CarDriving-v0" and run.rollout_horizon == 5 and run.penalty_coef == 1.0
     assert run.agent.obs_dim == OBS_DIM and run.model.architecture == "per_output"
     report_path = tmp_path / "report.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "python")}
+    # The interpreter's own path: the focus_rs under test (installed, or a checkout with its core).
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     proc = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "diagnostics" / "penalty_sources.py"), str(tiny_run),
          "--compare", str(tiny_run), "--starts", "50", "--json", str(report_path)],

@@ -19,6 +19,15 @@ OBS_DIM, ACT_DIM = 5, 2
 LOW, HIGH = np.array([-1.0, -3.0]), np.array([2.0, 3.0])
 
 
+
+def mypy_env(python_dir):
+    """mypy finds an installed focus_rs by its py.typed marker, and refuses site-packages on MYPYPATH;
+    a source checkout (the package beside rust/) is put on MYPYPATH instead."""
+    env = dict(os.environ)
+    if "site-packages" not in python_dir:
+        env["MYPYPATH"] = python_dir
+    return env
+
 def _trained_agent(seed=3, updates=5):
     """An agent whose actor has moved away from its initialisation (a few SAC updates)."""
     agent = SACAgent(OBS_DIM, ACT_DIM, LOW, HIGH, SACConfig(hidden_sizes=(32, 16)), seed=seed)
@@ -184,7 +193,7 @@ def test_a_user_script_type_checks_with_mypy(tmp_path):
     # torch's own sources are skipped (their analysis takes minutes); focus-rs's annotations are what is checked.
     config = tmp_path / "mypy.ini"
     config.write_text("[mypy]\nignore_missing_imports = True\n[mypy-torch.*]\nfollow_imports = skip\n")
-    env = {**os.environ, "MYPYPATH": python_dir}
+    env = mypy_env(python_dir)
     command = [sys.executable, "-m", "mypy", "--config-file", str(config), "--no-incremental",
                "--follow-imports=silent", "--cache-dir", str(tmp_path / "cache"), "--no-error-summary"]
     result = subprocess.run([*command, str(good), str(bad)], capture_output=True, text=True, env=env, cwd=tmp_path)

@@ -34,13 +34,16 @@ class PreparedData:
     dataset: Any
     metadata: dict[str, Any]
     arrays: dict[str, np.ndarray]
-    env_id: str
     env: Any  # focus_rs.envs.ResolvedEnv: how to make the env, and its termination rule
     obs_dim: int
     act_dim: int
     mopo: MOPOConfig
     references: tuple[float, float]
     content_hash: str
+
+    @property
+    def env_id(self) -> str:
+        return str(self.env.env_id)
 
 
 def load_dataset_arg(dataset: Any) -> Any:
@@ -133,7 +136,6 @@ def prepare(config: TrainConfig, dataset_obj: Any) -> PreparedData:
         dataset=ds,
         metadata=meta,
         arrays=arrays,
-        env_id=env_id,
         env=env,
         obs_dim=obs_dim,
         act_dim=act_dim,

@@ -3,7 +3,7 @@
     python benches/structure_table.py [--quick] [--sizes 250 500 1000 2000] [--seeds 5]
                                       [--max-condition-n 2000] [--json out.json]
 
-Methods (spec/focus.md, "Baselines and ablations"):
+Methods (the paper's Table 1 baselines and ablations):
 - FOCUS: `discover_structure(test="kci", rule="temporal", threshold="auto")`;
 - LNCM: `focus_rs.baselines.learn_structure_lncm` (default `LNCMConfig`);
 - FOCUS(-KCI): `test="fisherz"`, rule "temporal";

@@ -265,7 +265,7 @@ def prototype_kci(
     """Gamma p-value of a conditional KCI variant.
 
     method:
-      "empirical"  the reference (kci.md): fixed widths, centred Kz, epsilon = 1e-3.
+      "empirical"  the reference (causal-learn's rule): fixed widths, centred Kz, epsilon = 1e-3.
       "gp_cl"      causal-learn use_gp semantics: GP on z fitted to the kernel-PCA targets of
                    Kx (on [x, z/2]) and of Ky separately; R = eps (Kz + eps I)^-1, Kz uncentred.
       "gp_raw"     GP fitted to the raw z-scored x and y columns (x alone, not [x, z/2]),

@@ -242,7 +242,7 @@ def discover_structure(
         names: n_s + n_a variable names (states then actions); targets get a prime.
         progress: True draws a tqdm progress bar; a callable is called as progress(done, total).
         subtract_own_state: for i != j test s'_j - s_j instead of s'_j (the same hypothesis when
-            s_j is conditioned on, an easier regression; spec/kci.md). Needs target "next" and
+            s_j is conditioned on, an easier regression). Needs target "next" and
             rule "temporal" or "all".
         large_n: "auto" (the subsample vote; the block route above max_samples once
             `focus_rs.large_n.AUTO_BLOCK_ROUTE` is on, see docs/LARGE_N.md), "block" (the block

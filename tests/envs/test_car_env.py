@@ -1,4 +1,4 @@
-"""Toy Car Driving against its spec (shared/spec/car_driving.md, car-v0)."""
+"""Toy Car Driving (car-v0) against its defining numbers, written out independently of the env module."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from focus_rs.envs import ENV_IDS, make_env, reference_returns, resolve_env_id, 
 from focus_rs.envs import car_driving as car
 from focus_rs.envs.registration import CAR_ENV_ID, register_envs
 
-# The spec's numbers (car_driving.md, car-v0), written out here so that the expectations below do
+# The car-v0 numbers, written out here so that the expectations below do
 # not move with the module's constants.
 KAPPA, V_MAX, ALPHA, BETA = 0.25, 0.5, 0.3, 0.6
 GOAL, GOAL_RADIUS, HORIZON = np.array([6.0, 6.0]), 0.6, 100
@@ -276,7 +276,9 @@ def test_env_step_equals_vectorised_transition(env: car.CarDrivingEnv) -> None:
 
     rng = np.random.default_rng(3)
     for k in range(200):
-        env.state = np.array([rng.uniform(-4, 4), rng.uniform(0, 0.5), *rng.uniform(-0.5, 0.5, 2), *rng.uniform(-2, 8, 2)])
+        env.state = np.array(
+            [rng.uniform(-4, 4), rng.uniform(0, 0.5), *rng.uniform(-0.5, 0.5, 2), *rng.uniform(-2, 8, 2)]
+        )
         before = env.state
         action = np.array([rng.uniform(-1.5, 1.5)])
         noise = copy.deepcopy(env.np_random).standard_normal(6)

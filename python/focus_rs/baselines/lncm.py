@@ -2,7 +2,7 @@
 offline transitions, the structure-learning baseline of the FOCUS paper's Table 1.
 
 The graph is the bipartite (n_x x n_s) graph from the time-t inputs X_t = (s_t, a_t) to the t+1
-states (spec/focus.md, "Baselines and ablations"). Each edge (i, j) has a Bernoulli logit
+states (the LNCM baseline of the paper's Table 1 and 2). Each edge (i, j) has a Bernoulli logit
 gamma[i, j]. Training alternates two phases, as in Ke et al.:
 
 1. Functional phase: one small MLP per output j (run as one batched computation) is fitted by

@@ -1,4 +1,4 @@
-"""Dataset builders: random, medium, medium-replay and mixed-X (car_driving.md, "Datasets").
+"""Dataset builders: random, medium, medium-replay and mixed-X (the paper's three offline data kinds plus its mixes).
 
 - random: uniform random actions.
 - medium: the SAC policy at the FIRST evaluation of an online run whose mean normalised score reaches

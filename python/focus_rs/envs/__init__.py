@@ -86,7 +86,7 @@ def termination_fn(name_or_id: str) -> TerminationFn:
 def true_mask(name_or_id: str, kind: str = "exact") -> np.ndarray:
     """Reference causal mask, bool (n_s + n_a, n_s): rows inputs at t, columns next-state outputs.
 
-    Car: the spec's table (the same for both kinds). InvertedPendulum-v5: the shipped
+    Car: car-v0's table (the same for both kinds). InvertedPendulum-v5: the shipped
     finite-difference Jacobian masks (``pendulum_masks.json``), ``exact`` (every nonzero
     sensitivity) or ``effective`` (standardised sensitivity above the stated relative threshold).
     """

@@ -1,8 +1,8 @@
-"""Toy Car Driving (spec car-v0, shared/spec/car_driving.md) as a Gymnasium environment.
+"""Toy Car Driving (version car-v0 of the environment, as this module defines it) as a Gymnasium environment.
 
 State s = (d, v, v_x, v_y, p_x, p_y): heading, speed, velocity on x and y, position on x and y.
-Action a in [-1, 1]: the steering command. Every number below is fixed by the spec; change them
-only together with the spec's version line and the ground-truth mask.
+Action a in [-1, 1]: the steering command. Every number below defines car-v0; change them
+only together with the version (car-v0) and the ground-truth mask.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ ACTION_NAMES = ("a",)
 STATE_DIM = 6
 ACTION_DIM = 1
 
-#: Ground-truth causal mask of the spec: rows (d, v, v_x, v_y, p_x, p_y, a) at time t,
+#: Ground-truth causal mask of car-v0: rows (d, v, v_x, v_y, p_x, p_y, a) at time t,
 #: columns (d', v', v_x', v_y', p_x', p_y'). 14 edges.
 TRUE_MASK = np.array(
     [
@@ -63,7 +63,7 @@ def _as_state_batch(states: Any, name: str) -> np.ndarray:
 
 
 def transition_mean(states: Any, actions: Any) -> np.ndarray:
-    """Noise-free next state: the spec's dynamics with e_1..e_6 = 0.
+    """Noise-free next state: car-v0's dynamics with e_1..e_6 = 0.
 
     ``states`` has shape (..., 6), ``actions`` shape (..., 1) or (...); actions are clipped to
     [-1, 1] as in the environment. The speed is clipped to [0, V_MAX] like in :func:`transition`.
@@ -72,7 +72,7 @@ def transition_mean(states: Any, actions: Any) -> np.ndarray:
 
 
 def transition(states: Any, actions: Any, noise: Any) -> np.ndarray:
-    """One step of the spec's dynamics, vectorised over leading dimensions.
+    """One step of car-v0's dynamics, vectorised over leading dimensions.
 
     ``noise`` holds the standard normal draws e_1..e_6 with the shape of ``states``; they are
     scaled by :data:`NOISE_STD` here. Returns the next states, float64, shape of ``states``.
@@ -105,7 +105,7 @@ def goal_distance(states: Any) -> np.ndarray:
 
 
 def reward(states: Any, next_states: Any) -> np.ndarray:
-    """The spec's reward: 10 (dist - dist') - 0.5, plus 50 on arrival (dist' < GOAL_RADIUS)."""
+    """car-v0's reward: 10 (dist - dist') - 0.5, plus 50 on arrival (dist' < GOAL_RADIUS)."""
     dist = goal_distance(states)
     next_dist = goal_distance(next_states)
     return 10.0 * (dist - next_dist) - 0.5 + np.where(next_dist < GOAL_RADIUS, 50.0, 0.0)
@@ -117,7 +117,7 @@ class CarDrivingEnv(gym.Env):
     Observations are the full float64 state. ``terminated`` is arrival (dist' < GOAL_RADIUS);
     ``truncated`` is set when the episode reaches HORIZON (100) steps. ``state`` can be read and
     set (a length-6 array) so a transition can be taken from any state; ``true_mask`` is the
-    spec's (7, 6) ground truth. ``render_mode="rgb_array"`` returns an (H, W, 3) uint8 image of the
+    car-v0's (7, 6) ground truth. ``render_mode="rgb_array"`` returns an (H, W, 3) uint8 image of the
     road plane, the trail, the car and the star (pure numpy, no display).
     """
 
@@ -165,7 +165,7 @@ class CarDrivingEnv(gym.Env):
 
     @property
     def true_mask(self) -> np.ndarray:
-        """The spec's (7, 6) boolean ground-truth mask (rows: d, v, v_x, v_y, p_x, p_y, a)."""
+        """car-v0's (7, 6) boolean ground-truth mask (rows: d, v, v_x, v_y, p_x, p_y, a)."""
         return TRUE_MASK.copy()
 
     # -- gymnasium API -----------------------------------------------------------------------

@@ -51,7 +51,7 @@ DEFAULT_SEED = 0
 
 
 def car_true_mask() -> np.ndarray:
-    """The spec's (7, 6) ground truth (car_driving.md), a fresh writable copy."""
+    """The car's (7, 6) ground truth (the parents `CarDrivingEnv.step` uses), a fresh writable copy."""
     from focus_rs.envs.car_driving import TRUE_MASK
 
     assert TRUE_MASK.shape == (CAR_STATE_DIM + 1, CAR_STATE_DIM)

@@ -4,8 +4,8 @@ Procedure (:func:`compute_reference_returns`, defaults ``episodes=200, seed=0``)
 reset with ``seed + k``; the random policy draws uniform actions in the action box from
 ``numpy.random.default_rng(seed)``; each figure is the mean undiscounted episode return.
 
-- Car (spec car-v0): random policy and :class:`~focus_rs.envs.car_driving.CarExpert`, both
-  measured. The spec's draft figures (-177, +122) used a heading reset near pi/4; with the spec's
+- Car (car-v0): random policy and :class:`~focus_rs.envs.car_driving.CarExpert`, both
+  measured. Earlier draft figures (-177, +122) used a heading reset near pi/4; with car-v0's
   uniform heading reset the random policy drives away from the goal more often and scores lower
   (-256.5 here). Check: resetting the heading to N(pi/4, 0.1^2) instead gave random -155.2 and
   expert +122.3 over 200 episodes, close to the draft.

@@ -35,7 +35,16 @@ from typing import Any
 
 import focus_rs
 
-COMMAND_MODULES: tuple[str, ...] = ("sac", "dataset", "train", "eval", "demo", "discover", "experiment")
+COMMAND_MODULES: tuple[str, ...] = (
+    "sac",
+    "dataset",
+    "train",
+    "eval",
+    "demo",
+    "discover",
+    "experiment",
+    "completion",
+)
 
 
 class UsageError(Exception):
@@ -54,7 +63,8 @@ class GeneratedCommand:
     description: str | None = None
 
 
-def _load(name: str) -> ModuleType:
+def load_command_module(name: str) -> ModuleType:
+    """The module `focus_rs.commands.NAME` of the command NAME."""
     return importlib.import_module(f"focus_rs.commands.{name}")
 
 
@@ -71,7 +81,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"focus-rs {focus_rs.__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES if only is None else (only,):
-        module = _load(name)
+        module = load_command_module(name)
         command = getattr(module, "COMMAND", None)
         if isinstance(command, GeneratedCommand):
             sub = subparsers.add_parser(command.name, help=command.help, add_help=False)
@@ -185,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         # The module of the command named first is the only one imported.
         known = name is not None and name in COMMAND_MODULES and args_list[0] == name
-        command = getattr(_load(name), "COMMAND", None) if known and name is not None else None
+        command = getattr(load_command_module(name), "COMMAND", None) if known and name is not None else None
         if isinstance(command, GeneratedCommand):
             return run_generated(command, args_list[1:])
         parser = build_parser(only=name if known else None)

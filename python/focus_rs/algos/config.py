@@ -23,6 +23,7 @@ import tomllib
 
 from focus_rs.algos.mopo import MOPOConfig
 from focus_rs.utils.io import json_default, read_json
+from focus_rs.utils.logs import LoggingSettings
 from focus_rs.world_models.ensemble import WorldModelConfig
 
 ALGOS = ("focus", "mopo")
@@ -99,6 +100,7 @@ class TrainConfig:
         world_model: the ensemble's settings.
         mopo: the policy-learning settings.
         sac: the SAC agent's settings (focus_rs.policies.SACConfig fields; only those given).
+        logging: where the epoch scalars go besides metrics.csv (TensorBoard, Weights & Biases).
     """
 
     algo: Literal["focus", "mopo"] = "focus"
@@ -116,6 +118,7 @@ class TrainConfig:
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
     mopo: MOPOConfig = field(default_factory=MOPOConfig)
     sac: dict[str, Any] = field(default_factory=dict, metadata={"schema": "focus_rs.policies.sac:SACConfig"})
+    logging: LoggingSettings = field(default_factory=LoggingSettings)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -344,8 +347,8 @@ def config_json(config: TrainConfig) -> dict[str, Any]:
     return result
 
 
-# Fields that may differ between a run and its resumption.
-RESUME_FREE = ("progress", "out")
+# Fields that may differ between a run and its resumption (where it reports to is not what it computes).
+RESUME_FREE = ("progress", "out", "logging")
 
 
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> list[str]:

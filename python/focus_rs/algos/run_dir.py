@@ -33,7 +33,7 @@ import numpy as np
 
 from focus_rs.utils.curves import write_curve_csv
 from focus_rs.utils.io import atomic_write_json, read_json
-from focus_rs.utils.logs import get_logger
+from focus_rs.utils.logs import LoggingSettings, ScalarLogs, get_logger
 
 CHECKPOINT_FORMAT = 1
 CHECKPOINT_KEYS = ("format", "config", "epoch", "agent", "trainer", "metrics", "wall_seconds")
@@ -56,36 +56,6 @@ def dataset_content_hash(ds: Any) -> str:
         digest.update(f"{key}:{arr.dtype.str}:{arr.shape};".encode())
         digest.update(arr.tobytes())
     return digest.hexdigest()
-
-
-class TensorBoardLog:
-    """Epoch scalars as TensorBoard events (``tensorboard/``); on by default, the `rl` extra installs it.
-
-    Without the tensorboard package the run goes on and says once, in the log, how to get the events.
-    """
-
-    def __init__(self, folder: Path | None):
-        self.writer = None
-        if folder is None:
-            return
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:
-            _log.warning("tensorboard is not installed: no TensorBoard events (pip install 'focus-rs[rl]')")
-            return
-        self.writer = SummaryWriter(str(folder))
-
-    def log(self, row: dict[str, float]) -> None:
-        if self.writer is None:
-            return
-        for key, value in row.items():
-            if key != "steps" and np.isfinite(value):
-                self.writer.add_scalar(key, value, int(row["steps"]))
-        self.writer.flush()
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
 
 
 class RunDirectory:
@@ -150,5 +120,6 @@ class RunDirectory:
             )
         return state
 
-    def tensorboard(self) -> TensorBoardLog:
-        return TensorBoardLog(None if self.path is None else self.path / "tensorboard")
+    def scalar_logs(self, settings: LoggingSettings, config: dict[str, Any] | None = None) -> ScalarLogs:
+        """Where the epoch scalars go besides metrics.csv: TensorBoard events in tensorboard/, W&B if asked."""
+        return ScalarLogs.for_run(settings, self.path, config)

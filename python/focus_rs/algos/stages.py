@@ -407,7 +407,7 @@ def stage_policy(
             raise CheckpointError(f"checkpoint {run.checkpoint_path} does not match this run: {exc}") from exc
         first_epoch, metrics, prior_wall = int(state["epoch"]), list(state["metrics"]), float(state["wall_seconds"])
         _log.info("stage 2b: resuming after epoch %d of %d", first_epoch, mopo_cfg.epochs)
-    tensorboard = run.tensorboard()
+    scalar_logs = run.scalar_logs(config.logging, config_json(config))
     bar = progress_bar(
         mopo_cfg.epochs * mopo_cfg.steps_per_epoch,
         f"{config.algo} SAC steps",
@@ -437,7 +437,7 @@ def stage_policy(
                 **{k: float(v) for k, v in info.items()},
             }
             metrics.append(row)
-            tensorboard.log(row)
+            scalar_logs.log(row)
             bar.set_postfix(ret=f"{row['eval_return_mean']:.1f}")
             _log.info(
                 "epoch %d/%d: eval return %.1f +- %.1f (normalised %.1f)",
@@ -461,7 +461,7 @@ def stage_policy(
                 )
     finally:
         bar.close()
-        tensorboard.close()
+        scalar_logs.close()
         env.close()
         eval_env.close()
     return PolicyStageResult(agent, metrics, prior_wall + time.perf_counter() - start)

@@ -77,7 +77,12 @@ def defaults(argv: list[str]) -> Any:
     """The default instance tyro parses the flags onto (type-checked here, before any work)."""
     from focus_rs.algos.config import TrainConfig, config_from_dict, preset_values
 
+    from focus_rs.utils.logs import WANDB_MISSING, wandb_available
+
     cls = cli_class()
+    # Said here, in one line, rather than by tyro while it builds the logging section.
+    if "--logging.wandb" in argv and not wandb_available():
+        raise UsageError(WANDB_MISSING)
     if any(a in ("-h", "--help") for a in argv):
         values: dict[str, Any] = preset_values("cpu")
         known = argparse.Namespace(config=None, resume=False)

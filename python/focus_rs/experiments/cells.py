@@ -232,6 +232,8 @@ def cell_plan(spec: ExperimentSpec, cell: Cell, info: DatasetInfo) -> dict[str, 
     overrides.update({"dataset": cell.dataset.source, "seed": cell.seed, "out": None, "progress": False})
     config = build_config(spec.preset, overrides)
     train = config_json(config)
+    # Where a run reports its scalars (TensorBoard, W&B) is not part of what it computes.
+    train.pop("logging", None)
     mopo = resolve_rollout_settings(config.mopo, info.env_id, info.kind)
     plan["train"] = train
     # resolve_rollout_settings fills both (None only ever means "not resolved yet").

@@ -4,20 +4,26 @@ Library code logs to ``logging.getLogger("focus_rs...")`` and never configures h
 (an application that imports focus_rs decides where messages go); the command line adds a stderr
 handler, and a run directory gets ``run.log`` for the duration of the run.
 
+Epoch scalars go to TensorBoard events in the run directory (on by default) and, with
+``--logging.wandb``, to Weights & Biases: both receive the same values, those of metrics.csv.
+
 Progress bars suit where they print: on a terminal a tqdm bar redrawn in place; elsewhere (a log
 file, CI) one log line every `interval_s` seconds, not thousands of carriage-return redraws.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import logging
+import math
 import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 LOGGER_NAME = "focus_rs"
 RUN_LOG = "run.log"
@@ -62,6 +68,141 @@ def run_log(run_dir: str | os.PathLike[str] | None) -> Iterator[None]:
         logger.removeHandler(handler)
         logger.setLevel(previous_level)
         handler.close()
+
+
+WANDB_MISSING = "--logging.wandb needs the wandb package: pip install 'focus-rs[wandb]' (or drop --logging.wandb)"
+
+
+def wandb_available() -> bool:
+    """Whether `import wandb` would find a module (one already imported counts)."""
+    if "wandb" in sys.modules:
+        return sys.modules["wandb"] is not None
+    return importlib.util.find_spec("wandb") is not None
+
+
+@dataclass
+class LoggingSettings:
+    """Where a run's epoch scalars (the columns of metrics.csv) are logged besides metrics.csv.
+
+    Attributes:
+        tensorboard: TensorBoard events in the run directory's tensorboard/ (the `rl` extra
+            installs tensorboard; a run without it says so once in its log).
+        wandb: also log them to Weights & Biases (the `wandb` extra), one W&B run per run.
+        wandb_project: the W&B project.
+        wandb_entity: the W&B team or user; None: the logged-in user's default.
+        wandb_mode: "online", or "offline" (files under the run directory, `wandb sync` later).
+    """
+
+    tensorboard: bool = True
+    wandb: bool = False
+    wandb_project: str = "focus-rs"
+    wandb_entity: str | None = None
+    wandb_mode: Literal["online", "offline"] = "online"
+
+    def __post_init__(self) -> None:
+        if self.wandb_mode not in ("online", "offline"):
+            raise ValueError(f"logging.wandb_mode must be 'online' or 'offline', got {self.wandb_mode!r}")
+        # Checked when the config is read, so a run without the package fails before any work.
+        if self.wandb and not wandb_available():
+            raise ValueError(WANDB_MISSING)
+
+
+def epoch_scalars(row: Mapping[str, float]) -> dict[str, float]:
+    """The values of a metrics row that are logged as scalars: all finite ones but the step count (the x axis)."""
+    return {key: float(value) for key, value in row.items() if key != "steps" and math.isfinite(value)}
+
+
+class ScalarLog(Protocol):
+    """A destination of epoch scalars."""
+
+    def log(self, row: Mapping[str, float]) -> None: ...
+    def close(self) -> None: ...
+
+
+class TensorBoardLog:
+    """Epoch scalars as TensorBoard events in `folder`.
+
+    Without the tensorboard package the run goes on and says once, in the log, how to get the events.
+    """
+
+    def __init__(self, folder: Path):
+        self.writer = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            get_logger().warning("tensorboard is not installed: no TensorBoard events (pip install 'focus-rs[rl]')")
+            return
+        self.writer = SummaryWriter(str(folder))
+
+    def log(self, row: Mapping[str, float]) -> None:
+        if self.writer is None:
+            return
+        for key, value in epoch_scalars(row).items():
+            self.writer.add_scalar(key, value, int(row["steps"]))
+        self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+class WandbLog:
+    """Epoch scalars as one Weights & Biases run, at the SAC step count as W&B's step."""
+
+    def __init__(
+        self,
+        settings: LoggingSettings,
+        run_dir: Path | None,
+        config: Mapping[str, Any] | None = None,
+        name: str | None = None,
+    ):
+        try:
+            import wandb
+        except ImportError:
+            raise ImportError(WANDB_MISSING) from None
+        if run_dir is not None:
+            run_dir.mkdir(parents=True, exist_ok=True)
+        self.run = wandb.init(
+            project=settings.wandb_project,
+            entity=settings.wandb_entity,
+            mode=settings.wandb_mode,
+            dir=None if run_dir is None else str(run_dir),
+            name=name if name is not None else (None if run_dir is None else run_dir.name),
+            config=None if config is None else dict(config),
+        )
+
+    def log(self, row: Mapping[str, float]) -> None:
+        self.run.log(epoch_scalars(row), step=int(row["steps"]))
+
+    def close(self) -> None:
+        self.run.finish()
+
+
+class ScalarLogs:
+    """Every destination of a run's epoch scalars, fed the same rows."""
+
+    def __init__(self, logs: Sequence[ScalarLog]):
+        self.logs = list(logs)
+
+    @classmethod
+    def for_run(
+        cls, settings: LoggingSettings, run_dir: Path | None, config: Mapping[str, Any] | None = None
+    ) -> ScalarLogs:
+        """TensorBoard events in ``run_dir/tensorboard`` (when the run has a directory) and, if asked, W&B."""
+        logs: list[ScalarLog] = []
+        if settings.tensorboard and run_dir is not None:
+            logs.append(TensorBoardLog(run_dir / "tensorboard"))
+        if settings.wandb:
+            logs.append(WandbLog(settings, run_dir, config))
+        return cls(logs)
+
+    def log(self, row: Mapping[str, float]) -> None:
+        for destination in self.logs:
+            destination.log(row)
+
+    def close(self) -> None:
+        for destination in self.logs:
+            destination.close()
 
 
 class ProgressBar(Protocol):

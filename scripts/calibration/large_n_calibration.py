@@ -5,7 +5,7 @@
     python scripts/calibration/large_n_calibration.py power [--dependence 0.05] [--repeats 50]
 
 null:  rejection rate at alpha of `kci_test(..., large_n="block")` on the iid nonlinear nulls of
-       benches/synthetic.ci_triple (x and y nonlinear in a correlated z).
+       scripts/research/synthetic.ci_triple (x and y nonlinear in a correlated z).
 ar:    the same null laid out in time: within each episode z, and the noises of x and y, follow
        AR(1) processes with coefficient phi (rows are consecutive time steps); n <= 5000 runs the
        exact test on all rows (what discover_structure does at n <= max_samples), larger n the
@@ -27,7 +27,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np
 from scipy.stats import binomtest
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "benches"))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "research"))
 import focus_rs
 import synthetic
 

@@ -21,7 +21,7 @@ of the true conditional means sin(1.5 s), 2 tanh(s) left in the residual R x, R 
 (R = eps (Kz + eps I)^-1): an under-fitting regression leaves a function of s in both
 residuals, which the test then detects as dependence.
 
-    python benches/gp_diagnostics.py --n 500 --repeats 6
+    python scripts/research/gp_diagnostics.py --n 500 --repeats 6
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from scipy import linalg as sla
 
 import focus_rs
 from calibration_single_index import single_index_null
-from synthetic import _ard, _center, _empirical_theta, _gamma_pvalue, _kpca_targets, _sqdist, _zscore, gp_fit
+from synthetic import ard_kernel, center, empirical_theta, gamma_pvalue, gp_fit, kpca_targets, sqdist, zscore
 
 
 def _residual_op(kz: np.ndarray, eps: float) -> np.ndarray:
@@ -53,23 +53,23 @@ def gp_variant(
     (the z-scored x, y columns). Kx, Ky always use the empirical widths (as the Rust code).
     index_feature: append the z-scored OLS index z b of the leading target to z (per side).
     """
-    x, y, z = _zscore(x), _zscore(y), _zscore(z)
+    x, y, z = zscore(x), zscore(y), zscore(z)
     n, d_z = z.shape
-    theta = _empirical_theta(n, d_z)
-    kx = _center(np.exp(-0.5 * theta * _sqdist(np.hstack([x, 0.5 * z]))))
-    ky = _center(np.exp(-0.5 * theta * _sqdist(y)))
+    theta = empirical_theta(n, d_z)
+    kx = center(np.exp(-0.5 * theta * sqdist(np.hstack([x, 0.5 * z]))))
+    ky = center(np.exp(-0.5 * theta * sqdist(y)))
     hypers, ops = [], []
     for kc, raw in ((kx, x), (ky, y)):
-        t = _kpca_targets(kc, max_targets) if targets == "kpca" else raw
+        t = kpca_targets(kc, max_targets) if targets == "kpca" else raw
         zside = z
         if index_feature and d_z > 1:
             beta = np.linalg.lstsq(z, t[:, 0] - t[:, 0].mean(), rcond=None)[0]
-            zside = np.hstack([z, _zscore((z @ beta)[:, None])])
+            zside = np.hstack([z, zscore((z @ beta)[:, None])])
         ls, signal, noise = gp_fit(zside, t, max_fit=max_fit, seed=seed)
         hypers.append((ls, signal / np.mean(t**2), noise / np.mean(t**2)))
-        ops.append(_residual_op(_ard(zside, ls, signal), noise))
+        ops.append(_residual_op(ard_kernel(zside, ls, signal), noise))
     rx, ry = ops
-    return _gamma_pvalue(rx @ kx @ rx, ry @ ky @ ry)[0], hypers, ops
+    return gamma_pvalue(rx @ kx @ rx, ry @ ky @ ry)[0], hypers, ops
 
 
 def causallearn_pvalue(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> float:
@@ -83,7 +83,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=500, help="samples per repeat")
     parser.add_argument("--dz", type=int, default=6, help="dimension of z")
-    parser.add_argument("--repeats", type=int, default=6, help="seeded repeats (seed [7, r] as the bench)")
+    parser.add_argument("--repeats", type=int, default=6, help="seeded repeats (seed [7, r] as calibration_single_index.py)")
     parser.add_argument("--variants", nargs="+",
                         default=["focus_gp", "focus_emp", "cl20", "cl_all", "cl_fullfit", "raw", "cl20_index", "oracle_s"])
     parser.add_argument("--causallearn", action="store_true", help="also run causal-learn's use_gp (slow)")

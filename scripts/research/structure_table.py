@@ -1,6 +1,6 @@
 """The FOCUS paper's Table 1 (structure accuracy, robustness, efficiency) on Toy Car Driving.
 
-    python benches/structure_table.py [--quick] [--sizes 250 500 1000 2000] [--seeds 5]
+    python scripts/research/structure_table.py [--quick] [--sizes 250 500 1000 2000] [--seeds 5]
                                       [--max-condition-n 2000] [--json out.json]
 
 Methods (the paper's Table 1 baselines and ablations):
@@ -52,7 +52,7 @@ SWEEP_OPTIONS = {
 
 @dataclass
 class StructureTableConfig:
-    """Options of the Table 1 bench."""
+    """Options of the Table 1 script."""
 
     #: Transitions per dataset, ascending (the efficiency grid).
     sizes: list[int] = field(default_factory=lambda: [250, 500, 1000, 2000])

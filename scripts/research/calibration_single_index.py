@@ -4,7 +4,7 @@ x = sin(1.5 s) + 0.3 e, y = 2 tanh(s) + 0.3 e', s = (z_1 + ... + z_6) / sqrt(6),
 x is independent of y given z, so the rejection rate at alpha should be alpha. Prints the rejection
 rate at 0.05 for each kernel-width rule over seeded repeats.
 
-    python benches/calibration_single_index.py --n 1000 --repeats 12
+    python scripts/research/calibration_single_index.py --n 1000 --repeats 12
 """
 
 from __future__ import annotations

@@ -2,11 +2,11 @@
 
     # the grid: every (algo, seed) fits its world model once, in the first cell; the other cells
     # reuse it (`--world-model-from`), so they differ from it only by H and lambda
-    python benches/rollout_settings.py run --dataset focus_rs/car-random-v0 --seeds 0 1 2 \\
+    python scripts/research/rollout_settings.py run --dataset focus_rs/car-random-v0 --seeds 0 1 2 \\
         --cells 5:1 1:1 5:0.5 5:2.5 --out runs/rollout-settings/car-random --jobs 2
 
     # the table: any run directories (searched recursively), grouped by dataset, algo, H, lambda
-    python benches/rollout_settings.py table runs/rollout-settings/car-random --last 5
+    python scripts/research/rollout_settings.py table runs/rollout-settings/car-random --last 5
 
 `table` reports, per cell, the final evaluation (10 episodes, the issue's figure) and the mean of
 the last `--last` evaluations (less noisy, so it is what the choice uses), each as mean +- sample

@@ -2,7 +2,7 @@
 
     # the FOCUS and MOPO models fitted on car medium-replay, scored on their own data and on the
     # car's random and medium datasets (states the medium-replay policy rarely visits)
-    python benches/model_generalisation.py runs/car-mr-focus-s0 runs/car-mr-mopo-s0 \\
+    python scripts/research/model_generalisation.py runs/car-mr-focus-s0 runs/car-mr-mopo-s0 \\
         --datasets focus_rs/car-medium-replay-v0 focus_rs/car-random-v0 focus_rs/car-medium-v0
 
 For every (model, dataset) it draws `--rows` transitions (seeded, the same rows for every model)

@@ -2,7 +2,7 @@
 threshold rule and kernel width: the measurement that picks `threshold="auto"` and
 `kernel_width="auto"`.
 
-    python benches/structure_accuracy.py [--quick] [--systems vehicle chain car] [--n 800]
+    python scripts/research/structure_accuracy.py [--quick] [--systems vehicle chain car] [--n 800]
                                          [--seeds 5] [--widths empirical gp] [--target next]
 
 For each (system, n, kernel_width, seed) the FOCUS sweep (temporal rule) is run once; every
@@ -28,8 +28,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import synthetic  # noqa: E402
+import synthetic  # noqa: E402  (this folder: Python puts a script's own folder on sys.path)
 
 #: Threshold rules compared: label -> the `threshold` argument of discover_structure.
 RULES: dict[str, object] = {
@@ -43,7 +42,7 @@ RULES: dict[str, object] = {
 
 @dataclass
 class StructureAccuracyConfig:
-    """Options of the structure-accuracy bench."""
+    """Options of the structure-accuracy script."""
 
     #: Systems: "vehicle", "chain" (synthetic) and "car" (Toy Car Driving).
     systems: list[str] = field(default_factory=lambda: ["vehicle", "chain", "car"])

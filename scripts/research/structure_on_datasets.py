@@ -5,7 +5,7 @@ Each seed draws its own `--rows` transitions from the dataset (seeded subsample 
 are compared on identical tests. Prints a markdown table: mean +- std of the accuracy over seeds
 (share of the 42 cells equal to the spec's ground truth) and the mean number of edges (truth: 14).
 
-    python benches/structure_on_datasets.py --rows 1000 --seeds 5
+    python scripts/research/structure_on_datasets.py --rows 1000 --seeds 5
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ RULES: dict[str, object] = {"gap": "gap", "alpha 0.01": 0.01, "alpha 0.05": 0.05
 
 @dataclass
 class StructureOnDatasetsConfig:
-    """Options of this benchmark.
+    """Options of this script.
 
     Attributes:
         kinds: dataset kinds of the car (built with `make_dataset` if not stored locally).

@@ -1,4 +1,4 @@
-"""Seeded synthetic data for the calibration and structure-accuracy benches, and a NumPy
+"""Seeded synthetic data for the calibration and structure-accuracy scripts, and a NumPy
 prototype of the conditional KCI variants that were compared when choosing the default.
 
 Everything takes an explicit ``numpy.random.Generator``; nothing touches global RNG state.
@@ -163,7 +163,7 @@ def temporal_system(rng: np.random.Generator, n: int, kind: str = "vehicle") -> 
 # ---------------------------------------------------------------------------------------------
 
 
-def _zscore(a: np.ndarray) -> np.ndarray:
+def zscore(a: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     sd = a.std(axis=0, ddof=1)
     out = (a - a.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
@@ -171,13 +171,13 @@ def _zscore(a: np.ndarray) -> np.ndarray:
     return out
 
 
-def _sqdist(a: np.ndarray) -> np.ndarray:
+def sqdist(a: np.ndarray) -> np.ndarray:
     g = a @ a.T
     d = np.diag(g)
     return np.maximum(d[:, None] + d[None, :] - 2 * g, 0.0)
 
 
-def _center(k: np.ndarray) -> np.ndarray:
+def center(k: np.ndarray) -> np.ndarray:
     return k - k.mean(0)[None, :] - k.mean(1)[:, None] + k.mean()
 
 
@@ -230,7 +230,7 @@ def gp_fit(z: np.ndarray, targets: np.ndarray, *, max_fit: int, seed: int) -> tu
     return np.exp(th[:d_z]), float(np.exp(th[d_z]) * scale), float(np.exp(th[d_z + 1]) * scale)
 
 
-def _kpca_targets(kc: np.ndarray, max_targets: int | None = None) -> np.ndarray:
+def kpca_targets(kc: np.ndarray, max_targets: int | None = None) -> np.ndarray:
     """causal-learn's GP targets: top eigenvectors of the centred kernel, scaled."""
     n = kc.shape[0]
     w, v = np.linalg.eigh(0.5 * (kc + kc.T))
@@ -241,17 +241,17 @@ def _kpca_targets(kc: np.ndarray, max_targets: int | None = None) -> np.ndarray:
     return 2 * np.sqrt(n) * v * np.sqrt(w) / np.sqrt(w[0])
 
 
-def _ard(z, ls, signal):
+def ard_kernel(z, ls, signal):
     zs = z / ls
-    return signal * np.exp(-0.5 * _sqdist(zs))
+    return signal * np.exp(-0.5 * sqdist(zs))
 
 
-def _empirical_theta(n: int, d_z: int) -> float:
+def empirical_theta(n: int, d_z: int) -> float:
     w = 1.2 if n < 200 else (0.7 if n < 1200 else 0.4)
     return 1.0 / (w**2 * d_z)
 
 
-def _gamma_pvalue(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+def gamma_pvalue(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     stat = float(np.sum(a * b))
     mean = float(np.sum(np.diag(a) * np.diag(b)))
     var = 2.0 * float(np.sum((a * b) ** 2))
@@ -273,12 +273,12 @@ def prototype_kci(
       "gp_raw_x"   as gp_raw but Kx is on x alone (no z/2 augmentation).
     noise_floor: lower bound on the learned eps as a fraction of the target variance.
     """
-    x, y, z = _zscore(x), _zscore(y), _zscore(z)
+    x, y, z = zscore(x), zscore(y), zscore(z)
     n, d_z = z.shape
-    th = _empirical_theta(n, d_z)
+    th = empirical_theta(n, d_z)
     xaug = np.hstack([x, 0.5 * z])
-    kx = _center(np.exp(-0.5 * th * _sqdist(xaug if method != "gp_raw_x" else x)))
-    ky = _center(np.exp(-0.5 * th * _sqdist(y)))
+    kx = center(np.exp(-0.5 * th * sqdist(xaug if method != "gp_raw_x" else x)))
+    ky = center(np.exp(-0.5 * th * sqdist(y)))
     eye = np.eye(n)
 
     def residual_op(kz, eps):
@@ -286,12 +286,12 @@ def prototype_kci(
         return eps * sla.cho_solve(c, eye)
 
     if method == "empirical":
-        r = residual_op(_center(np.exp(-0.5 * th * _sqdist(z))), 1e-3)
-        return _gamma_pvalue(r @ kx @ r, r @ ky @ r)[0]
+        r = residual_op(center(np.exp(-0.5 * th * sqdist(z))), 1e-3)
+        return gamma_pvalue(r @ kx @ r, r @ ky @ r)[0]
     ops = []
     for side, kc in (("x", kx), ("y", ky)):
         if method == "gp_cl":
-            targets = _kpca_targets(kc, max_targets)
+            targets = kpca_targets(kc, max_targets)
         else:
             targets = x if side == "x" else y
         ls, signal, noise = gp_fit(z, targets, max_fit=max_fit, seed=seed)
@@ -300,6 +300,6 @@ def prototype_kci(
         if verbose:
             print(side, "targets", targets.shape[1], "ls", np.round(ls, 3), "signal/tvar", round(signal / tvar, 4),
                   "noise/tvar", round(noise / tvar, 5))
-        ops.append(residual_op(_ard(z, ls, signal), eps))
+        ops.append(residual_op(ard_kernel(z, ls, signal), eps))
     rx, ry = ops
-    return _gamma_pvalue(rx @ kx @ rx, ry @ ky @ ry)[0]
+    return gamma_pvalue(rx @ kx @ rx, ry @ ky @ ry)[0]

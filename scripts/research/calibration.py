@@ -1,6 +1,6 @@
 """Calibration of the conditional KCI test: rejection rate under the null and power.
 
-    python benches/calibration.py [--quick] [--sizes 500 2000] [--dz 1 3 6] [--repeats 200]
+    python scripts/research/calibration.py [--quick] [--sizes 500 2000] [--dz 1 3 6] [--repeats 200]
                                   [--methods empirical gp auto] [--scenario nonlinear]
                                   [--dependences 0.5 0.1]
 
@@ -29,13 +29,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import synthetic  # noqa: E402
+import synthetic  # noqa: E402  (this folder: Python puts a script's own folder on sys.path)
 
 
 @dataclass
 class CalibrationConfig:
-    """Options of the calibration bench."""
+    """Options of the calibration script."""
 
     #: Sample sizes n.
     sizes: list[int] = field(default_factory=lambda: [500, 2000])

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import importlib
 import sys
 import traceback
@@ -192,6 +193,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args_list = [a for a in args_list if a != "--debug"]
     configure_cli_logging(debug)
     name = _command_name(args_list)
+    if name is not None and args_list[0] == name and name not in COMMAND_MODULES:
+        close = difflib.get_close_matches(name, COMMAND_MODULES, n=2, cutoff=0.6)
+        hint = f"did you mean {' or '.join(repr(c) for c in close)}? " if close else ""
+        print(
+            f"focus-rs: error: unknown command {name!r}; {hint}commands: {', '.join(COMMAND_MODULES)}",
+            file=sys.stderr,
+        )
+        return 2
     try:
         # The module of the command named first is the only one imported.
         known = name is not None and name in COMMAND_MODULES and args_list[0] == name

@@ -102,6 +102,20 @@ def test_a_misspelt_flag_names_the_close_match(tmp_path):
     assert out.returncode == 2 and "--mopo.epochs" in out.stderr and not (tmp_path / "r").exists()
 
 
+def test_a_mistyped_command_or_env_names_the_close_match(tmp_path, capsys):
+    assert main(["trian", "--out", str(tmp_path / "r")]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "focus-rs: error: unknown command 'trian'; did you mean 'train'? commands: "
+        "sac, dataset, train, eval, demo, discover, experiment, completion"
+    ]
+    assert main(["sac", "--env", "Pendulm-v1", "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "did you mean 'Pendulum-v1'" in err
+    assert main(["dataset", "make", "--env", "carr", "--size", "10"]) == 2
+    assert "did you mean 'car'" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 def test_python_dash_m_focus_rs_runs_the_cli():
     out = run_cli("--version")
     assert out.returncode == 0 and out.stdout.startswith("focus-rs ")

@@ -26,7 +26,9 @@ HOLDER = textwrap.dedent(
 
 def start_holder(path, hold: float) -> subprocess.Popen:
     proc = subprocess.Popen(
-        [sys.executable, "-c", HOLDER, str(path), str(hold)], stdout=subprocess.PIPE, text=True,
+        [sys.executable, "-c", HOLDER, str(path), str(hold)],
+        stdout=subprocess.PIPE,
+        text=True,
         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
     )
     assert proc.stdout.readline().strip() == "locked"

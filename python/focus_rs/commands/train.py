@@ -76,7 +76,6 @@ def _base_values(argv: list[str]) -> tuple[dict[str, Any], argparse.Namespace]:
 def defaults(argv: list[str]) -> Any:
     """The default instance tyro parses the flags onto (type-checked here, before any work)."""
     from focus_rs.algos.config import TrainConfig, config_from_dict, preset_values
-
     from focus_rs.utils.logs import WANDB_MISSING, wandb_available
 
     cls = cli_class()

@@ -10,11 +10,14 @@ import csv
 import io
 import os
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from focus_rs.utils.io import atomic_write_bytes
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def write_curve_csv(
@@ -42,20 +45,19 @@ def _from_score(low: float, high: float) -> Callable[[Any], Any]:
     return lambda score: low + score * (high - low) / 100.0
 
 
-def plot_learning_curves(
+def learning_curve_figure(
     curves: Mapping[str, Sequence[Mapping[str, float]]],
-    path: str | os.PathLike[str],
     title: str,
     references: tuple[float, float] | None = None,
     *,
     x_key: str = "steps",
     x_label: str = "SAC gradient steps",
     eval_episodes: int | None = None,
-) -> None:
-    """Mean evaluation return (+- std band) against `x_key`, one line per named run, as a PNG.
+) -> Figure:
+    """Mean evaluation return (+- std band) against `x_key`, one line per named run.
 
     With `references` (random, expert) dashed lines mark the two reference returns and the right
-    axis shows the normalised score.
+    axis shows the normalised score. The y axis names `eval_episodes`, the episodes behind each point.
     """
     from matplotlib.figure import Figure
 
@@ -77,13 +79,28 @@ def plot_learning_curves(
             "right",
             functions=(_to_score(low, high), _from_score(low, high)),
         ).set_ylabel("normalised score")
-    episodes = "" if eval_episodes is None else f"{eval_episodes} episodes, "
+    episodes = "" if eval_episodes is None else f"{eval_episodes} episode{'s' if eval_episodes != 1 else ''}, "
     ax.set_xlabel(x_label)
     ax.set_ylabel(f"evaluation return ({episodes}deterministic)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
+    return fig
+
+
+def plot_learning_curves(
+    curves: Mapping[str, Sequence[Mapping[str, float]]],
+    path: str | os.PathLike[str],
+    title: str,
+    references: tuple[float, float] | None = None,
+    *,
+    x_key: str = "steps",
+    x_label: str = "SAC gradient steps",
+    eval_episodes: int | None = None,
+) -> None:
+    """`learning_curve_figure` as a PNG at `path`, written atomically."""
+    fig = learning_curve_figure(curves, title, references, x_key=x_key, x_label=x_label, eval_episodes=eval_episodes)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
     atomic_write_bytes(buffer.getvalue(), path)

@@ -6,6 +6,7 @@ Short names and this project's ids go through `focus_rs.envs`; any other registe
 
 from __future__ import annotations
 
+import difflib
 from typing import Any
 
 
@@ -22,8 +23,12 @@ def resolve_any_env_id(name_or_id: str) -> str:
 
         register_envs()
         if name_or_id not in gymnasium.registry:
+            from focus_rs.envs import ENV_IDS
+
+            close = difflib.get_close_matches(name_or_id, [*ENV_IDS, *gymnasium.registry], n=3, cutoff=0.6)
+            hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
             raise ValueError(
-                f"unknown env {name_or_id!r}: expected 'car', 'pendulum' or a registered Gymnasium id"
+                f"unknown env {name_or_id!r}: expected 'car', 'pendulum' or a registered Gymnasium id{hint}"
             ) from None
         return name_or_id
 

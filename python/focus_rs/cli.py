@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import difflib
 import importlib
+import os
 import sys
 import traceback
 import typing
@@ -216,6 +217,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"focus-rs {name}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of stdout has gone (`focus-rs train --help | head`): nothing is wrong, and the
+        # interpreter's final flush must not fail again, so stdout is pointed at the null device.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13  # what a shell reports for a process ended by SIGPIPE
     except _user_errors() as exc:
         if debug:
             traceback.print_exc()

@@ -116,6 +116,34 @@ def test_a_mistyped_command_or_env_names_the_close_match(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize(
+    "command, usage",
+    [
+        (["eval"], "focus-rs eval [-h] [OPTIONS] RUN_DIR"),
+        (["dataset", "plot"], "focus-rs dataset plot [-h] ID_OR_PATH"),
+    ],
+)
+def test_positional_arguments_are_named_in_the_usage_line(command, usage, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--help"])
+    assert exit_info.value.code == 0
+    assert usage in " ".join(capsys.readouterr().out.split())
+
+
+def test_output_cut_short_by_its_reader_is_not_an_error():
+    # The reader of stdout is gone before the help is written (as `focus-rs eval --help | head -0`).
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "focus_rs", "dataset", "info", "--help"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) in (0, 141)
+    assert "Broken pipe" not in err and "error" not in err, err
+
+
 def test_python_dash_m_focus_rs_runs_the_cli():
     out = run_cli("--version")
     assert out.returncode == 0 and out.stdout.startswith("focus-rs ")

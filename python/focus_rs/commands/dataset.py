@@ -96,7 +96,7 @@ class DatasetInfoConfig:
         target: a Minari id, a Minari dataset folder, or a .npz / .hdf5 file.
     """
 
-    target: tyro.conf.Positional[str]
+    target: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="ID_OR_PATH")]
 
 
 @dataclass
@@ -108,7 +108,7 @@ class DatasetPlotConfig:
         out: image path.
     """
 
-    target: tyro.conf.Positional[str]
+    target: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="ID_OR_PATH")]
     out: str = "density.png"
 
 

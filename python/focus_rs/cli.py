@@ -12,12 +12,15 @@ A command module takes one of two forms:
   torch (`train`'s dataclasses import it). An optional ``defaults(argv)`` builds the default
   instance from the raw arguments (``train`` layers its preset and ``--config`` file under the
   flags this way).
-- hand-written: it defines ``add_parser(subparsers)`` (argparse; the parser sets ``func``).
+- hand-written: it defines ``add_parser(subparsers)`` (argparse; the parser sets ``func``). Its
+  user mistakes are reported by `main` like those of generated commands (raise, do not print).
 
 Modules are imported only when the command line is built, so `focus-rs discover` never imports
 torch. A user mistake (a bad value, a missing file, a run that exists) ends in one line on stderr
-that says what to change, exit code 2; anything else is a bug and shows its traceback. ``--debug``
-(anywhere on the line) shows the traceback of user mistakes too, and debug logging.
+that says what to change (`report_user_error`, naming the command and its action:
+``focus-rs dataset info: error: ...``), exit code 2; anything else is a bug and shows its
+traceback. ``--debug`` (anywhere on the line) shows the traceback of user mistakes too, and debug
+logging.
 """
 
 from __future__ import annotations
@@ -163,7 +166,8 @@ def _same(a: Any, b: Any) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------
-def _user_errors() -> tuple[type[BaseException], ...]:
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions that mean a user mistake (a bad value, a missing file, a run that exists), not a bug."""
     from focus_rs.errors import FocusError
 
     errors: list[type[BaseException]] = [UsageError, FocusError, ValueError, OSError]
@@ -202,11 +206,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    prog = "focus-rs" if name is None else f"focus-rs {name}"
     try:
         # The module of the command named first is the only one imported.
         known = name is not None and name in COMMAND_MODULES and args_list[0] == name
         command = getattr(load_command_module(name), "COMMAND", None) if known and name is not None else None
         if isinstance(command, GeneratedCommand):
+            if isinstance(command.configs, Mapping) and args_list[1:2] and args_list[1] in command.configs:
+                prog = f"focus-rs {name} {args_list[1]}"
             return run_generated(command, args_list[1:])
         parser = build_parser(only=name if known else None)
         args = parser.parse_args(args_list)
@@ -215,19 +222,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
-        print(f"focus-rs {name}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         # The reader of stdout has gone (`focus-rs train --help | head`): nothing is wrong, and the
         # interpreter's final flush must not fail again, so stdout is pointed at the null device.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 128 + 13  # what a shell reports for a process ended by SIGPIPE
-    except _user_errors() as exc:
-        if debug:
-            traceback.print_exc()
-        message = str(exc) or type(exc).__name__
-        print(f"focus-rs {name}: error: {message}", file=sys.stderr)
-        return 2
+    except user_errors() as exc:
+        return report_user_error(prog, exc, debug)
+
+
+def report_user_error(prog: str, exc: BaseException, debug: bool = False) -> int:
+    """Say what went wrong in one line on stderr (``PROG: error: ...``; the traceback too with --debug); exit code 2."""
+    if debug:
+        traceback.print_exception(exc)
+    print(f"{prog}: error: {str(exc) or type(exc).__name__}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -89,6 +89,8 @@ def test_user_mistakes_end_in_one_line_with_the_fix(tmp_path, capsys):
     assert "pass --out DIR" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "none"), "--resume"]) == 2
     assert "drop --resume" in capsys.readouterr().err
+    assert main(["dataset", "info", str(tmp_path / "none.npz")]) == 2
+    assert capsys.readouterr().err.startswith("focus-rs dataset info: error: dataset file")
     assert main(["eval", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and "not found" in err

@@ -5,7 +5,7 @@ import subprocess
 
 import pytest
 
-from focus_rs.cli import COMMAND_MODULES, main
+from focus_rs.cli import COMMAND_MODULES, UsageError, main
 
 
 def _script(shell: str, capsys) -> str:
@@ -61,3 +61,16 @@ def test_an_unknown_shell_is_refused_naming_the_choices(capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "tcsh" in err and "'bash', 'zsh'" in err
+
+
+def test_a_tyro_that_cannot_write_completions_is_a_user_error_naming_the_fix(monkeypatch, capsys):
+    import tyro
+
+    def old_tyro(*args, **kwargs):
+        raise ImportError("No module named 'shtab'")
+
+    monkeypatch.setattr(tyro, "cli", old_tyro)
+    from focus_rs.commands.completion import CompletionConfig, execute
+
+    with pytest.raises(UsageError, match=r"tyro>=1\.0"):
+        execute(CompletionConfig(shell="bash"))

@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal, Union, cast
 
 import tyro
 
-from focus_rs.cli import COMMAND_MODULES, GeneratedCommand, load_command_module
+from focus_rs.cli import COMMAND_MODULES, GeneratedCommand, UsageError, load_command_module
 
 Shell = Literal["bash", "zsh", "fish"]
 
@@ -134,10 +134,14 @@ def completion_script(shell: Shell) -> str:
     # tyro writes the script to a file named on its own command line and then exits.
     with tempfile.TemporaryDirectory() as folder:
         target = Path(folder) / "completion"
-        with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):
-            tyro.cli(tree, args=["--tyro-write-completion", shell, str(target)], prog="focus-rs")
+        said = io.StringIO()
+        try:
+            with contextlib.suppress(SystemExit), contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+                tyro.cli(tree, args=["--tyro-write-completion", shell, str(target)], prog="focus-rs")
+        except ImportError as exc:  # tyro before 1.0 writes completions through shtab
+            raise UsageError(f"completion needs tyro>=1.0 or shtab: pip install -U 'tyro>=1.0' ({exc})") from None
         if not target.is_file():
-            raise RuntimeError(f"tyro wrote no {shell} completion script")
+            raise RuntimeError(f"tyro wrote no {shell} completion script: {said.getvalue().strip()}")
         return target.read_text()
 
 

@@ -117,3 +117,19 @@ def test_where_a_run_logs_may_change_on_resume():
     assert config_differences(saved, wanted) == []
     other = config_json(build_config("smoke", {"out": "r", "mopo": {"epochs": 9}}))
     assert config_differences(saved, other) == ["mopo.epochs"]
+
+
+def test_where_a_run_logs_leaves_an_experiment_cells_fingerprint_alone():
+    from focus_rs.experiments import parse_spec
+    from focus_rs.experiments.cells import Cell, DatasetInfo, cell_plan, fingerprint
+
+    car = DatasetInfo(env_id="focus_rs/CarDriving-v0", kind="random")
+
+    def cell_fingerprint(overrides):
+        values = {"name": "t", "datasets": ["focus_rs/car-random-v0"], "methods": ["focus"], "seeds": [0]}
+        spec = parse_spec({**values, "overrides": overrides})
+        return fingerprint(cell_plan(spec, Cell("t", "policy", "focus", spec.datasets[0], 0), car))
+
+    plain = cell_fingerprint({})
+    assert cell_fingerprint({"logging": {"tensorboard": False, "wandb_project": "other"}}) == plain
+    assert cell_fingerprint({"mopo": {"epochs": 3}}) != plain

@@ -9,6 +9,7 @@ import pytest
 
 pytest.importorskip("rliable")
 
+from focus_rs.experiments.code_hash import scope_for
 from focus_rs.experiments.report import iqm_interval, probability_of_improvement, write_report
 from focus_rs.experiments.results import RESULT_FORMAT, code_version, write_result
 
@@ -43,7 +44,10 @@ def policy_result(dataset, method, seed, scores, kind="random", source_hash=None
         "seed": seed,
         "config_fingerprint": f"{settings}{method}{dataset}{seed}",
         "settings_fingerprint": f"{settings}{method}{dataset}",
-        "code_version": {**code_version(), **({} if source_hash is None else {"source_hash": source_hash})},
+        "code_version": {
+            **code_version(scope_for("policy", method)),
+            **({} if source_hash is None else {"source_hash": source_hash}),
+        },
         "final": final,
         "curve": curve,
         "mask": [[1] * 6] * 7,
@@ -180,7 +184,7 @@ def structure_result(method, size, seed, mask, accuracy):
         "size": size,
         "config_fingerprint": f"{method}{size}{seed}",
         "settings_fingerprint": f"{method}{size}",
-        "code_version": code_version(),
+        "code_version": code_version(scope_for("structure", method)),
         "mask": mask,
         "mask_edges": 14,
         "mask_accuracy": {"exact": accuracy, "effective": accuracy},

@@ -26,7 +26,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from focus_rs.experiments.results import code_version, read_results
+from focus_rs.experiments.results import code_identity, code_version, read_results, recorded_hash, result_scope
 
 __all__ = ["ReportFiles", "iqm_interval", "policy_rows", "probability_of_improvement", "write_report"]
 
@@ -161,14 +161,19 @@ def _interval(point: float, low: float, high: float, digits: int = 1) -> str:
     return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
-def _flags(group: list[dict[str, Any]], current_hash: str) -> list[str]:
+def _flags(group: list[dict[str, Any]], folder: Path | None) -> list[str]:
+    """Warnings of one table row: its results' settings or code differ, or differ from this
+    checkout's (code hashes of today's scheme, linked ones in the folder's equivalences as one)."""
     flags = []
     if len({r["settings_fingerprint"] for r in group}) > 1:
         flags.append("mixed settings")
-    hashes = {r["code_version"].get("source_hash") for r in group}
-    if len(hashes) > 1:
+    identities = {code_identity(recorded_hash(r)[0], folder) for r in group}
+    if None in identities:
+        flags.append("code version unknown")
+    if len(identities) > 1:
         flags.append("mixed code versions")
-    if any(h != current_hash for h in hashes):
+    current = {code_identity(code_version(result_scope(r))["source_hash"], folder) for r in group}
+    if identities - {None} - current:
         flags.append("code differs from this checkout")
     return flags
 
@@ -210,17 +215,20 @@ def write_report(
         results = read_results(folder)
         kinds = {r.get("kind", "policy") for r in results}
         if "policy" in kinds:
-            _policy_report(name, [r for r in results if r.get("kind", "policy") == "policy"], target, reps, seed, files)
+            policy = [r for r in results if r.get("kind", "policy") == "policy"]
+            _policy_report(name, policy, folder, target, reps, seed, files)
         if "structure" in kinds:
-            _structure_report(name, [r for r in results if r.get("kind") == "structure"], target, files)
+            _structure_report(name, [r for r in results if r.get("kind") == "structure"], folder, target, files)
     return files
 
 
 # ---------------------------------------------------------------------------------------------
 # policy experiments
-def policy_rows(results: list[dict[str, Any]], reps: int = 2000, seed: int = 0) -> list[dict[str, Any]]:
-    """One row per (dataset, method): the statistics of the markdown and CSV tables."""
-    current = code_version()["source_hash"]
+def policy_rows(
+    results: list[dict[str, Any]], reps: int = 2000, seed: int = 0, folder: Path | None = None
+) -> list[dict[str, Any]]:
+    """One row per (dataset, method): the statistics of the markdown and CSV tables (``folder``:
+    the experiment folder whose equivalences link code hashes)."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in results:
         groups[(r["dataset"], r["method"])].append(r)
@@ -261,7 +269,7 @@ def policy_rows(results: list[dict[str, Any]], reps: int = 2000, seed: int = 0) 
                 base = np.array([r["final"]["normalized_mean"] for r in baseline])
                 p, p_low, p_high = probability_of_improvement(norm[:, None], base[:, None], reps, seed)
                 row.update(poi_vs_mopo=p, poi_low=p_low, poi_high=p_high)
-            row["flags"] = "; ".join(_flags(group, current))
+            row["flags"] = "; ".join(_flags(group, folder))
             rows.append(row)
     return rows
 
@@ -303,9 +311,9 @@ def _overall(results: list[dict[str, Any]], reps: int, seed: int) -> list[dict[s
 
 
 def _policy_report(
-    name: str, results: list[dict[str, Any]], target: Path, reps: int, seed: int, files: ReportFiles
+    name: str, results: list[dict[str, Any]], folder: Path, target: Path, reps: int, seed: int, files: ReportFiles
 ) -> None:
-    rows = policy_rows(results, reps, seed)
+    rows = policy_rows(results, reps, seed, folder)
     overall = _overall(results, reps, seed) if len({r["dataset"] for r in results}) > 1 else []
     lines = [
         f"# {name}",
@@ -499,8 +507,7 @@ def _generalisation_figure(name: str, results: list[dict[str, Any]], target: Pat
 
 # ---------------------------------------------------------------------------------------------
 # structure experiments (Table 1)
-def _structure_report(name: str, results: list[dict[str, Any]], target: Path, files: ReportFiles) -> None:
-    current = code_version()["source_hash"]
+def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, target: Path, files: ReportFiles) -> None:
     lines = [
         f"# {name}",
         "",
@@ -545,7 +552,7 @@ def _structure_report(name: str, results: list[dict[str, Any]], target: Path, fi
                         means.append(np.nan)
                         stds.append(np.nan)
                         continue
-                    flags.update(_flags(group, current))
+                    flags.update(_flags(group, folder))
                     means.append(float(acc.mean()))
                     stds.append(float(acc.std()))
                     cells.append(f"{acc.mean():.3f} +- {acc.std():.3f} ({acc.size})")

@@ -10,18 +10,24 @@ and its code fingerprint equals the running code's; otherwise it is *stale*.
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import subprocess
 from pathlib import Path
 from typing import Any
 
+from focus_rs.experiments.code_hash import SCHEME, hash_at_commit, hash_of_checkout, scope_for
+
 __all__ = [
+    "EQUIVALENCES",
     "RESULT_FORMAT",
     "VOLATILE_FIELDS",
+    "code_identity",
     "code_version",
+    "read_equivalences",
     "read_result",
     "read_results",
+    "recorded_hash",
+    "result_scope",
     "result_status",
     "write_result",
 ]
@@ -29,43 +35,97 @@ __all__ = [
 RESULT_FORMAT = 1
 #: Fields that differ between two runs of the same cell on different machines or backends.
 VOLATILE_FIELDS = ("seconds", "host", "finished_at", "worker_pid", "run_dir")
+#: The file of an experiment folder that links code hashes shown to give the same results.
+EQUIVALENCES = "equivalences.json"
 
 _PACKAGE_DIR = Path(__file__).resolve().parent.parent
-# The runner, the report and the command line do not change results; their edits must not make
-# every stored result stale.
-_NOT_RESULT_CODE = ("experiments", "commands", "cli.py", "__main__.py")
 
 
-@functools.lru_cache(maxsize=1)
-def code_version() -> dict[str, Any]:
-    """The running code: package version, git commit (None outside a checkout), dirty flag, and
-    ``source_hash``, a sha256 over the package's Python sources (less the runner and the CLI) and,
-    in a checkout, the Rust sources and Cargo.lock; staleness compares ``source_hash``."""
+def _repo_root() -> Path | None:
+    """The checkout the package runs from (None for an installed package)."""
+    root = _PACKAGE_DIR.parent.parent
+    return root if (root / "rust" / "src").is_dir() and _PACKAGE_DIR == root / "python" / "focus_rs" else None
+
+
+@functools.lru_cache(maxsize=8)
+def code_version(scope: str = "policy") -> dict[str, Any]:
+    """The running code as a cell of ``scope`` sees it (`focus_rs.experiments.code_hash`): package
+    version, git commit (None outside a checkout), dirty flag, and ``source_hash``, the hash of
+    the code that scope runs, with its scheme; staleness compares ``source_hash``."""
     import focus_rs
 
-    digest = hashlib.sha256()
-    covers = ["python"]
-    files = sorted(
-        p for p in _PACKAGE_DIR.rglob("*.py") if p.relative_to(_PACKAGE_DIR).parts[0] not in _NOT_RESULT_CODE
-    )
-    root = _PACKAGE_DIR.parent.parent
-    rust = root / "rust" / "src"
-    if rust.is_dir():
-        covers.append("rust")
-        files += sorted(rust.rglob("*.rs"))
-        if (root / "Cargo.lock").is_file():
-            files.append(root / "Cargo.lock")
-    for path in files:
-        label = path.relative_to(_PACKAGE_DIR if path.is_relative_to(_PACKAGE_DIR) else root).as_posix()
-        digest.update(label.encode() + b"\0" + path.read_bytes() + b"\0")
-    commit, dirty = _git_state(root)
+    root = _repo_root()
+    source_hash, covers = hash_of_checkout(_PACKAGE_DIR, root, scope)
+    commit, dirty = _git_state(root) if root is not None else (None, None)
     return {
         "package": focus_rs.__version__,
         "git_commit": commit,
         "git_dirty": dirty,
-        "source_hash": digest.hexdigest(),
+        "source_hash": source_hash,
+        "source_hash_scheme": SCHEME,
+        "source_hash_scope": scope,
         "source_hash_covers": covers,
     }
+
+
+def result_scope(result: dict[str, Any]) -> str:
+    """The code scope of a result (its kind and method)."""
+    return scope_for(str(result.get("kind", "policy")), str(result["method"]))
+
+
+def recorded_hash(result: dict[str, Any]) -> tuple[str | None, str]:
+    """The code hash of a result under today's scheme, and how it was found.
+
+    A result of this scheme carries it; an older one is rehashed from the commit it names, when
+    that commit was clean and this checkout has it (None, with the reason, otherwise)."""
+    code = result["code_version"]
+    if code.get("source_hash_scheme") == SCHEME:
+        if code.get("source_hash_scope", result_scope(result)) != result_scope(result):
+            return None, f"code hash of scope {code.get('source_hash_scope')!r}, not {result_scope(result)!r}"
+        return code.get("source_hash"), "recorded"
+    commit, root = code.get("git_commit"), _repo_root()
+    if not commit or code.get("git_dirty") is not False:
+        return None, "code hash of an older scheme, without a clean commit to rehash"
+    if root is None:
+        return None, f"code hash of an older scheme; commit {str(commit)[:12]} cannot be rehashed outside a checkout"
+    rehashed = hash_at_commit(str(root), str(commit), result_scope(result))
+    if rehashed is None:
+        return None, f"code hash of an older scheme; commit {str(commit)[:12]} is not in this checkout"
+    return rehashed, f"rehashed from commit {str(commit)[:12]}"
+
+
+def read_equivalences(folder: str | Path) -> list[dict[str, Any]]:
+    """The links of an experiment folder's equivalences file (empty when there is none)."""
+    path = Path(folder) / EQUIVALENCES
+    if not path.is_file():
+        return []
+    try:
+        value = json.loads(path.read_text())
+        links = value["links"]
+        if not isinstance(links, list) or not all(len(link["hashes"]) == 2 for link in links):
+            raise TypeError("links must be a list of {hashes: [a, b], ...}")
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"equivalences file {path}: cannot read ({exc})") from exc
+    return list(links)
+
+
+def code_identity(source_hash: str | None, folder: str | Path | None) -> str | None:
+    """The representative of ``source_hash``'s class of hashes linked by the folder's
+    equivalences (the smallest hash of the class): two hashes are the same code iff their
+    identities are equal."""
+    if source_hash is None:
+        return None
+    links = read_equivalences(folder) if folder is not None else []
+    members, frontier = {source_hash}, [source_hash]
+    while frontier:
+        current = frontier.pop()
+        for link in links:
+            a, b = link["hashes"]
+            for x, y in ((a, b), (b, a)):
+                if x == current and y not in members:
+                    members.add(y)
+                    frontier.append(y)
+    return min(members)
 
 
 def _git_state(root: Path) -> tuple[str | None, bool | None]:
@@ -111,11 +171,12 @@ def read_result(path: str | Path) -> dict[str, Any]:
 
 def read_results(folder: str | Path) -> list[dict[str, Any]]:
     """All result files of one experiment folder, sorted by cell id."""
-    return [read_result(p) for p in sorted(Path(folder).glob("*.json"))]
+    return [read_result(p) for p in sorted(Path(folder).glob("*.json")) if p.name != EQUIVALENCES]
 
 
 def result_status(path: str | Path, config_fingerprint: str) -> tuple[str, str]:
-    """("missing" | "fresh" | "stale", why) for a cell's result file against its current fingerprint."""
+    """("missing" | "fresh" | "stale", why) for a cell's result file against its current
+    fingerprint and the running code (hashes linked in the folder's equivalences count as one)."""
     path = Path(path)
     if not path.is_file():
         return "missing", "no result file"
@@ -125,7 +186,10 @@ def result_status(path: str | Path, config_fingerprint: str) -> tuple[str, str]:
         return "stale", str(exc)
     if result["config_fingerprint"] != config_fingerprint:
         return "stale", "settings changed (config fingerprint differs)"
-    stored = result["code_version"].get("source_hash")
-    if stored != code_version()["source_hash"]:
-        return "stale", f"code changed (source hash {str(stored)[:12]} -> {code_version()['source_hash'][:12]})"
-    return "fresh", "up to date"
+    stored, how = recorded_hash(result)
+    if stored is None:
+        return "stale", how
+    current = code_version(result_scope(result))["source_hash"]
+    if code_identity(stored, path.parent) != code_identity(current, path.parent):
+        return "stale", f"code changed (source hash {stored[:12]} -> {current[:12]}, {how})"
+    return "fresh", "up to date" if stored == current else f"up to date (equivalent code, {how})"

@@ -32,6 +32,7 @@ from focus_rs.experiments.cells import (
     expand_cells,
     fingerprint,
 )
+from focus_rs.experiments.code_hash import scope_for
 from focus_rs.experiments.results import code_version, result_status
 from focus_rs.experiments.spec import ExperimentSpec
 from focus_rs.experiments.worker import CellTask, execute_cell
@@ -88,7 +89,6 @@ def plan_cells(
     runs_root = Path(runs_dir) if runs_dir is not None else DEFAULT_RUNS
     ensure_datasets(spec, log)
     infos: dict[str, DatasetInfo] = {ref.source: dataset_info(ref.source) for ref in spec.datasets}
-    code = code_version()
     planned = []
     for cell in expand_cells(spec, infos):
         plan = cell_plan(spec, cell, infos[cell.dataset.source])
@@ -101,7 +101,7 @@ def plan_cells(
             plan=plan,
             config_fingerprint=config_fp,
             settings_fingerprint=fingerprint(plan, with_seed=False),
-            code=code,
+            code=code_version(scope_for(cell.kind, cell.method)),
             run_dir=str((runs_root / spec.name / cell.cell_id).absolute()),
             result_path=str(result_path.absolute()),
         )

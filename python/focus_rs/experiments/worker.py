@@ -42,7 +42,7 @@ class CellTask:
         dataset_name: the dataset's short name (tables, cell ids).
         plan: the cell's plan (`focus_rs.experiments.cells.cell_plan`).
         config_fingerprint, settings_fingerprint: the plan's hashes.
-        code: the code version the parent computed (`code_version()`).
+        code: the code version the parent computed for the cell's scope (`code_version(scope)`).
         run_dir: the cell's run directory (outside git).
         result_path: where the result file goes.
         write: whether this process writes the result file (local workers do; on Ray the driver

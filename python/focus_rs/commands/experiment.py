@@ -1,10 +1,14 @@
-"""`focus-rs experiment run SPEC.toml` / `focus-rs experiment report RESULTS_DIR`.
+"""`focus-rs experiment run SPEC.toml` / `report RESULTS_DIR` / `verify SPEC.toml`.
 
 `run` trains every cell (method x dataset x seed) of a spec whose result file is missing or stale,
 on local worker processes or on Ray, and writes one small JSON per finished cell under
 ``results/<experiment>/``; run directories go to ``runs/experiments/<experiment>/<cell>`` (outside
 git). Rerunning skips fresh cells and resumes interrupted ones from their last epoch checkpoint.
 `report` turns a results folder into markdown and CSV tables with rliable intervals, and figures.
+`verify` reruns a few cells whose results are stale by code alone for their first epochs and, when
+the mask, p-values and per-epoch evaluations match bit for bit, records the running code's hash
+as equivalent to the stored one (results/<experiment>/equivalences.json), so those results count
+as fresh.
 """
 
 from __future__ import annotations
@@ -55,6 +59,27 @@ class ExperimentReportConfig:
     seed: int = 0
 
 
+@dataclass
+class ExperimentVerifyConfig:
+    """Options of `focus-rs experiment verify`.
+
+    Attributes:
+        spec: the experiment spec (TOML) whose stale results are checked.
+        cells: cells rerun per group of results (one scope, one stored code hash).
+        epochs: epochs of each policy rerun (the first ones of the stored run).
+        workers: reruns at once on local worker processes.
+        results: the results root.
+        runs: the run directories' root; reruns go to <runs>/verify/<experiment>/<cell>.
+    """
+
+    spec: str
+    cells: int = 2
+    epochs: int = 2
+    workers: int = 1
+    results: str = "results"
+    runs: str = "runs/experiments"
+
+
 def run_command(config: ExperimentRunConfig) -> int:
     """Run a spec; exit code 0 when every selected cell finished, 1 when some failed, 2 on a bad spec."""
     from focus_rs.experiments import SpecError, load_spec, run_experiment
@@ -76,6 +101,28 @@ def run_command(config: ExperimentRunConfig) -> int:
         return 2
     print(f"{spec.name}: {len(summary.ran)} ran, {len(summary.skipped)} skipped, {len(summary.failed)} failed")
     return 1 if summary.failed else 0
+
+
+def verify_command(config: ExperimentVerifyConfig) -> int:
+    """Verify; exit code 0 when every group was linked (or none needed it), 1 when a rerun
+    differed or failed, 2 on bad options or a bad spec."""
+    from focus_rs.experiments import SpecError, load_spec
+    from focus_rs.experiments.verify import verify_experiment
+
+    try:
+        groups = verify_experiment(
+            load_spec(config.spec),
+            cells=config.cells,
+            epochs=config.epochs,
+            workers=config.workers,
+            results_dir=config.results,
+            runs_dir=config.runs,
+            log=lambda line: print(line, flush=True),
+        )
+    except (SpecError, ValueError, FileNotFoundError) as exc:
+        print(f"focus-rs experiment verify: error: {exc}", file=sys.stderr)
+        return 2
+    return 0 if all(group.linked for group in groups) else 1
 
 
 def report_command(config: ExperimentReportConfig) -> int:
@@ -102,6 +149,19 @@ def _run(args: argparse.Namespace) -> int:
             backend=args.backend,
             address=args.address,
             only_stale=args.only_stale,
+            results=args.results,
+            runs=args.runs,
+        )
+    )
+
+
+def _verify(args: argparse.Namespace) -> int:
+    return verify_command(
+        ExperimentVerifyConfig(
+            spec=args.spec,
+            cells=args.cells,
+            epochs=args.epochs,
+            workers=args.workers,
             results=args.results,
             runs=args.runs,
         )
@@ -148,6 +208,31 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--runs", default=run_defaults.runs, metavar="DIR", help="run directories' root (default: %(default)s)"
     )
     run.set_defaults(func=_run)
+
+    verify_defaults = ExperimentVerifyConfig(spec="")
+    verify = actions.add_parser(
+        "verify", help="rerun a few cells stale by code alone; link the code hashes when they reproduce bit for bit"
+    )
+    verify.add_argument("spec", metavar="SPEC.toml", help="the experiment spec")
+    verify.add_argument(
+        "--cells",
+        type=int,
+        default=verify_defaults.cells,
+        help="cells rerun per (scope, stored code hash) group (default: %(default)s)",
+    )
+    verify.add_argument(
+        "--epochs", type=int, default=verify_defaults.epochs, help="epochs of each policy rerun (default: %(default)s)"
+    )
+    verify.add_argument(
+        "--workers", type=int, default=verify_defaults.workers, help="local worker processes (default: %(default)s)"
+    )
+    verify.add_argument(
+        "--results", default=verify_defaults.results, metavar="DIR", help="results root (default: %(default)s)"
+    )
+    verify.add_argument(
+        "--runs", default=verify_defaults.runs, metavar="DIR", help="run directories' root (default: %(default)s)"
+    )
+    verify.set_defaults(func=_verify)
 
     report = actions.add_parser("report", help="tables (markdown, CSV) and figures from a results folder")
     report.add_argument("results_dir", metavar="RESULTS_DIR", help="results/<experiment> or results")

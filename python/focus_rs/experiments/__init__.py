@@ -4,8 +4,10 @@
 - `run_experiment(spec, workers=..., backend="local" | "ray")`: runs the cells whose result file
   is missing or stale; each finished cell writes ``results/<name>/<cell>.json``.
 - `write_report(results_dir, out)`: tables (markdown, CSV) with rliable intervals and figures.
+- `verify_experiment(spec, cells=..., epochs=...)`: reruns a few results stale by code alone and,
+  on a bit-for-bit match, links the stored and the running code hash (``equivalences.json``).
 
-Command line: ``focus-rs experiment run SPEC.toml`` / ``focus-rs experiment report RESULTS_DIR``.
+Command line: ``focus-rs experiment run SPEC.toml`` / ``report RESULTS_DIR`` / ``verify SPEC.toml``.
 Needs the `rl` extra; the report needs the `experiments` extra (rliable), Ray the `distributed` one.
 """
 
@@ -21,6 +23,7 @@ from focus_rs.experiments.spec import (
     load_spec,
     parse_spec,
 )
+from focus_rs.experiments.verify import VerifyGroup, verify_experiment
 
 __all__ = [
     "POLICY_METHODS",
@@ -29,6 +32,7 @@ __all__ = [
     "ExperimentSpec",
     "RunSummary",
     "SpecError",
+    "VerifyGroup",
     "cell_plan",
     "code_version",
     "expand_cells",
@@ -40,5 +44,6 @@ __all__ = [
     "read_results",
     "result_status",
     "run_experiment",
+    "verify_experiment",
     "write_report",
 ]

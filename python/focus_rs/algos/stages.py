@@ -173,13 +173,26 @@ def mask_accuracy(mask: np.ndarray, truth: np.ndarray) -> float:
     return structure_accuracy(mask, truth)
 
 
-def true_mask_or_none(env_id: str) -> np.ndarray | None:
+def true_mask_or_none(env_id: str, kind: str = "exact") -> np.ndarray | None:
     try:
         from focus_rs.envs import true_mask
 
-        return np.asarray(true_mask(env_id), dtype=bool)
+        return np.asarray(true_mask(env_id, kind), dtype=bool)
     except Exception:  # pendulum masks may be absent in a partial install: accuracy is optional
         return None
+
+
+def true_mask_accuracies(mask: np.ndarray, env_id: str) -> dict[str, float | None]:
+    """The mask's accuracy against each true-mask kind of the env ("exact": every nonzero
+    dependence; "effective": the pendulum's graph without its weak couplings; the car's two are
+    one table), None where the env has no such mask of the mask's shape."""
+    from focus_rs.envs import MASK_KINDS
+
+    out: dict[str, float | None] = {}
+    for kind in MASK_KINDS:
+        truth = true_mask_or_none(env_id, kind)
+        out[kind] = None if truth is None or truth.shape != mask.shape else mask_accuracy(mask, truth)
+    return out
 
 
 def discover_mask(arrays: dict[str, np.ndarray], settings: StructureSettings, seed: int) -> tuple[np.ndarray, Any]:
@@ -211,7 +224,6 @@ def stage_mask(
     """The mask: the run's own on a resume, a given one, all ones (MOPO) or discovered (FOCUS)."""
     from focus_rs.utils.seeding import derive_seed
 
-    truth = true_mask_or_none(data.env_id)
     shape = (data.obs_dim + data.act_dim, data.obs_dim)
     if resume and run.has("mask.json"):
         mask = load_given_mask(run.file("mask.json"), shape)
@@ -235,17 +247,20 @@ def stage_mask(
                     structure.plot(run.file("structure.png"))
                 except Exception as exc:  # a figure must not lose a finished stage
                     _log.warning("structure plot failed (the structure is saved): %s", exc)
-            accuracy = None if truth is None or truth.shape != mask.shape else mask_accuracy(mask, truth)
+            by_kind = true_mask_accuracies(mask, data.env_id)
             run.write_json(
-                "mask.json", {"mask": mask.astype(int), "accuracy_vs_true_mask": accuracy, "algo": config.algo}
+                "mask.json",
+                {
+                    "mask": mask.astype(int),
+                    "accuracy_vs_true_mask": by_kind["exact"],
+                    "accuracy_vs_true_mask_by_kind": by_kind,
+                    "algo": config.algo,
+                },
             )
-    accuracy = None if truth is None or truth.shape != mask.shape else mask_accuracy(mask, truth)
-    _log.info(
-        "stage 1: %d of %d edges%s",
-        int(mask.sum()),
-        mask.size,
-        "" if accuracy is None else f", accuracy {100 * accuracy:.1f}% against the true mask",
-    )
+    by_kind = true_mask_accuracies(mask, data.env_id)
+    accuracy = by_kind["exact"]
+    scored = ", ".join(f"{100 * v:.1f}% against the {k} mask" for k, v in by_kind.items() if v is not None)
+    _log.info("stage 1: %d of %d edges%s", int(mask.sum()), mask.size, f", accuracy {scored}" if scored else "")
     return mask, accuracy
 
 
@@ -481,6 +496,7 @@ __all__ = [
     "stage_policy",
     "stage_world_model",
     "training_arrays",
+    "true_mask_accuracies",
     "true_mask_or_none",
     "world_model_dir",
 ]

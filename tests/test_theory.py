@@ -132,3 +132,33 @@ def test_settings_are_validated():
         SpuriousSetting.from_correlation(1.0)
     with pytest.raises(ValueError, match=r"x must be \(n, p\)"):
         ridge_fit(np.zeros(3), np.zeros(3), 0.1)
+
+
+def test_spurious_density_counts_the_non_parents_over_all_cells():
+    from focus_rs.envs import true_mask
+    from focus_rs.theory import spurious_density
+
+    truth = true_mask("car")
+    assert spurious_density(truth, truth) == 0.0
+    assert spurious_density(np.ones_like(truth), truth) == pytest.approx(28 / 42)  # the non-causal model
+    with pytest.raises(ValueError, match="shape"):
+        spurious_density(truth[:3], truth)
+
+
+def test_car_policy_evaluation_error_over_a_nested_mask_family():
+    pytest.importorskip("torch")
+    from focus_rs.envs import true_mask
+    from focus_rs.theory import car_policy_evaluation_error
+
+    truth = true_mask("car")
+    points = car_policy_evaluation_error(2, transitions=600, episodes=3, horizon=8, world_model={"max_epochs": 3})
+    assert [p.spurious_edges for p in points] == [0, 1, 2]
+    assert [p.r_spu for p in points] == pytest.approx([0.0, 1 / 42, 2 / 42])
+    assert np.array_equal(points[0].mask, truth)
+    for smaller, larger in zip(points, points[1:]):
+        assert (larger.mask >= smaller.mask).all() and (larger.mask & ~smaller.mask).sum() == 1
+    assert len({p.real_return for p in points}) == 1  # one real evaluation, the same start states
+    for p in points:
+        assert np.isfinite(p.model_return) and p.evaluation_error == abs(p.model_return - p.real_return)
+    with pytest.raises(ValueError, match="max_spurious"):
+        car_policy_evaluation_error(29)

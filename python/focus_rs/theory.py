@@ -72,9 +72,12 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "SpuriousDensityPoint",
     "SpuriousCheck",
     "SpuriousSetting",
+    "car_policy_evaluation_error",
     "check_spurious_theorem",
+    "spurious_density",
     "hoerl_kennard_k",
     "hoerl_kennard_k_estimate",
     "lambda_lemma",
@@ -258,3 +261,139 @@ def check_spurious_theorem(setting: SpuriousSetting) -> SpuriousCheck:
         ridge_mean_error=float(np.mean(np.abs(ridge_prediction - y_test))),
         causal_mean_error=float(np.mean(np.abs(s.beta * x_test[:, 0] - y_test))),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# The RL bound on the car: policy-evaluation error against the spurious density R_spu
+def spurious_density(mask: np.ndarray, truth: np.ndarray) -> float:
+    """R_spu of a mask: its inputs that are no true parent, over all n_s (n_s + n_a) input cells."""
+    mask, truth = np.asarray(mask, dtype=bool), np.asarray(truth, dtype=bool)
+    if mask.shape != truth.shape:
+        raise ValueError(f"mask has shape {mask.shape}, the true mask {truth.shape}")
+    return float((mask & ~truth).sum() / mask.size)
+
+
+@dataclass(frozen=True)
+class SpuriousDensityPoint:
+    """One mask of the family: the true mask plus ``spurious_edges`` non-edges.
+
+    Attributes:
+        spurious_edges: k, the non-edges added to the true mask.
+        r_spu: the mask's spurious density (`spurious_density`).
+        mask: the mask, bool (n_s + n_a, n_s).
+        model_return: the fixed policy's mean return in the world model fitted with this mask.
+        real_return: its mean return in the real car from the same start states.
+        evaluation_error: |model_return - real_return|.
+    """
+
+    spurious_edges: int
+    r_spu: float
+    mask: np.ndarray
+    model_return: float
+    real_return: float
+    evaluation_error: float
+
+
+def car_policy_evaluation_error(
+    max_spurious: int = 8,
+    *,
+    transitions: int = 4000,
+    episodes: int = 16,
+    horizon: int = 30,
+    seed: int = 0,
+    world_model: dict[str, Any] | None = None,
+) -> list[SpuriousDensityPoint]:
+    """The Spurious Theorem's RL bound on the car, measured: for k = 0..max_spurious, fit a world
+    model on car random data with the true mask plus k spurious edges, evaluate a fixed policy (the
+    scripted expert, which drives where the random data rarely goes) over ``horizon`` steps in the
+    model (mean predictions, the car's termination rule) and in the real car from the same start
+    states, and report the policy-evaluation error against R_spu.
+
+    The family is nested (mask k+1 is mask k plus one more non-edge, in a seeded order) and every
+    model shares its seed and settings, so the masks are the only difference between the points.
+    The theorem bounds the error by a term linear in R_spu; one seed shows the trend, not the bound.
+
+    Args:
+        max_spurious: K, the most non-edges added (at most the car's 28).
+        transitions: rows of the random dataset (built here, seeded).
+        episodes: start states (real-env resets) the policy is evaluated from.
+        horizon: steps of each evaluation.
+        seed: seed of the dataset, the order of the non-edges, the models and the resets.
+        world_model: `WorldModelConfig` fields over a small default (3 members, width 32).
+    """
+    from focus_rs.data import make_dataset
+    from focus_rs.envs import CAR_ENV_ID, make_env, termination_fn_for, true_mask
+    from focus_rs.envs.car_driving import CarExpert
+    from focus_rs.utils.seeding import derive_seed
+    from focus_rs.world_models import EnsembleDynamics, WorldModelConfig
+
+    truth = np.asarray(true_mask("car"), dtype=bool)
+    non_edges = np.argwhere(~truth)
+    if not 0 <= max_spurious <= len(non_edges):
+        raise ValueError(f"max_spurious must be in [0, {len(non_edges)}] (the car's non-edges), got {max_spurious}")
+    for name, value in (("transitions", transitions), ("episodes", episodes), ("horizon", horizon)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    settings: dict[str, Any] = {
+        "ensemble_size": 3,
+        "num_elites": 2,
+        "hidden_dims": (32, 32),
+        "per_output_hidden_dim": 32,
+        "weight_decays": (2.5e-5, 5e-5, 1e-4),
+        "max_epochs": 60,
+    }
+    settings.update(world_model or {})
+    config = WorldModelConfig(**settings)
+    data = make_dataset("car", "random", size=transitions, seed=seed)
+    policy = CarExpert()
+    done_fn = termination_fn_for(CAR_ENV_ID)
+
+    env = make_env("car")
+    starts, real = [], []
+    try:
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=derive_seed(seed, "theory_eval", episode))
+            starts.append(np.asarray(obs, dtype=np.float64))
+            total = 0.0
+            for _ in range(horizon):
+                obs, reward, terminated, truncated, _ = env.step(policy.act(obs)[0])
+                total += float(reward)
+                if terminated or truncated:
+                    break
+            real.append(total)
+    finally:
+        env.close()
+    real_return = float(np.mean(real))
+
+    order = non_edges[
+        np.random.Generator(np.random.PCG64(derive_seed(seed, "theory_spurious"))).permutation(len(non_edges))
+    ]
+    points = []
+    for k in range(max_spurious + 1):
+        mask = truth.copy()
+        for row, column in order[:k]:
+            mask[row, column] = True
+        model = EnsembleDynamics(data.obs_dim, data.act_dim, config, mask=mask, seed=derive_seed(seed, "theory_model"))
+        model.fit(data.observations, data.actions, data.next_observations, data.rewards)
+        obs = np.stack(starts)
+        alive = np.ones(len(obs), dtype=bool)
+        totals = np.zeros(len(obs))
+        for _ in range(horizon):
+            action = policy.act(obs)
+            prediction = model.predict(obs, action)
+            nxt = np.asarray(prediction.next_obs_mean, dtype=np.float64)
+            totals += np.where(alive, np.asarray(prediction.reward_mean, dtype=np.float64), 0.0)
+            alive &= ~np.asarray(done_fn(obs, action, nxt), dtype=bool)
+            obs = nxt
+        model_return = float(totals.mean())
+        points.append(
+            SpuriousDensityPoint(
+                spurious_edges=k,
+                r_spu=spurious_density(mask, truth),
+                mask=mask,
+                model_return=model_return,
+                real_return=real_return,
+                evaluation_error=abs(model_return - real_return),
+            )
+        )
+    return points

@@ -44,11 +44,13 @@ def main(argv: list[str] | None = None) -> int:
                     "model_return": point.model_return,
                     "real_return": point.real_return,
                     "evaluation_error": point.evaluation_error,
+                    "one_step_error": point.one_step_error,
                 }
             )
             print(
                 f"seed {seed}, k = {point.spurious_edges} (R_spu {point.r_spu:.3f}): model {point.model_return:.2f}, "
-                f"real {point.real_return:.2f}, error {point.evaluation_error:.2f}",
+                f"real {point.real_return:.2f}, error {point.evaluation_error:.2f}, "
+                f"one-step MSE {point.one_step_error:.4f}",
                 flush=True,
             )
     with (out / "theory_car.csv").open("w", newline="") as handle:
@@ -61,16 +63,20 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for seed in args.seeds:
-        picked = [r for r in rows if r["seed"] == seed]
-        ax.plot([r["r_spu"] for r in picked], [r["evaluation_error"] for r in picked], marker="o", label=f"seed {seed}")
-    errors = np.array([[r["evaluation_error"] for r in rows if r["seed"] == s] for s in args.seeds])
-    ax.plot([r["r_spu"] for r in rows if r["seed"] == args.seeds[0]], errors.mean(axis=0), "k--", label="mean")
-    ax.set_xlabel("spurious density R_spu")
-    ax.set_ylabel(f"|J_model - J_real| over {args.horizon} steps")
-    ax.set_title("car: policy-evaluation error of the expert against R_spu")
-    ax.legend(fontsize=8)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, key, label in (
+        (axes[0], "evaluation_error", f"|J_model - J_real| over {args.horizon} steps"),
+        (axes[1], "one_step_error", "one-step next-state MSE on the expert's real transitions"),
+    ):
+        for seed in args.seeds:
+            picked = [r for r in rows if r["seed"] == seed]
+            ax.plot([r["r_spu"] for r in picked], [r[key] for r in picked], marker="o", label=f"seed {seed}")
+        values = np.array([[r[key] for r in rows if r["seed"] == s] for s in args.seeds])
+        ax.plot([r["r_spu"] for r in rows if r["seed"] == args.seeds[0]], values.mean(axis=0), "k--", label="mean")
+        ax.set_xlabel("spurious density R_spu")
+        ax.set_ylabel(label, fontsize=8)
+        ax.legend(fontsize=8)
+    fig.suptitle("car: the expert evaluated in world models with k spurious edges")
     fig.tight_layout()
     fig.savefig(out / "theory_car.png", dpi=110)
     print(f"wrote {out / 'theory_car.csv'} and {out / 'theory_car.png'}")

@@ -160,5 +160,6 @@ def test_car_policy_evaluation_error_over_a_nested_mask_family():
     assert len({p.real_return for p in points}) == 1  # one real evaluation, the same start states
     for p in points:
         assert np.isfinite(p.model_return) and p.evaluation_error == abs(p.model_return - p.real_return)
+        assert np.isfinite(p.one_step_error) and p.one_step_error >= 0
     with pytest.raises(ValueError, match="max_spurious"):
         car_policy_evaluation_error(29)

@@ -281,9 +281,13 @@ class SpuriousDensityPoint:
         spurious_edges: k, the non-edges added to the true mask.
         r_spu: the mask's spurious density (`spurious_density`).
         mask: the mask, bool (n_s + n_a, n_s).
-        model_return: the fixed policy's mean return in the world model fitted with this mask.
+        model_return: the fixed policy's mean return in the world model fitted with this mask
+            (the car's reward of the model's mean transitions).
         real_return: its mean return in the real car from the same start states.
         evaluation_error: |model_return - real_return|.
+        one_step_error: the model's next-state MSE (summed over dimensions) on the real
+            transitions of the policy, states the random data rarely visits: the theorem's
+            prediction error under the shift, free of compounding.
     """
 
     spurious_edges: int
@@ -292,6 +296,7 @@ class SpuriousDensityPoint:
     model_return: float
     real_return: float
     evaluation_error: float
+    one_step_error: float
 
 
 def car_policy_evaluation_error(
@@ -306,8 +311,10 @@ def car_policy_evaluation_error(
     """The Spurious Theorem's RL bound on the car, measured: for k = 0..max_spurious, fit a world
     model on car random data with the true mask plus k spurious edges, evaluate a fixed policy (the
     scripted expert, which drives where the random data rarely goes) over ``horizon`` steps in the
-    model (mean predictions, the car's termination rule) and in the real car from the same start
-    states, and report the policy-evaluation error against R_spu.
+    model (mean predictions, the car's reward and termination rule on them: the mask shapes the
+    transition model, the reward is not what is tested) and in the real car from the same start
+    states, and report the policy-evaluation error against R_spu, with the one-step next-state
+    error on the policy's real transitions.
 
     The family is nested (mask k+1 is mask k plus one more non-edge, in a seeded order) and every
     model shares its seed and settings, so the masks are the only difference between the points.
@@ -324,6 +331,7 @@ def car_policy_evaluation_error(
     from focus_rs.data import make_dataset
     from focus_rs.envs import CAR_ENV_ID, make_env, termination_fn_for, true_mask
     from focus_rs.envs.car_driving import CarExpert
+    from focus_rs.envs.car_driving import reward as car_reward
     from focus_rs.utils.seeding import derive_seed
     from focus_rs.world_models import EnsembleDynamics, WorldModelConfig
 
@@ -350,13 +358,17 @@ def car_policy_evaluation_error(
 
     env = make_env("car")
     starts, real = [], []
+    visited: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     try:
         for episode in range(episodes):
             obs, _ = env.reset(seed=derive_seed(seed, "theory_eval", episode))
             starts.append(np.asarray(obs, dtype=np.float64))
             total = 0.0
             for _ in range(horizon):
-                obs, reward, terminated, truncated, _ = env.step(policy.act(obs)[0])
+                action = policy.act(obs)[0]
+                nxt, reward, terminated, truncated, _ = env.step(action)
+                visited.append((np.asarray(obs, dtype=np.float64), np.asarray(action), np.asarray(nxt)))
+                obs = nxt
                 total += float(reward)
                 if terminated or truncated:
                     break
@@ -382,10 +394,12 @@ def car_policy_evaluation_error(
             action = policy.act(obs)
             prediction = model.predict(obs, action)
             nxt = np.asarray(prediction.next_obs_mean, dtype=np.float64)
-            totals += np.where(alive, np.asarray(prediction.reward_mean, dtype=np.float64), 0.0)
+            totals += np.where(alive, np.asarray(car_reward(obs, nxt), dtype=np.float64), 0.0)
             alive &= ~np.asarray(done_fn(obs, action, nxt), dtype=bool)
             obs = nxt
         model_return = float(totals.mean())
+        v_obs, v_act, v_next = (np.stack(column) for column in zip(*visited, strict=True))
+        one_step = np.asarray(model.predict(v_obs, v_act.reshape(len(v_act), -1)).next_obs_mean) - v_next
         points.append(
             SpuriousDensityPoint(
                 spurious_edges=k,
@@ -394,6 +408,7 @@ def car_policy_evaluation_error(
                 model_return=model_return,
                 real_return=real_return,
                 evaluation_error=abs(model_return - real_return),
+                one_step_error=float((one_step**2).mean(axis=0).sum()),
             )
         )
     return points

@@ -40,3 +40,30 @@ def test_fit_equals_the_per_tensor_adam_fit_bitwise(monkeypatch):
         assert fast_report.gradient_steps == slow_report.gradient_steps > 0
         fast_state, slow_state = fast_model.state_dict(), slow_model.state_dict()
         assert all(torch.equal(fast_state[k], slow_state[k]) for k in fast_state)
+
+
+def _baddbmm_forward(self, x, index=None):
+    """The plain fused form, `torch.baddbmm(bias, x, weight)`, as the reference."""
+    if index is None:
+        return torch.baddbmm(self.bias, x, self.weight)
+    return torch.baddbmm(self.bias[index], x, self.weight[index])
+
+
+def test_bmm_plus_bias_layers_equal_baddbmm_layers_bitwise(monkeypatch):
+    from focus_rs.world_models.layers import BatchedLinear
+
+    mask = np.ones((OBS_DIM + ACT_DIM, OBS_DIM), dtype=bool)
+    mask[3, 0] = False
+    obs, act = _data(n=300, seed=1)[:2]
+    for use_mask in (mask, None):
+        fast_model, fast_report = _fit(use_mask)
+        fast_pred = fast_model.predict(obs, act)
+        with monkeypatch.context() as patch:
+            patch.setattr(BatchedLinear, "forward", _baddbmm_forward)
+            slow_model, slow_report = _fit(use_mask)
+            slow_pred = slow_model.predict(obs, act)
+        assert fast_report.history == slow_report.history and fast_report.elites == slow_report.elites
+        fast_state, slow_state = fast_model.state_dict(), slow_model.state_dict()
+        assert all(torch.equal(fast_state[k], slow_state[k]) for k in fast_state)
+        for name in ("next_obs", "reward", "member_std", "penalty"):
+            assert np.array_equal(getattr(fast_pred, name), getattr(slow_pred, name)), name

@@ -1,8 +1,8 @@
 """Batched building blocks: many independent MLPs evaluated as one computation.
 
 Every layer holds one weight matrix per network, shape (N, in, out), and applies all N of them
-with a single `torch.baddbmm`, so an ensemble of E members (or E * G per-output networks of the
-causal model) costs one kernel call per layer instead of a Python loop.
+with one batched product (`torch.bmm`, then the bias), so an ensemble of E members (or E * G
+per-output networks of the causal model) costs one kernel call per layer instead of a Python loop.
 """
 
 from __future__ import annotations
@@ -44,9 +44,12 @@ class BatchedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
         """Apply all networks, or only networks ``index`` (x then has len(index) leading rows)."""
-        if index is None:
-            return torch.baddbmm(self.bias, x, self.weight)
-        return torch.baddbmm(self.bias[index], x, self.weight[index])
+        weight, bias = (self.weight, self.bias) if index is None else (self.weight[index], self.bias[index])
+        # The product plus an in-place bias add gives baddbmm's floats bit for bit (MKL adds C
+        # after the dot products), without baddbmm's first step of copying the broadcast bias into
+        # a fresh (N, B, out) output; bmm's backward needs only x and the weight, so the in-place
+        # add on its output is safe for autograd.
+        return torch.bmm(x, weight).add_(bias)
 
     def decay_loss(self) -> torch.Tensor:
         """weight_decay * 0.5 * sum of squared weights (biases are not decayed)."""

@@ -336,16 +336,21 @@ def stage_world_model(
     )
     _log.info("stage 2a: fitting the world model (%s)", config.world_model_architecture)
     arrays = data.arrays
+    # Checkpointed every epoch, so a killed fit resumes where it was instead of starting over.
+    fit_checkpoint = run.file("checkpoints/world_model_fit.pt") if run.enabled else None
     fit = model.fit(
         arrays["observations"],
         arrays["actions"],
         arrays["next_observations"],
         arrays["rewards"],
         progress=config.progress,
+        checkpoint=fit_checkpoint,
+        resume=resume,
     )
-    if run.enabled:
+    if fit_checkpoint is not None:
         model.save(run.file("world_model"))
         run.write_json("fit_report.json", asdict(fit))
+        fit_checkpoint.unlink(missing_ok=True)  # the saved model supersedes it
     return model
 
 

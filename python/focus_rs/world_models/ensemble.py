@@ -362,11 +362,19 @@ class EnsembleDynamics(nn.Module):
         next_observations: np.ndarray,
         rewards: np.ndarray,
         progress: bool = False,
+        checkpoint: str | os.PathLike[str] | None = None,
+        resume: bool = False,
     ) -> FitReport:
         """Train all members with early stopping on a holdout split; pick the elites.
 
         Arrays are (N, n_s), (N, n_a), (N, n_s), (N,). Non-finite values are an error (drop
         transitions without a next state before calling).
+
+        checkpoint: a file the fit writes atomically at the end of every epoch (weights, optimiser,
+            best-member snapshot, bootstrap generator, counters), so a killed fit loses at most the
+            epoch it was in. resume: continue from ``checkpoint`` when it exists; the result is then
+            bit-identical to an uninterrupted fit. A checkpoint of another fit (other settings,
+            mask, seed or data) is refused with a ValueError naming what differs.
         """
         obs = _check_2d("observations", observations, self.obs_dim)
         act = _check_2d("actions", actions, self.act_dim)
@@ -404,14 +412,23 @@ class EnsembleDynamics(nn.Module):
         # foreach: the same per-tensor Adam arithmetic, batched over the parameter tensors.
         optimizer = torch.optim.Adam(self.parameters(), lr=cfg.learning_rate, foreach=True)
         ens, n_train = cfg.ensemble_size, x_train.shape[0]
-        best = self._holdout_mse(x_hold, y_hold).cpu()
-        snapshot = [p.detach().clone() for p, _ in self._member_params()]
-        epochs_since_update, epoch, steps = 0, 0, 0
-        history: list[dict[str, float]] = []
-        start = time.perf_counter()
+        identity = self._fit_identity(inputs, targets) if checkpoint is not None else {}
+        if resume and checkpoint is not None and Path(checkpoint).is_file():
+            state = self._load_fit_checkpoint(Path(checkpoint), identity, optimizer)
+            best, snapshot = state["best"], state["snapshot"]
+            epochs_since_update, epoch, steps = state["epochs_since_update"], state["epoch"], state["steps"]
+            history, finished, prior_seconds = state["history"], state["finished"], state["seconds"]
+        else:
+            best = self._holdout_mse(x_hold, y_hold).cpu()
+            snapshot = [p.detach().clone() for p, _ in self._member_params()]
+            epochs_since_update, epoch, steps = 0, 0, 0
+            history, finished, prior_seconds = [], False, 0.0
+        start = time.perf_counter() - prior_seconds
         # One log line now and then off a terminal (a run's log, CI), tqdm on one.
-        bar = progress_bar(cfg.max_epochs or 0, f"world model ({self.architecture})", enabled=progress, unit="epoch")
-        while True:
+        bar = progress_bar(
+            cfg.max_epochs or 0, f"world model ({self.architecture})", enabled=progress, unit="epoch", initial=epoch
+        )
+        while not finished:
             self.train()
             # Bootstrap: every member draws its own resample of the training split.
             boot = torch.randint(n_train, (ens, n_train), generator=self._init_generator).to(self.device)
@@ -444,13 +461,33 @@ class EnsembleDynamics(nn.Module):
             bar.update(1)
             bar.set_postfix(holdout_mse=f"{float(mse.mean()):.4g}")
             elapsed = time.perf_counter() - start
-            if (
+            finished = (
                 epochs_since_update >= cfg.max_epochs_since_update
                 or (cfg.max_epochs is not None and epoch >= cfg.max_epochs)
                 or (cfg.max_gradient_steps is not None and steps >= cfg.max_gradient_steps)
                 or (cfg.max_train_seconds is not None and elapsed >= cfg.max_train_seconds)
-            ):
-                break
+            )
+            if checkpoint is not None:
+                # Saved with the stop decision, so a resume after the last epoch trains no further.
+                from focus_rs.utils.checkpoint import atomic_save
+
+                atomic_save(
+                    {
+                        "identity": identity,
+                        "epoch": epoch,
+                        "steps": steps,
+                        "epochs_since_update": epochs_since_update,
+                        "finished": finished,
+                        "seconds": elapsed,
+                        "history": history,
+                        "best": best,
+                        "snapshot": snapshot,
+                        "weights": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+                        "optimizer": optimizer.state_dict(),
+                        "bootstrap_generator": self._init_generator.get_state(),
+                    },
+                    checkpoint,
+                )
         bar.close()
         with torch.no_grad():
             for (param, _), saved in zip(self._member_params(), snapshot, strict=True):
@@ -468,6 +505,48 @@ class EnsembleDynamics(nn.Module):
             holdout_size=holdout,
             history=history,
         )
+
+    def _fit_identity(self, inputs: np.ndarray, targets: np.ndarray) -> dict[str, Any]:
+        """What makes two fits the same fit: settings, masks, seed and the data (a sha256)."""
+        import hashlib
+
+        digest = hashlib.sha256()
+        for array in (inputs, targets):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        return {
+            "config": json.loads(json.dumps(asdict(self.config))),
+            "architecture": self.architecture,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "seed": self.seed,
+            "mask": None if self.mask is None else self.mask.astype(int).tolist(),
+            "reward_mask": None if self.reward_mask is None else self.reward_mask.astype(int).tolist(),
+            "data_rows": int(inputs.shape[0]),
+            "data_sha256": digest.hexdigest(),
+        }
+
+    def _load_fit_checkpoint(
+        self, path: Path, identity: dict[str, Any], optimizer: torch.optim.Optimizer
+    ) -> dict[str, Any]:
+        """Restore a fit checkpoint into this model and `optimizer`; the loop counters are returned."""
+        from focus_rs.utils.checkpoint import load_checkpoint
+
+        keys = ("identity", "epoch", "steps", "epochs_since_update", "finished", "seconds", "history", "best")
+        state = load_checkpoint(path, (*keys, "snapshot", "weights", "optimizer", "bootstrap_generator"))
+        saved = state["identity"]
+        differing = sorted(k for k in identity if saved.get(k) != identity[k]) if isinstance(saved, dict) else ["all"]
+        if differing:
+            detail = ", ".join(differing)
+            if "config" in differing:
+                detail += f" (world_model settings: {_dict_differences(saved['config'], identity['config'])})"
+            raise ValueError(
+                f"world-model fit checkpoint {path} belongs to another fit: {detail} differ; delete it to fit afresh"
+            )
+        self.load_weights(state["weights"], source=str(path))
+        optimizer.load_state_dict(state["optimizer"])
+        self._init_generator.set_state(state["bootstrap_generator"])
+        state["snapshot"] = [t.to(self.device) for t in state["snapshot"]]
+        return state
 
     # ----------------------------------------------------------------------------------------
     # prediction
@@ -583,6 +662,12 @@ class EnsembleDynamics(nn.Module):
         if problems:
             raise ValueError(f"{source} does not match this world model: " + "; ".join(problems))
         self.load_state_dict(state)
+
+
+def _dict_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> str:
+    """'key saved -> wanted' for the keys whose values differ."""
+    keys = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
+    return ", ".join(f"{k} {saved.get(k)!r} -> {wanted.get(k)!r}" for k in keys)
 
 
 def ones_mask(obs_dim: int, act_dim: int) -> np.ndarray:

@@ -13,16 +13,66 @@ OBS_DIM, ACT_DIM = 6, 1
 
 def test_penalized_reward_is_reward_minus_lambda_times_max_member_std_norm():
     reward = np.array([1.0, 2.0])
-    std = np.array(
-        [
-            [[3.0, 4.0], [0.0, 1.0]],  # member 0: norms 5, 1
-            [[0.0, 0.0], [6.0, 8.0]],  # member 1: norms 0, 10
-        ]
-    )
-    np.testing.assert_allclose(penalized_reward(reward, std, 0.5), [1.0 - 2.5, 2.0 - 5.0])
-    np.testing.assert_allclose(penalized_reward(reward, std, 0.0), reward)
+    std = np.zeros((2, 2, OBS_DIM + 1))
+    std[0, 0, :2], std[0, 1, 1] = (3.0, 4.0), 1.0  # member 0: norms 5, 1
+    std[1, 1, :2] = (6.0, 8.0)  # member 1: norms 0, 10
+    penalised, penalty = penalized_reward(reward, std, 0.5, OBS_DIM)
+    np.testing.assert_allclose(penalty, [5.0, 10.0])
+    np.testing.assert_allclose(penalised, [1.0 - 2.5, 2.0 - 5.0])
+    np.testing.assert_allclose(penalized_reward(reward, std, 0.0, OBS_DIM)[0], reward)
+    with pytest.raises(ValueError, match="member_std"):
+        penalized_reward(reward, std[:, :1], 1.0, OBS_DIM)
     with pytest.raises(ValueError, match="member_std must be"):
-        penalized_reward(reward, std[:, :1], 1.0)
+        penalized_reward(reward, std[:, :, :-1], 1.0, OBS_DIM)
+
+
+def _fitted_model(seed=0):
+    from focus_rs.world_models import EnsembleDynamics, WorldModelConfig
+
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(600, OBS_DIM)).astype(np.float32) * 3
+    act = rng.uniform(-1, 1, size=(600, ACT_DIM)).astype(np.float32)
+    nxt = obs + 0.1 * rng.normal(size=obs.shape).astype(np.float32)
+    cfg = WorldModelConfig(ensemble_size=4, num_elites=3, hidden_dims=(16, 16), per_output_hidden_dim=8,
+                           weight_decays=(2.5e-5, 5e-5, 1e-4), max_epochs=2)
+    model = EnsembleDynamics(OBS_DIM, ACT_DIM, cfg, mask=np.ones((OBS_DIM + ACT_DIM, OBS_DIM), bool), seed=seed)
+    model.fit(obs, act, nxt, rng.normal(size=600).astype(np.float32))
+    return model, obs
+
+
+@pytest.mark.parametrize("source", ["all", "state"])
+def test_the_rewards_the_trainer_writes_are_the_sampled_rewards_minus_lambda_times_the_penalty(source):
+    """On a real ensemble: every reward in the model buffer is the model's sampled reward minus
+    lambda times max over elites of ||std|| (over the outputs `source` names), recomputed here in
+    float64 from the predictions the trainer received; for "all" the penalty is the model's own."""
+    model, starts = _fitted_model()
+    agent = SACAgent(OBS_DIM, ACT_DIM, -1.0, 1.0, SACConfig(hidden_sizes=(16, 16)), seed=0)
+    real = ReplayBuffer(OBS_DIM, ACT_DIM, len(starts), seed=0)
+    real.add_batch(starts, np.zeros((len(starts), ACT_DIM)), np.zeros(len(starts)), starts, np.zeros(len(starts)))
+    lam = 1.7
+    config = MOPOConfig(rollout_batch_size=200, rollout_horizon=3, penalty_coef=lam, penalty_source=source)
+    trainer = MOPOTrainer(agent, model, real, termination_fn("car"), config, seed=0)
+    seen = []
+    original = model.predict
+    model.predict = lambda obs, act: seen.append(original(obs, act)) or seen[-1]
+    stats = trainer.rollout()
+    written = trainer.model_buffer.ordered_arrays()["rewards"]
+    columns = OBS_DIM + 1 if source == "all" else OBS_DIM
+    expected, penalties = [], []
+    for pred in seen:
+        std = np.asarray(pred.member_std, dtype=np.float64)[:, :, :columns]
+        penalty = np.sqrt((std**2).sum(axis=2)).max(axis=0)
+        keep = np.isfinite(pred.next_obs).all(axis=1) & np.isfinite(pred.reward)
+        expected.append((pred.reward - lam * penalty)[keep])
+        penalties.append(penalty[keep])
+        if source == "all":  # the trainer applies exactly the model's reported penalty
+            applied = penalized_reward(pred.reward, pred.member_std, lam, OBS_DIM)[1]
+            assert np.array_equal(applied, pred.penalty)
+    expected_rewards, expected_penalties = np.concatenate(expected), np.concatenate(penalties)
+    assert len(seen) == 3 and written.shape == expected_rewards.shape and written.size == stats["rollout_transitions"]
+    assert expected_penalties.min() > 0.01  # the penalty is not vanishing, so the check has teeth
+    np.testing.assert_allclose(written, expected_rewards, rtol=1e-5, atol=1e-6)
+    assert stats["rollout_penalty_mean"] == pytest.approx(expected_penalties.mean(), rel=1e-5)
 
 
 class ScriptedModel:

@@ -19,9 +19,7 @@ import torch
 
 from focus_rs.policies.replay_buffer import ReplayBuffer
 from focus_rs.policies.sac import SACAgent
-from focus_rs.world_models.ensemble import EnsembleDynamics
-
-PENALTY_SOURCES = ("all", "state")
+from focus_rs.world_models.ensemble import PENALTY_SOURCES, EnsembleDynamics, uncertainty_penalty
 
 
 @dataclass
@@ -87,33 +85,20 @@ class MOPOConfig:
         return cls(**values)
 
 
-def penalized_reward(reward: np.ndarray, member_std: np.ndarray, penalty_coef: float) -> np.ndarray:
-    """MOPO reward: r - lambda * max over members of the L2 norm of the predicted std.
+def penalized_reward(
+    reward: np.ndarray, member_std: Any, penalty_coef: float, obs_dim: int, source: str = "all"
+) -> tuple[np.ndarray, np.ndarray]:
+    """MOPO's model reward ``r - lambda * uncertainty_penalty(member_std)`` and the penalty itself.
 
-    reward: (B,); member_std: (M, B, n_out) (all predicted outputs, state and reward).
+    reward: (B,) sampled model rewards; member_std: (M, B, n_s + 1) the elites' predicted stds;
+    source: the outputs the penalty measures (`uncertainty_penalty`). This is what
+    `MOPOTrainer.rollout` writes to its model buffer.
     """
-    member_std = np.asarray(member_std)
-    if member_std.ndim != 3 or member_std.shape[1] != np.shape(reward)[0]:
-        raise ValueError(
-            f"member_std must be (members, B, outputs) with B={np.shape(reward)[0]}, got {member_std.shape}"
-        )
-    return np.asarray(reward) - penalty_coef * np.linalg.norm(member_std, axis=2).max(axis=0)
-
-
-def uncertainty_penalty(member_std: Any, obs_dim: int, source: str = "all") -> np.ndarray:
-    """Max over members of the L2 norm of the predicted std, over the outputs `source` names.
-
-    member_std: (M, B, n_s + 1), the last column the reward's std; source: "all" (every output,
-    MOPO's penalty) or "state" (the n_s state outputs only). Returns (B,) float32.
-    """
-    if source not in PENALTY_SOURCES:
-        raise ValueError(f"penalty source must be one of {PENALTY_SOURCES}, got {source!r}")
-    std = np.asarray(member_std, dtype=np.float32)
-    if std.ndim != 3 or std.shape[2] != obs_dim + 1:
-        raise ValueError(f"member_std must be (members, B, obs_dim + 1 = {obs_dim + 1}), got {std.shape}")
-    if source == "state":
-        std = std[:, :, :obs_dim]
-    return np.linalg.norm(std, axis=2).max(axis=0)
+    reward = np.asarray(reward, dtype=np.float32)
+    penalty = uncertainty_penalty(np.asarray(member_std, dtype=np.float32), obs_dim, source)
+    if penalty.shape != reward.shape:
+        raise ValueError(f"member_std covers {penalty.shape[0]} rows but reward has {reward.shape[0]}")
+    return reward - penalty_coef * penalty, penalty
 
 
 class MOPOTrainer:
@@ -165,13 +150,9 @@ class MOPOTrainer:
             pred = self.model.predict(obs, act)
             next_obs = pred.next_obs
             finite = np.isfinite(next_obs).all(axis=1) & np.isfinite(pred.reward)
-            # "all" uses the model's own penalty (computed in torch), so the default is unchanged.
-            penalty = (
-                pred.penalty
-                if cfg.penalty_source == "all"
-                else uncertainty_penalty(pred.member_std, self.agent.obs_dim, cfg.penalty_source)
+            reward, penalty = penalized_reward(
+                pred.reward, pred.member_std, cast(float, cfg.penalty_coef), self.agent.obs_dim, cfg.penalty_source
             )
-            reward = pred.reward - cfg.penalty_coef * penalty
             done = np.asarray(self.termination(obs, act, next_obs), dtype=bool)
             keep = finite  # a non-finite prediction is never stored (it would poison SAC)
             self.model_buffer.add_batch(

@@ -5,12 +5,23 @@ mask (n_s + n_a, n_s) it is the paper's causal structure network, batched.
 """
 
 from focus_rs.world_models.ensemble import (
+    PENALTY_SOURCES,
     EnsembleDynamics,
     FitReport,
     Prediction,
     WorldModelConfig,
     matched_per_output_width,
     ones_mask,
+    uncertainty_penalty,
 )
 
-__all__ = ["EnsembleDynamics", "FitReport", "Prediction", "WorldModelConfig", "matched_per_output_width", "ones_mask"]
+__all__ = [
+    "PENALTY_SOURCES",
+    "EnsembleDynamics",
+    "FitReport",
+    "Prediction",
+    "WorldModelConfig",
+    "matched_per_output_width",
+    "ones_mask",
+    "uncertainty_penalty",
+]

@@ -572,7 +572,7 @@ class EnsembleDynamics(nn.Module):
             next_obs_mean=obs + avg[:, : self.obs_dim],
             reward_mean=avg[:, -1],
             member_std=std,
-            penalty=torch.linalg.vector_norm(std, dim=2).amax(dim=0),
+            penalty=uncertainty_penalty(std, self.obs_dim),
         )
 
     def predict(self, obs: np.ndarray | torch.Tensor, act: np.ndarray | torch.Tensor) -> Prediction:
@@ -670,9 +670,41 @@ def _dict_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> str:
     return ", ".join(f"{k} {saved.get(k)!r} -> {wanted.get(k)!r}" for k in keys)
 
 
+PENALTY_SOURCES = ("all", "state")
+
+
+def uncertainty_penalty(member_std: Any, obs_dim: int, source: str = "all") -> Any:
+    """MOPO's uncertainty: max over members of the L2 norm of the predicted std, over ``source``'s outputs.
+
+    member_std: (M, B, n_s + 1), the last column the reward's std, a torch tensor or a numpy array
+    (numpy in gives float32 numpy out). source: "all" (every output, MOPO's penalty) or "state"
+    (the n_s state outputs only). Returns (B,). `Prediction.penalty` and the MOPO trainer's
+    penalised rewards both come from here, so what is tested is what the trainer applies.
+    """
+    if source not in PENALTY_SOURCES:
+        raise ValueError(f"penalty source must be one of {PENALTY_SOURCES}, got {source!r}")
+    as_numpy = not isinstance(member_std, torch.Tensor)
+    std = torch.from_numpy(np.asarray(member_std, dtype=np.float32)) if as_numpy else member_std
+    if std.ndim != 3 or std.shape[2] != obs_dim + 1:
+        raise ValueError(f"member_std must be (members, B, obs_dim + 1 = {obs_dim + 1}), got {tuple(std.shape)}")
+    if source == "state":
+        std = std[:, :, :obs_dim]
+    penalty = torch.linalg.vector_norm(std, dim=2).amax(dim=0)
+    return penalty.numpy() if as_numpy else penalty
+
+
 def ones_mask(obs_dim: int, act_dim: int) -> np.ndarray:
     """The all-ones mask (plain MOPO through the causal architecture)."""
     return np.ones((obs_dim + act_dim, obs_dim), dtype=bool)
 
 
-__all__ = ["EnsembleDynamics", "FitReport", "Prediction", "WorldModelConfig", "matched_per_output_width", "ones_mask"]
+__all__ = [
+    "PENALTY_SOURCES",
+    "EnsembleDynamics",
+    "FitReport",
+    "Prediction",
+    "WorldModelConfig",
+    "matched_per_output_width",
+    "ones_mask",
+    "uncertainty_penalty",
+]

@@ -10,8 +10,9 @@ Each repeat runs the baseline and this tree as two subprocesses, alternating whi
 each with PYTHONPATH set to its own tree (the baseline is `git archive`d from `--baseline` into a
 temporary folder and given this tree's compiled core; this tree is copied there too, so edits made
 during the bench do not leak in), so both see the same machine load. It
-prints each stage's median seconds, the ratio new / old, the load average, and whether the final
-metrics of the two versions are identical (they must be, to the bit).
+prints each stage's median wall seconds, the whole run's CPU seconds (user + system: on a shared
+machine they move less with the other load than wall time), the ratio new / old, the load
+average, and whether the metrics of the two versions are identical (they must be, to the bit).
 
 Usage (from the repository root, with the dataset made first):
     python -c "from focus_rs.data import make_dataset, save_dataset; \
@@ -74,14 +75,22 @@ def run():
         mopo={"epochs": args["epochs"], "steps_per_epoch": args["steps"], "rollout_freq": args["rollout_freq"]},
     )
 
+import resource
+
+def cpu_seconds():
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
 profiler = cProfile.Profile() if args["profile"] else None
-start = time.perf_counter()
+start, cpu_start = time.perf_counter(), cpu_seconds()
 if profiler is not None:
     profiler.enable()
 result = run()
 if profiler is not None:
     profiler.disable()
 times["total"] = time.perf_counter() - start
+# On a shared machine the process's own CPU seconds move less with other load than wall seconds.
+times["total_cpu"] = cpu_seconds() - cpu_start
 report = {"times": times, "metrics": [{k: repr(v) for k, v in row.items() if k != "wall_s"} for row in result.metrics]}
 if profiler is not None:
     text = io.StringIO()
@@ -158,7 +167,7 @@ def main() -> None:
     print(f"\nbaseline {opts.baseline} vs this tree; {opts.repeats} repeats; seed {opts.seed}; "
           f"load average before {' '.join(load_before)}, after {' '.join(load_after)}")
     print(f"{'stage':<16} {'old median s':>12} {'new median s':>12} {'new / old':>9}")
-    for stage in ("world_model_fit", "sac_updates", "rollouts", "evaluation", "total"):
+    for stage in ("world_model_fit", "sac_updates", "rollouts", "evaluation", "total", "total_cpu"):
         old = statistics.median(r["times"][stage] for r in runs["old"])
         new = statistics.median(r["times"][stage] for r in runs["new"])
         print(f"{stage:<16} {old:>12.2f} {new:>12.2f} {new / old if old else float('nan'):>9.3f}")

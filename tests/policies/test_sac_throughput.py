@@ -135,3 +135,42 @@ def test_mopo_loop_with_the_fast_agent_equals_the_reference_loop_bitwise():
     assert_bitwise_equal(tensors(fast.agent), tensors(slow.agent))
     a, b = fast.model_buffer.ordered_arrays(), slow.model_buffer.ordered_arrays()
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def _baddbmm_forward(self, x, index=None):
+    """The world-model layers as the plain fused `torch.baddbmm(bias, x, weight)` (the reference)."""
+    if index is None:
+        return torch.baddbmm(self.bias, x, self.weight)
+    return torch.baddbmm(self.bias[index], x, self.weight[index])
+
+
+def test_a_shortened_run_with_the_fast_paths_equals_the_reference_run_bitwise(monkeypatch):
+    """A short FOCUS run (true mask, real world-model fit, rollouts, SAC, evaluation) with the fast
+    world-model layers and SAC update against the reference ones: the same per-epoch metrics and
+    the same final policy tensors, to the bit."""
+    import focus_rs
+    from focus_rs.data import make_dataset
+    from focus_rs.envs import true_mask
+    from focus_rs.world_models.layers import BatchedLinear
+
+    dataset = make_dataset("car", "random", size=1500, seed=0)
+    mask = true_mask("focus_rs/CarDriving-v0").astype(int).tolist()
+
+    def run():
+        return focus_rs.train(
+            algo="focus", dataset=dataset, seed=3, out=None, preset="smoke", progress=False,
+            structure={"mask": mask}, world_model={"max_epochs": 2},
+            mopo={"epochs": 2, "steps_per_epoch": 30, "rollout_freq": 15, "rollout_batch_size": 200},
+        )
+
+    fast = run()
+    with monkeypatch.context() as patch:
+        patch.setattr(BatchedLinear, "forward", _baddbmm_forward)
+        patch.setattr(SACAgent, "update", lambda agent, batch: reference_update(agent, batch))
+        reference = run()
+    drop_wall = [{k: v for k, v in row.items() if k != "wall_s"} for row in fast.metrics]
+    assert drop_wall == [{k: v for k, v in row.items() if k != "wall_s"} for row in reference.metrics]
+    assert len(drop_wall) == 2 and all(math.isfinite(row["eval_return_mean"]) for row in drop_wall)
+    fast_actor, reference_actor = fast.policy.to_state()["actor"], reference.policy.to_state()["actor"]
+    assert fast_actor.keys() == reference_actor.keys() and len(fast_actor) > 0
+    assert all(torch.equal(fast_actor[k], reference_actor[k]) for k in fast_actor)

@@ -104,7 +104,8 @@ def baseline_tree(commit: str, dest: Path) -> Path:
     """The baseline's python/ folder, extracted with git archive, with this tree's compiled core."""
     dest.mkdir(parents=True)
     archive = dest / "baseline.tar"
-    subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", "-o", str(archive), commit, "python"], check=True)
+    command = ["git", "-C", str(ROOT), "archive", "--format=tar", "-o", str(archive), commit, "python"]
+    subprocess.run(command, check=True)
     with tarfile.open(archive) as tar:
         tar.extractall(dest, filter="data")
     cores = sorted((ROOT / "python" / "focus_rs").glob("_core*.so"))
@@ -136,7 +137,10 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--steps", type=int, default=500, help="SAC updates per epoch")
     parser.add_argument("--rollout-freq", type=int, default=500)
-    parser.add_argument("--profile", type=int, default=0, help="instead of timing: print this many cProfile rows (by own time) of one run of each tree")
+    parser.add_argument(
+        "--profile", type=int, default=0,
+        help="instead of timing: print this many cProfile rows (by own time) of one run of each tree",
+    )
     opts = parser.parse_args()
     args = {
         "dataset": opts.dataset, "seed": opts.seed, "wm_steps": opts.wm_steps, "epochs": opts.epochs,
@@ -171,11 +175,22 @@ def main() -> None:
         old = statistics.median(r["times"][stage] for r in runs["old"])
         new = statistics.median(r["times"][stage] for r in runs["new"])
         print(f"{stage:<16} {old:>12.2f} {new:>12.2f} {new / old if old else float('nan'):>9.3f}")
-    identical = all(r["metrics"] == runs["old"][0]["metrics"] for r in runs["old"] + runs["new"])
-    print(f"metrics of every run identical to the bit: {identical}")
+    # Columns one version writes and the other does not (e.g. a new criterion) are listed, and the
+    # comparison runs over the columns both write.
+    old_keys, new_keys = set(runs["old"][0]["metrics"][0]), set(runs["new"][0]["metrics"][0])
+    if old_keys != new_keys:
+        print(f"columns only old: {sorted(old_keys - new_keys)}; only new: {sorted(new_keys - old_keys)}")
+    common = old_keys & new_keys
+
+    def shared(run: dict) -> list[dict]:
+        return [{k: v for k, v in row.items() if k in common} for row in run["metrics"]]
+
+    reference = shared(runs["old"][0])
+    identical = all(shared(r) == reference for r in runs["old"] + runs["new"])
+    print(f"metrics ({len(common)} shared columns, every epoch) of every run identical to the bit: {identical}")
     if not identical:
-        for key, value in runs["old"][0]["metrics"][-1].items():
-            other = runs["new"][0]["metrics"][-1].get(key)
+        for key, value in reference[-1].items():
+            other = shared(runs["new"][0])[-1].get(key)
             if other != value:
                 print(f"  {key}: old {value}, new {other}")
 

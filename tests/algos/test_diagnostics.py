@@ -15,9 +15,11 @@ from focus_rs.algos.diagnostics import (
     breakdown_from_std,
     compare_penalties,
     load_run,
+    model_based_return,
     model_error_along_rollouts,
     penalty_breakdown,
     policy_rollouts,
+    selection_start_rows,
     true_next_observations,
 )
 from focus_rs.envs import termination_fn
@@ -190,3 +192,75 @@ def test_value_overestimation_compares_q_with_the_discounted_real_return():
     assert report["discounted_return_mean"] == pytest.approx((1.75 + 1.5 + 1.0) / 3)
     assert report["states"] == 6
     assert report["overestimation_mean"] == pytest.approx(report["q_mean"] - report["discounted_return_mean"])
+
+
+class MeanDriftModel(torch.nn.Module):
+    """Mean prediction: p moves by +1 per step, reward 2, every std 0.1 (arrives from (4, 4) in two steps)."""
+
+    obs_dim, act_dim = OBS_DIM, ACT_DIM
+
+    def __init__(self):
+        super().__init__()
+        self.elites = torch.arange(2)
+
+    def forward(self, obs, act, members):
+        mean = torch.zeros(len(members), obs.shape[0], OBS_DIM + 1)
+        mean[:, :, 4:6], mean[:, :, -1] = 1.0, 2.0
+        return mean, torch.full_like(mean, 2 * np.log(0.1))
+
+
+def test_model_based_return_sums_discounted_mean_rewards_less_the_penalty_until_termination():
+    starts = np.zeros((2, OBS_DIM), np.float32)
+    starts[0, 4:6] = 4.0  # arrives (terminates) on its second step
+    starts[1, 4:6] = -100.0  # never arrives within the horizon
+    kept = starts.copy()
+    gamma, lam, horizon = 0.9, 3.0, 6
+    result = model_based_return(lambda obs: np.zeros((len(obs), ACT_DIM)), MeanDriftModel(), starts,
+                                termination_fn("car"), lam, horizon=horizon, gamma=gamma)
+    discounts = gamma ** np.arange(horizon)
+    penalty = np.sqrt(OBS_DIM + 1) * 0.1
+    assert result["model_return"] == pytest.approx((2 * discounts[:2].sum() + 2 * discounts.sum()) / 2, rel=1e-6)
+    assert result["model_return_penalized"] == pytest.approx(
+        ((2 - lam * penalty) * discounts[:2].sum() + (2 - lam * penalty) * discounts.sum()) / 2, rel=1e-6)
+    assert result["model_penalty_mean"] == pytest.approx(penalty, rel=1e-6)
+    state_only = model_based_return(lambda obs: np.zeros((len(obs), ACT_DIM)), MeanDriftModel(), starts,
+                                    termination_fn("car"), lam, penalty_source="state", horizon=horizon, gamma=gamma)
+    assert state_only["model_penalty_mean"] == pytest.approx(np.sqrt(OBS_DIM) * 0.1, rel=1e-6)
+    np.testing.assert_array_equal(starts, kept)  # the caller's start states are not overwritten
+    with pytest.raises(ValueError, match="start_observations"):
+        model_based_return(lambda obs: obs, MeanDriftModel(), starts[:, :3], termination_fn("car"), lam)
+
+
+def test_selection_start_rows_are_evenly_spaced_and_bounded():
+    np.testing.assert_array_equal(selection_start_rows(5, 3), [0, 2, 4])
+    np.testing.assert_array_equal(selection_start_rows(3, 10), [0, 1, 2])
+    assert len(selection_start_rows(100_000)) == 1000
+
+
+def test_the_criterion_is_in_every_metrics_row_and_leaves_training_bit_identical(monkeypatch):
+    """The per-epoch model-based return draws no random numbers: a run without it trains the same
+    policy and evaluates it to the same returns, to the bit."""
+    import focus_rs
+    from focus_rs.algos import diagnostics
+    from focus_rs.data import make_dataset
+
+    dataset = make_dataset("car", "random", size=1500, seed=0)
+
+    def run():
+        return focus_rs.train(
+            algo="mopo", dataset=dataset, seed=1, out=None, preset="smoke", progress=False,
+            world_model={"max_epochs": 2},
+            mopo={"epochs": 2, "steps_per_epoch": 30, "rollout_freq": 15, "rollout_batch_size": 200},
+        )
+
+    with_criterion = run()
+    with monkeypatch.context() as patch:
+        patch.setattr(diagnostics, "model_based_return", lambda *args, **kwargs: {})
+        without = run()
+    keys = ("model_return", "model_return_penalized", "model_penalty_mean")
+    assert all(np.isfinite(row[k]) for row in with_criterion.metrics for k in keys)
+    assert all(not set(keys) & set(row) for row in without.metrics)
+    shared = [{k: v for k, v in row.items() if k not in keys and k != "wall_s"} for row in with_criterion.metrics]
+    assert shared == [{k: v for k, v in row.items() if k != "wall_s"} for row in without.metrics]
+    a, b = with_criterion.policy.to_state()["actor"], without.policy.to_state()["actor"]
+    assert all(torch.equal(a[k], b[k]) for k in a)

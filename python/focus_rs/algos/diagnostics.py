@@ -13,6 +13,8 @@ These measure a trained world model (and a trained policy) without training anyt
   read against each model's own scale.
 * `value_overestimation`: the critic's Q on real-environment states against the discounted
   return the policy really collects from them.
+* `model_based_return`: a selection criterion that needs no real-environment return: the
+  policy's discounted return in the model's mean prediction, plain and MOPO-penalised.
 * `load_run`: the world model, the policy and the settings of a saved run directory.
 """
 
@@ -189,6 +191,77 @@ def policy_rollouts(
         penalty=breakdown_from_std(np.concatenate(parts["std"], axis=1), model.obs_dim),
         started=started,
     )
+
+
+# Fixed, not the run's rollout horizon H, so that runs with different H compare on one scale.
+SELECTION_HORIZON = 20
+SELECTION_STARTS = 1000
+
+
+def selection_start_rows(n_rows: int, count: int = SELECTION_STARTS) -> np.ndarray:
+    """``count`` evenly spaced dataset rows (no RNG is drawn, so training is left untouched)."""
+    if n_rows < 1:
+        raise ValueError("selection needs at least one dataset row")
+    return np.unique(np.linspace(0, n_rows - 1, num=min(count, n_rows)).round().astype(np.int64))
+
+
+@torch.inference_mode()
+def model_based_return(
+    act_fn: Callable[[np.ndarray], np.ndarray],
+    model: EnsembleDynamics,
+    start_observations: Any,
+    termination: Callable[[Any, Any, Any], Any],
+    penalty_coef: float,
+    penalty_source: str = "all",
+    horizon: int = SELECTION_HORIZON,
+    gamma: float = 0.99,
+) -> dict[str, float]:
+    """A model-based selection criterion: the policy's return in the world model, plain and penalised.
+
+    From each start state the deterministic policy ``act_fn`` is rolled out for ``horizon`` steps
+    in the elites' *mean* prediction (no sampling, so neither the model's nor the agent's random
+    stream moves and a training run that computes this each epoch stays bit-identical); a branch
+    ends at the env's termination rule or a non-finite prediction. Returns the mean discounted sum
+    of the mean rewards (``model_return``), of the rewards less ``penalty_coef`` times MOPO's
+    uncertainty penalty (``model_return_penalized``: the objective MOPO maximises, a lower bound
+    under its assumptions) and the mean penalty along the way. Selecting runs or epochs on these
+    uses no real-environment return, unlike selecting on evaluation returns (optimistic offline).
+    """
+    from focus_rs.world_models.ensemble import uncertainty_penalty
+
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    obs = np.array(start_observations, dtype=np.float32)  # a copy: the rollout overwrites it
+    if obs.ndim != 2 or obs.shape[1] != model.obs_dim or obs.shape[0] < 1:
+        raise ValueError(f"start_observations must be (N >= 1, {model.obs_dim}), got {obs.shape}")
+    model.eval()
+    n = obs.shape[0]
+    alive = np.ones(n, dtype=bool)
+    plain, penalised = np.zeros(n), np.zeros(n)
+    penalty_sum, penalty_rows = 0.0, 0
+    for h in range(horizon):
+        rows = np.flatnonzero(alive)
+        act = np.asarray(act_fn(obs[rows]), dtype=np.float32).reshape(len(rows), model.act_dim)
+        mean, logvar = model(torch.from_numpy(obs[rows]), torch.from_numpy(act), model.elites)
+        avg = mean.mean(0).cpu().numpy()
+        penalty = uncertainty_penalty(torch.exp(0.5 * logvar), model.obs_dim, penalty_source).cpu().numpy()
+        next_obs = obs[rows] + avg[:, : model.obs_dim]
+        reward = avg[:, -1]
+        finite = np.isfinite(next_obs).all(axis=1) & np.isfinite(reward) & np.isfinite(penalty)
+        discount = gamma**h
+        plain[rows[finite]] += discount * reward[finite]
+        penalised[rows[finite]] += discount * (reward[finite] - penalty_coef * penalty[finite])
+        penalty_sum, penalty_rows = penalty_sum + float(penalty[finite].sum()), penalty_rows + int(finite.sum())
+        done = np.asarray(termination(obs[rows], act, next_obs), dtype=bool)
+        obs[rows[finite]] = next_obs[finite]
+        alive[rows[~finite | done]] = False
+        if not alive.any():
+            break
+    return {
+        "model_return": float(plain.mean()),
+        "model_return_penalized": float(penalised.mean()),
+        "model_penalty_mean": penalty_sum / max(penalty_rows, 1),
+    }
 
 
 def true_next_observations(env_id: str, observations: Any, actions: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -380,9 +453,11 @@ __all__ = [
     "breakdown_from_std",
     "compare_penalties",
     "load_run",
+    "model_based_return",
     "model_error_along_rollouts",
     "penalty_breakdown",
     "policy_rollouts",
+    "selection_start_rows",
     "true_next_observations",
     "value_overestimation",
 ]

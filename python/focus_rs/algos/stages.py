@@ -373,6 +373,7 @@ def stage_policy(
     start: float,
 ) -> PolicyStageResult:
     """SAC on real + model rollouts, one evaluation, metrics row and checkpoint per epoch."""
+    from focus_rs.algos.diagnostics import model_based_return, selection_start_rows
     from focus_rs.policies.evaluation import evaluate_policy
     from focus_rs.policies.replay_buffer import ReplayBuffer
     from focus_rs.policies.sac import SACAgent, SACConfig
@@ -420,6 +421,7 @@ def stage_policy(
         initial=first_epoch * mopo_cfg.steps_per_epoch,
     )
     eval_env = data.env.make()
+    selection_starts = arrays["observations"][selection_start_rows(len(arrays["observations"]))]
     try:
         for epoch in range(first_epoch, mopo_cfg.epochs):
             info = trainer.train_steps(mopo_cfg.steps_per_epoch, on_step=bar.update if config.progress else None)
@@ -431,6 +433,15 @@ def stage_policy(
                 deterministic=True,
             )
             norm = normalized_score(returns, data.references)
+            # A selection criterion without real-environment returns (draws no random numbers).
+            selection = model_based_return(
+                lambda obs: agent.act(obs, deterministic=True),
+                model,
+                selection_starts,
+                data.env.termination_fn,
+                float(mopo_cfg.penalty_coef or 0.0),
+                mopo_cfg.penalty_source,
+            )
             row = {
                 "epoch": epoch + 1,
                 "steps": trainer.num_steps,
@@ -440,6 +451,7 @@ def stage_policy(
                 "eval_normalized_mean": float(norm.mean()),
                 "eval_normalized_std": float(norm.std()),
                 **{k: float(v) for k, v in info.items()},
+                **selection,
             }
             metrics.append(row)
             tensorboard.log(row)

@@ -237,3 +237,35 @@ def test_penalty_source_all_is_the_models_own_penalty_and_the_default():
     pred = model.predict(rng.normal(size=(50, OBS_DIM)), rng.uniform(-1, 1, (50, ACT_DIM)))
     np.testing.assert_allclose(uncertainty_penalty(pred.member_std, OBS_DIM, "all"), pred.penalty, rtol=1e-6)
     assert np.all(uncertainty_penalty(pred.member_std, OBS_DIM, "state") < pred.penalty)
+
+
+def test_penalty_scale_data_median_divides_lambda_by_the_models_median_penalty_on_the_data():
+    model, starts = _fitted_model()
+    agent = SACAgent(OBS_DIM, ACT_DIM, -1.0, 1.0, SACConfig(hidden_sizes=(16, 16)), seed=0)
+    actions = np.random.default_rng(3).uniform(-1, 1, size=(len(starts), ACT_DIM)).astype(np.float32)
+    real = ReplayBuffer(OBS_DIM, ACT_DIM, len(starts), seed=0)
+    real.add_batch(starts, actions, np.zeros(len(starts)), starts, np.zeros(len(starts)))
+    # The data penalty measured independently: float64 norms of the elites' stds on every dataset pair.
+    import torch
+
+    with torch.no_grad():
+        _, logvar = model(torch.from_numpy(starts), torch.from_numpy(actions), model.elites)
+    std = np.exp(0.5 * logvar.numpy().astype(np.float64))
+    median = np.median(np.sqrt((std**2).sum(axis=2)).max(axis=0))
+    lam = 2.0
+    config = MOPOConfig(rollout_batch_size=100, rollout_horizon=2, penalty_coef=lam, penalty_scale="data_median")
+    trainer = MOPOTrainer(agent, model, real, termination_fn("car"), config, seed=0)
+    assert trainer.data_penalty_median == pytest.approx(median, rel=1e-5)
+    assert trainer.penalty_coef == pytest.approx(lam / median, rel=1e-5)
+    seen = []
+    original = model.predict
+    model.predict = lambda obs, act: seen.append(original(obs, act)) or seen[-1]
+    stats = trainer.rollout()
+    expected = np.concatenate([pred.reward - lam / median * pred.penalty for pred in seen])
+    np.testing.assert_allclose(trainer.model_buffer.ordered_arrays()["rewards"], expected, rtol=1e-5, atol=1e-5)
+    assert stats["penalty_coef_applied"] == trainer.penalty_coef
+    # The default leaves lambda as given.
+    raw = MOPOTrainer(agent, model, real, termination_fn("car"), MOPOConfig(rollout_horizon=2, penalty_coef=lam), seed=0)
+    assert raw.penalty_coef == lam and raw.data_penalty_median is None and MOPOConfig().penalty_scale == "raw"
+    with pytest.raises(ValueError, match="mopo.penalty_scale"):
+        MOPOConfig(penalty_scale="mean")

@@ -21,6 +21,10 @@ from focus_rs.policies.replay_buffer import ReplayBuffer
 from focus_rs.policies.sac import SACAgent
 from focus_rs.world_models.ensemble import PENALTY_SOURCES, EnsembleDynamics, uncertainty_penalty
 
+PENALTY_SCALES = ("raw", "data_median")
+# Dataset rows the "data_median" penalty scale is measured on (evenly spaced, no RNG drawn).
+PENALTY_SCALE_ROWS = 10_000
+
 
 @dataclass
 class MOPOConfig:
@@ -41,6 +45,11 @@ class MOPOConfig:
             norm over the state deltas and the reward) or "state" (the state heads only, so that
             the reward head's spread, e.g. on a rare arrival bonus that no mask shapes, does not
             dominate it). Default "all".
+        penalty_scale: "raw" (lambda multiplies the penalty as it is, MOPO) or "data_median"
+            (lambda is divided by the median penalty of the fitted model on up to 10,000 evenly
+            spaced dataset (state, action) pairs, so lambda is in units of the model's own
+            uncertainty on the data: a model that is less uncertain everywhere, e.g. one that
+            ignores spurious inputs, is not penalised less for it). Default "raw".
     """
 
     epochs: int = 1000
@@ -54,6 +63,7 @@ class MOPOConfig:
     batch_size: int = 256
     eval_episodes: int = 10
     penalty_source: Literal["all", "state"] = "all"
+    penalty_scale: Literal["raw", "data_median"] = "raw"
 
     def __post_init__(self) -> None:
         for name in (
@@ -75,6 +85,8 @@ class MOPOConfig:
             raise ValueError(f"mopo.real_ratio must be in [0, 1], got {self.real_ratio}")
         if self.penalty_source not in PENALTY_SOURCES:
             raise ValueError(f"mopo.penalty_source must be one of {PENALTY_SOURCES}, got {self.penalty_source!r}")
+        if self.penalty_scale not in PENALTY_SCALES:
+            raise ValueError(f"mopo.penalty_scale must be one of {PENALTY_SCALES}, got {self.penalty_scale!r}")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> MOPOConfig:
@@ -99,6 +111,20 @@ def penalized_reward(
     if penalty.shape != reward.shape:
         raise ValueError(f"member_std covers {penalty.shape[0]} rows but reward has {reward.shape[0]}")
     return reward - penalty_coef * penalty, penalty
+
+
+@torch.inference_mode()
+def median_data_penalty(model: EnsembleDynamics, observations: Any, actions: Any, obs_dim: int, source: str) -> float:
+    """The model's median uncertainty penalty on dataset pairs (elites' stds; no sampling, no RNG)."""
+    rows = np.unique(np.linspace(0, len(observations) - 1, num=min(PENALTY_SCALE_ROWS, len(observations))).astype(int))
+    obs = torch.as_tensor(np.asarray(observations, dtype=np.float32)[rows], device=model.device)
+    act = torch.as_tensor(np.asarray(actions, dtype=np.float32)[rows], device=model.device)
+    model.eval()
+    _, logvar = model(obs, act, model.elites)
+    median = float(torch.median(uncertainty_penalty(torch.exp(0.5 * logvar), obs_dim, source)).cpu())
+    if not np.isfinite(median) or median <= 0:
+        raise ValueError(f"mopo.penalty_scale 'data_median' needs a positive median penalty on the data, got {median}")
+    return median
 
 
 class MOPOTrainer:
@@ -137,6 +163,18 @@ class MOPOTrainer:
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self.num_steps = 0
         self.last_rollout: dict[str, float] = {}
+        # lambda as applied: in penalty units, or in units of the model's median penalty on the data.
+        self.penalty_coef = float(config.penalty_coef)
+        self.data_penalty_median: float | None = None
+        if config.penalty_scale == "data_median":
+            self.data_penalty_median = median_data_penalty(
+                model,
+                real_buffer.observations[: len(real_buffer)],
+                real_buffer.actions[: len(real_buffer)],
+                agent.obs_dim,
+                config.penalty_source,
+            )
+            self.penalty_coef = float(config.penalty_coef) / self.data_penalty_median
 
     def rollout(self) -> dict[str, float]:
         """One rollout round from dataset states into the model buffer; returns statistics."""
@@ -151,7 +189,7 @@ class MOPOTrainer:
             next_obs = pred.next_obs
             finite = np.isfinite(next_obs).all(axis=1) & np.isfinite(pred.reward)
             reward, penalty = penalized_reward(
-                pred.reward, pred.member_std, cast(float, cfg.penalty_coef), self.agent.obs_dim, cfg.penalty_source
+                pred.reward, pred.member_std, self.penalty_coef, self.agent.obs_dim, cfg.penalty_source
             )
             done = np.asarray(self.termination(obs, act, next_obs), dtype=bool)
             keep = finite  # a non-finite prediction is never stored (it would poison SAC)
@@ -172,6 +210,9 @@ class MOPOTrainer:
             "rollout_penalty_mean": float(np.concatenate(penalties).mean()) if added else float("nan"),
             "rollout_terminated": float(terminated),
         }
+        if self.data_penalty_median is not None:
+            self.last_rollout["penalty_data_median"] = self.data_penalty_median
+            self.last_rollout["penalty_coef_applied"] = self.penalty_coef
         return self.last_rollout
 
     def _mixed_batch(self) -> dict[str, torch.Tensor]:

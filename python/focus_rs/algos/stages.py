@@ -439,7 +439,7 @@ def stage_policy(
                 model,
                 selection_starts,
                 data.env.termination_fn,
-                float(mopo_cfg.penalty_coef or 0.0),
+                trainer.penalty_coef,
                 mopo_cfg.penalty_source,
             )
             row = {

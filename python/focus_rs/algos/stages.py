@@ -351,16 +351,21 @@ def stage_world_model(
     )
     _log.info("stage 2a: fitting the world model (%s)", config.world_model_architecture)
     arrays = data.arrays
+    # Checkpointed every epoch, so a killed fit resumes where it was instead of starting over.
+    fit_checkpoint = run.file("checkpoints/world_model_fit.pt") if run.enabled else None
     fit = model.fit(
         arrays["observations"],
         arrays["actions"],
         arrays["next_observations"],
         arrays["rewards"],
         progress=config.progress,
+        checkpoint=fit_checkpoint,
+        resume=resume,
     )
-    if run.enabled:
+    if fit_checkpoint is not None:
         model.save(run.file("world_model"))
         run.write_json("fit_report.json", asdict(fit))
+        fit_checkpoint.unlink(missing_ok=True)  # the saved model supersedes it
     return model
 
 
@@ -383,6 +388,7 @@ def stage_policy(
     start: float,
 ) -> PolicyStageResult:
     """SAC on real + model rollouts, one evaluation, metrics row and checkpoint per epoch."""
+    from focus_rs.algos.diagnostics import model_based_return, selection_start_rows
     from focus_rs.policies.evaluation import evaluate_policy
     from focus_rs.policies.replay_buffer import ReplayBuffer
     from focus_rs.policies.sac import SACAgent, SACConfig
@@ -430,6 +436,7 @@ def stage_policy(
         initial=first_epoch * mopo_cfg.steps_per_epoch,
     )
     eval_env = data.env.make()
+    selection_starts = arrays["observations"][selection_start_rows(len(arrays["observations"]))]
     try:
         for epoch in range(first_epoch, mopo_cfg.epochs):
             info = trainer.train_steps(mopo_cfg.steps_per_epoch, on_step=bar.update if config.progress else None)
@@ -441,6 +448,15 @@ def stage_policy(
                 deterministic=True,
             )
             norm = normalized_score(returns, data.references)
+            # A selection criterion without real-environment returns (draws no random numbers).
+            selection = model_based_return(
+                lambda obs: agent.act(obs, deterministic=True),
+                model,
+                selection_starts,
+                data.env.termination_fn,
+                trainer.penalty_coef,
+                mopo_cfg.penalty_source,
+            )
             row = {
                 "epoch": epoch + 1,
                 "steps": trainer.num_steps,
@@ -450,6 +466,7 @@ def stage_policy(
                 "eval_normalized_mean": float(norm.mean()),
                 "eval_normalized_std": float(norm.std()),
                 **{k: float(v) for k, v in info.items()},
+                **selection,
             }
             metrics.append(row)
             scalar_logs.log(row)

@@ -351,13 +351,20 @@ def config_json(config: TrainConfig) -> dict[str, Any]:
 RESUME_FREE = ("progress", "out", "logging")
 
 
+#: Options added after runs were stored, each with the value that computes exactly what the code
+#: computed before the option existed (dotted names). A saved config that lacks one held that value,
+#: so a resume accepts it; experiment fingerprints leave the option out while it has that value.
+NEUTRAL_VALUES: dict[str, Any] = {"mopo.penalty_scale": "raw"}
+
+
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> list[str]:
-    """Dotted names of the fields that differ (nested sections field by field), resume-free ones aside."""
+    """Dotted names of the fields that differ (nested sections field by field), resume-free ones aside;
+    a field missing from ``saved`` counts as its `NEUTRAL_VALUES` value where it has one."""
     differing: list[str] = []
     for key in sorted(set(saved) | set(wanted)):
         if not prefix and key in RESUME_FREE:
             continue
-        a, b = saved.get(key), wanted.get(key)
+        a, b = saved.get(key, NEUTRAL_VALUES.get(f"{prefix}{key}")), wanted.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             differing += config_differences(a, b, f"{prefix}{key}.")
         elif a != b:

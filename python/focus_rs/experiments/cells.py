@@ -224,6 +224,7 @@ def cell_plan(spec: ExperimentSpec, cell: Cell, info: DatasetInfo) -> dict[str, 
         plan["options"] = deep_merge(method_structure_options(cell.method), settings.options)
         return _plain(plan)
 
+    from focus_rs.algos.config import NEUTRAL_VALUES
     from focus_rs.algos.pipeline import build_config, config_json, resolve_rollout_settings
 
     overrides = deep_merge(
@@ -234,6 +235,11 @@ def cell_plan(spec: ExperimentSpec, cell: Cell, info: DatasetInfo) -> dict[str, 
     train = config_json(config)
     # Where a run reports its scalars (TensorBoard, W&B) is not part of what it computes.
     train.pop("logging", None)
+    for dotted, neutral in NEUTRAL_VALUES.items():
+        section, field = dotted.split(".")
+        values = train.get(section)
+        if isinstance(values, dict) and field in values and values[field] == neutral:
+            del values[field]
     mopo = resolve_rollout_settings(config.mopo, info.env_id, info.kind)
     plan["train"] = train
     # resolve_rollout_settings fills both (None only ever means "not resolved yet").

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from focus_rs.utils.curves import write_curve_csv
-from focus_rs.utils.io import atomic_write_json, read_json
+from focus_rs.utils.io import atomic_write_json, read_json, remove_abandoned_temporaries
 from focus_rs.utils.logs import get_logger
 
 CHECKPOINT_FORMAT = 1
@@ -114,6 +114,9 @@ class RunDirectory:
         from focus_rs.utils.locking import exclusive_lock
 
         with exclusive_lock(self.path, "run directory"):
+            # A writer killed mid-write left its temporary file; under the lock none is live.
+            for folder in (self.path, self.path / "checkpoints", self.path / "world_model"):
+                remove_abandoned_temporaries(folder)
             yield
 
     def write_json(self, name: str, obj: Any) -> None:

@@ -212,10 +212,13 @@ def run_sac(
     if out_dir is None:
         with pinned_torch_threads(config.torch_threads):
             return _run_sac(config, None, resume, stop_when)
+    from focus_rs.utils.io import remove_abandoned_temporaries
     from focus_rs.utils.locking import exclusive_lock
 
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     with exclusive_lock(out_dir, "run directory"), pinned_torch_threads(config.torch_threads), run_log(out_dir):
+        # A run killed mid-write left its temporary file; under the lock none is live.
+        remove_abandoned_temporaries(out_dir)
         if not resume and (Path(out_dir) / CHECKPOINT_NAME).exists():
             raise FileExistsError(
                 f"{out_dir} already holds a SAC run ({CHECKPOINT_NAME}); pass resume=True (--resume) to continue "

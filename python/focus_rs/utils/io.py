@@ -3,13 +3,16 @@
 A file is written to a temporary sibling, fsynced, then renamed over the destination
 (`os.replace` is atomic on POSIX and Windows within one file system, which the same folder
 guarantees). A crash at any point leaves the old file or the new one, never a truncated mix, and
-a failed write removes its temporary file.
+a failed write removes its temporary file. Only a SIGKILL (or power loss) between the temporary file
+and the rename leaves one behind; `remove_abandoned_temporaries` clears those once the folder's
+writer holds its exclusive lock again.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -40,6 +43,28 @@ def atomic_write_with(path: str | os.PathLike[str], write: Callable[[IO[bytes]],
         raise
     _fsync_dir(path.parent)
     return path
+
+
+# The names `atomic_write_with` gives its temporary files: "." + target name + "." + mkstemp's 8
+# random characters + ".tmp".
+_TEMPORARY_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
+
+
+def remove_abandoned_temporaries(folder: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temporary files of atomic writes killed before their rename, directly in `folder`.
+
+    Call it only while holding the folder's exclusive lock: then no live writer owns such a file.
+    Not recursive: a sub-folder may be another writer's. Returns the paths removed.
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        return []
+    removed = []
+    for path in root.glob(".*.tmp"):
+        if path.is_file() and _TEMPORARY_NAME.match(path.name):
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
 
 
 def atomic_write_bytes(data: bytes, path: str | os.PathLike[str]) -> Path:

@@ -38,9 +38,38 @@ def test_gap_rule_matches_the_literal_formula_on_random_lists():
             assert choose_threshold(pvalues, "gap") == gap_rule_by_hand(list(pvalues))
 
 
-def test_gap_rule_ties_and_degenerate_lists():
-    # Tie between i = 1 and i = 2 (both scores 0): the first maximiser, p* = 0.1.
+def gap_scores(sorted_pvalues):
+    """The rule's scores p_(i+1) / (i + 1) - p_(i) / i, i = 1..n-1, in the core's operation order."""
+    return [sorted_pvalues[i] / (i + 1) - sorted_pvalues[i - 1] / i for i in range(1, len(sorted_pvalues))]
+
+
+def test_gap_rule_exact_tie_takes_the_first_maximiser():
+    # Multiples of 1/64 whose divisions by 2..5 are exact, so the scores are exact in floating
+    # point: i = 1..4 -> 0, 1/64, 0, 1/64. The maximum is tied bit for bit between i = 2 and i = 4.
+    sorted_p = [1 / 64, 2 / 64, 6 / 64, 8 / 64, 15 / 64]
+    scores = gap_scores(sorted_p)
+    assert scores == [0.0, 1 / 64, 0.0, 1 / 64] and scores[1] == scores[3]
+    # The first maximiser (i = 2) gives p* = p_(2); the last one would give p_(4) = 0.125.
+    rng = np.random.default_rng(5)
+    for _ in range(10):  # in any input order
+        assert choose_threshold(rng.permutation(sorted_p), "gap") == 2 / 64
+    # Ties at zero everywhere but one larger score: the zeros never win over it.
+    assert gap_scores([1 / 64, 2 / 64, 3 / 64, 8 / 64]) == [0.0, 0.0, 1 / 64]
+    assert choose_threshold([8 / 64, 3 / 64, 1 / 64, 2 / 64], "gap") == 3 / 64
+    # Equal zero scores only (i = 1, 2, 3 all 0: p proportional to i): the first, i = 1.
+    assert gap_scores([1 / 64, 2 / 64, 3 / 64, 4 / 64]) == [0.0, 0.0, 0.0]
+    assert choose_threshold([4 / 64, 2 / 64, 3 / 64, 1 / 64], "gap") == 1 / 64
+
+
+def test_gap_rule_near_tie_is_decided_by_the_rounded_scores():
+    # 0.1 0.2 0.3 looks like a tie of i = 1 and i = 2 but is not one in floating point: 0.3 / 3
+    # rounds below 0.1, so i = 2 scores -1.4e-17 and i = 1 (score 0) wins on its own.
+    scores = gap_scores([0.1, 0.2, 0.3])
+    assert scores[0] == 0.0 and scores[1] < 0.0
     assert choose_threshold([0.3, 0.1, 0.2], "gap") == 0.1
+
+
+def test_gap_rule_degenerate_lists():
     # All equal: scores -p/(i(i+1)) increase with i, i* = n - 1, p* = p: every edge kept.
     assert choose_threshold([0.4] * 5, "gap") == 0.4
     # A single p-value: p* = p_1.
@@ -107,3 +136,37 @@ def test_invalid_pvalue_lists():
         choose_threshold([1.5, 0.2], "alpha")
     with pytest.raises(TypeError, match="pvalues"):
         choose_threshold(["a", "b"], "gap")
+
+
+def test_gap_through_discover_structure_with_three_subsample_sweeps():
+    rng = np.random.default_rng(21)
+    n = 450
+    states = rng.normal(size=(n, 3))
+    actions = rng.uniform(-1, 1, size=(n, 1))
+    next_states = np.column_stack(
+        [
+            0.9 * states[:, 0] + 0.5 * actions[:, 0],
+            np.tanh(2 * states[:, 0]) + 0.3 * states[:, 1],
+            np.sin(states[:, 2]) + 0.6 * states[:, 1],
+        ]
+    ) + 0.2 * rng.normal(size=(n, 3))
+    kwargs = {"kernel_width": "empirical", "max_samples": 150, "repeats": 3, "seed": 4, "n_jobs": 1}
+    structure = focus_rs.discover_structure(states, actions, next_states, threshold="gap", **kwargs)
+    assert structure.sweeps == 3 and structure.samples_per_sweep == 150
+    assert structure.options["threshold"] == "gap"
+    # Each sweep's p* is the gap rule on that sweep's own p-values, bit for bit.
+    per_sweep = [choose_threshold(structure.repeat_pvalues[r], "gap") for r in range(3)]
+    assert list(structure.repeat_thresholds) == per_sweep
+    # The sweeps differ (other rows), and the gap rule is not the fixed level of "alpha".
+    assert len({tuple(p.ravel()) for p in structure.repeat_pvalues}) == 3
+    assert not np.all(structure.repeat_thresholds == 0.01)
+    # The edges: each sweep keeps p <= its p*; the mask is the majority vote of the three.
+    kept = np.stack([structure.repeat_pvalues[r] <= per_sweep[r] for r in range(3)])
+    assert np.array_equal(structure.edge_frequency, kept.mean(axis=0))
+    assert np.array_equal(structure.mask, kept.sum(axis=0) >= 2)
+    assert structure.threshold == np.median(per_sweep)
+    assert np.array_equal(structure.pvalues, np.median(structure.repeat_pvalues, axis=0))
+    # Another rule on the same sweeps gives the same p-values and other thresholds.
+    alpha = focus_rs.discover_structure(states, actions, next_states, threshold="alpha", **kwargs)
+    assert np.array_equal(alpha.repeat_pvalues, structure.repeat_pvalues)
+    assert list(alpha.repeat_thresholds) == [0.01] * 3

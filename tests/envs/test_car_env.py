@@ -247,6 +247,28 @@ def test_render_rgb_array() -> None:
     colours = {tuple(c) for c in frame.reshape(-1, 3)}
     for colour in (car._STAR, car._CAR, car._TRAIL, car._ROAD):
         assert tuple(colour) in colours
+
+    # The picture follows the state: the car's pixels sit where the car is, and move with it.
+    def car_centre(image: np.ndarray) -> np.ndarray:
+        rows, cols = np.nonzero(np.all(image == car._CAR, axis=-1))
+        assert rows.size > 20, rows.size  # the car is drawn, not a dot
+        return np.array([cols.mean(), rows.mean()])
+
+    e.reset(seed=3)
+    start = e.render()
+    assert np.array_equal(start, e.render())  # the same state, the same picture
+    start_px = car_centre(start)
+    for _ in range(10):
+        e.step(expert(e.unwrapped.state))
+    moved = e.render()
+    moved_px = car_centre(moved)
+    # Pixels per world unit from the two positions: the car moved as far on screen as in the world.
+    travelled = np.linalg.norm(e.unwrapped.state[4:6])
+    assert travelled > 0.5 and np.linalg.norm(moved_px - start_px) > 5, (travelled, start_px, moved_px)
+    # The image y axis points down, the world's up: the screen motion mirrors the world's in y.
+    direction = (moved_px - start_px) * np.array([1.0, -1.0])
+    cosine = direction @ e.unwrapped.state[4:6] / (np.linalg.norm(direction) * travelled)
+    assert cosine > 0.95, cosine
     assert car.CarDrivingEnv(render_mode="rgb_array", render_size=64).render_size == 64
     with pytest.raises(ValueError, match="render_mode"):
         car.CarDrivingEnv(render_mode="human")

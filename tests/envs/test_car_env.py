@@ -113,7 +113,7 @@ def test_dynamics_coefficients_by_regression(env: car.CarDrivingEnv) -> None:
         ]
     )
     actions = rng.uniform(-1, 1, n)
-    nxt = np.array([_steps_from(env, s, a, 1)[0] for s, a in zip(states, actions)])
+    nxt = np.array([_steps_from(env, s, a, 1)[0] for s, a in zip(states, actions, strict=True)])
 
     def fit(design: np.ndarray, target: np.ndarray) -> np.ndarray:
         return np.linalg.lstsq(np.column_stack([design, np.ones(n)]), target, rcond=None)[0]
@@ -297,7 +297,7 @@ def test_env_step_equals_vectorised_transition(env: car.CarDrivingEnv) -> None:
     import copy
 
     rng = np.random.default_rng(3)
-    for k in range(200):
+    for _ in range(200):
         env.state = np.array(
             [rng.uniform(-4, 4), rng.uniform(0, 0.5), *rng.uniform(-0.5, 0.5, 2), *rng.uniform(-2, 8, 2)]
         )

@@ -21,7 +21,7 @@ STATES = [(0.0, 0.0), (0.0, 0.5), (0.5, -0.5), (0.0, 0.0)]
 SAME = [(0, 3)]
 DIFFERENT = [(0, 1), (0, 2), (1, 2)]
 
-SCRIPT = """
+SCRIPT = f"""
 import sys
 import numpy as np
 from focus_rs.envs import make_env
@@ -33,12 +33,12 @@ except HeadlessRenderingError as exc:
 else:
     env.reset(seed=0)
     frames = []
-    for cart, angle in {states}:
+    for cart, angle in {STATES}:
         env.unwrapped.set_state(np.array([cart, angle]), np.zeros(2))
         frames.append(env.render().copy())
     np.save(sys.argv[1], np.stack(frames))
     print("FRAMES")
-""".format(states=STATES)
+"""
 
 
 def rendering_problems(frames: np.ndarray) -> list[str]:

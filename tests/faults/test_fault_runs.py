@@ -231,14 +231,25 @@ def test_train_killed_at_a_checkpoint_commit_then_resumed(train_setup, fault_log
     kill_train_and_continue(train_setup, fault_log, kill_at=renames // 2 + 1)
 
 
-@pytest.mark.slow
-def test_train_killed_at_every_commit_point_then_resumed(train_setup, fault_log):
-    _, _, _, renames, _ = train_setup
-    for k in range(1, renames + 1):
-        kill_train_and_continue(train_setup, fault_log, kill_at=k)
+# Commit points of the clean train run (18 when written: records, mask, structure, model, four
+# epochs' checkpoint and metrics, policy, result); one test per point, so each has its own timeout.
+MAX_TRAIN_COMMITS = 24
+
+
+def test_train_commit_points_are_all_covered(train_setup):
+    assert train_setup[3] <= MAX_TRAIN_COMMITS, "raise MAX_TRAIN_COMMITS: the run has more commit points now"
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("kill_at", range(1, MAX_TRAIN_COMMITS + 1))
+def test_train_killed_at_every_commit_point_then_resumed(train_setup, fault_log, kill_at):
+    if kill_at > train_setup[3]:
+        pytest.skip(f"the run has {train_setup[3]} commit points")
+    kill_train_and_continue(train_setup, fault_log, kill_at=kill_at)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)  # six kill-and-resume cycles: 15 min at load 12 on 2 cores, more when busier
 def test_train_killed_at_random_moments_then_resumed(train_setup, fault_log):
     seconds = train_setup[4]
     rng = np.random.default_rng(20261216)
@@ -295,6 +306,7 @@ def test_sac_killed_at_a_checkpoint_commit_then_resumed(sac_setup, fault_log):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # six kill-and-resume cycles: 15 min at load 12 on 2 cores, more when busier
 def test_sac_killed_at_random_moments_then_resumed(sac_setup, fault_log):
     seconds = sac_setup[4]
     rng = np.random.default_rng(20261217)
@@ -345,6 +357,7 @@ def wait_for_group_exit(pgid: int, timeout: float = 60.0) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # six kill-and-resume cycles: 15 min at load 12 on 2 cores, more when busier
 def test_experiment_run_killed_at_random_moments_then_rerun(experiment_reference, fault_log):
     workdir, reference, seconds = experiment_reference
     rng = np.random.default_rng(20261218)

@@ -304,7 +304,9 @@ def stage_world_model(
     """The ensemble: the run's own on a resume, a reused one (`world_model_from`), or fitted."""
     from focus_rs.utils.seeding import derive_seed
 
-    if resume and run.has("world_model/model.json"):
+    # fit_report.json is written after the model: a run killed between the two refits (the fit is
+    # deterministic), so the resumed run has the report too.
+    if resume and run.has("world_model/model.json") and run.has("fit_report.json"):
         model = EnsembleDynamics.load(run.file("world_model"), device=device)
         if model.mask is not None and not np.array_equal(model.mask, mask):
             raise ValueError(

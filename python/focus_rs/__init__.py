@@ -1,10 +1,11 @@
 """focus-rs: causal structured world models for offline reinforcement learning (FOCUS).
 
-Structure learning (`discover_structure`, `kci_test`, `CausalStructure`) needs only numpy and the
-compiled core; the offline-RL stack (world models, SAC, MOPO, environments, datasets) lives in
-sub-packages that need the `rl` extra. `focus_rs.train`, `focus_rs.load_policy` and `focus_rs.Policy` are
-imported on first use, and ``focus_rs/CarDriving-v0`` is registered with gymnasium when `focus_rs.envs` is
-first imported (``import focus_rs.envs`` before ``gymnasium.make("focus_rs/CarDriving-v0")``, or
+Structure learning (`discover_structure`, `kci_test`, `CausalStructure`; their typed options
+`DiscoverOptions`, `KCIOptions`) needs only numpy and the compiled core; the offline-RL stack (world
+models, SAC, MOPO, environments, datasets) lives in sub-packages that need the `rl` extra.
+`focus_rs.train`, `focus_rs.load_policy` and `focus_rs.Policy` are imported on first use, and
+``focus_rs/CarDriving-v0`` is registered with gymnasium when `focus_rs.envs` is first imported
+(``import focus_rs.envs`` before ``gymnasium.make("focus_rs/CarDriving-v0")``, or
 ``gymnasium.make("focus_rs.envs:focus_rs/CarDriving-v0")``), so ``import focus_rs`` never imports gymnasium.
 """
 
@@ -16,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from focus_rs._core import __version__
 from focus_rs.errors import FocusError, InvalidInputError, InvalidOptionError, NumericalError, TooLargeError
+from focus_rs.options import DiscoverOptions, KCIOptions
 from focus_rs.structure import (
     CausalStructure,
     KCIResult,
@@ -37,6 +39,8 @@ __all__ = [
     "choose_threshold",
     "structure_accuracy",
     "CausalStructure",
+    "DiscoverOptions",
+    "KCIOptions",
     "KCIResult",
     "FocusError",
     "InvalidInputError",

@@ -2,10 +2,12 @@
 it validates inputs and gives named errors; these functions expect float64 2-D arrays)."""
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, final
 
 import numpy as np
 import numpy.typing as npt
+
+from focus_rs.options import DiscoverOptions, KCIOptions
 
 __version__: str
 MIN_ROWS: int
@@ -21,16 +23,34 @@ class InvalidOptionError(FocusError, ValueError): ...
 class TooLargeError(FocusError, MemoryError): ...
 class NumericalError(FocusError, ArithmeticError): ...
 
+@final
+class SweepResult:
+    """The outcome of `discover`, read-only; matrices are (n_s + n_a, n_s)."""
+
+    @property
+    def pvalues(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def statistics(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def edge_frequency(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def mask(self) -> npt.NDArray[np.bool_]: ...
+    @property
+    def threshold(self) -> float: ...
+    @property
+    def repeat_pvalues(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def repeat_thresholds(self) -> list[float]: ...
+    @property
+    def samples_per_sweep(self) -> int: ...
+    @property
+    def sweeps(self) -> int: ...
+
 def kci_test(
     x: npt.NDArray[np.float64],
     y: npt.NDArray[np.float64],
     z: npt.NDArray[np.float64] | None,
-    kernel_width: str | float,
-    null: str,
-    epsilon: float,
-    null_samples: int,
-    seed: int,
-    exact_reference: bool,
+    options: KCIOptions,
     n_jobs: int | None = None,
 ) -> tuple[float, float]:
     """(pvalue, statistic) of one KCI test on `n_jobs` threads (None: all cores)."""
@@ -49,25 +69,12 @@ def discover(
     states: npt.NDArray[np.float64],
     actions: npt.NDArray[np.float64],
     next_states: npt.NDArray[np.float64],
-    test: str,
-    rule: str,
-    target: str,
-    threshold_rule: str,
-    threshold_level: float | None,
-    kernel_width: str | float,
-    max_samples: int,
-    repeats: int,
-    seed: int,
-    n_jobs: int | None,
-    progress: Callable[[int, int], Any] | None,
-    subtract_own_state: bool = False,
-    null: str = "gamma",
-    null_samples: int = 5000,
-    epsilon: float = 1e-3,
-    exact_reference: bool = False,
-) -> dict[str, Any]:
-    """The FOCUS sweep: pvalues, statistics, edge_frequency, mask, threshold, repeat_pvalues,
-    repeat_thresholds, samples_per_sweep, sweeps."""
+    options: DiscoverOptions,
+    progress: Callable[[int, int], Any] | None = None,
+    kci: KCIOptions | None = None,
+) -> SweepResult:
+    """The FOCUS sweep under `options`; `progress(done, total)` is called as tests finish.
+    `kci` sets the null distribution, ridge and exactness of its KCI tests (not width or seed)."""
 
 # The large-n block route (focus_rs.large_n): per-block GP fits, per-unit moments, aggregation.
 def large_n_fit(

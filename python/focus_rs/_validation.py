@@ -15,27 +15,20 @@ from typing import Any
 
 import numpy as np
 
-# The MAX_* bounds are re-exported (`as` form): the public functions check options against them here.
-from focus_rs._core import (
+from focus_rs.errors import InvalidInputError, InvalidOptionError
+from focus_rs.options import (
     MAX_JOBS,
     MIN_ROWS,
-    InvalidInputError,
-    InvalidOptionError,
+    KernelWidthRuleName,
+    LeveledThresholdRuleName,
+    ThresholdRuleName,
+    choices,
 )
-from focus_rs._core import MAX_NULL_SAMPLES as MAX_NULL_SAMPLES
-from focus_rs._core import MAX_REPEATS as MAX_REPEATS
-from focus_rs._core import MAX_SAMPLES as MAX_SAMPLES
 
 # The fewest rows a test accepts (the core's limit: z-scoring and the Gamma moments need spread).
 MIN_SAMPLES = MIN_ROWS
 
-KERNEL_WIDTH_RULES = ("auto", "empirical", "median", "gp")
-NULL_DISTRIBUTIONS = ("gamma", "spectral")
-CI_TESTS = ("kci", "fisherz")
-CONDITIONING_RULES = ("temporal", "all", "none")
-TARGETS = ("next", "delta")
-THRESHOLD_RULES = ("auto", "gap", "fdr", "alpha")
-# The levels a bare rule name stands for (issue 2): BH at q = 0.05, fixed alpha = 0.01.
+# The levels a bare rule name stands for: Benjamini-Hochberg at q = 0.05, a fixed alpha = 0.01.
 DEFAULT_FDR_LEVEL = 0.05
 DEFAULT_ALPHA = 0.01
 MAX_SEED = 2**64 - 1
@@ -159,14 +152,21 @@ def seed(value: Any, name: str = "seed") -> int:
     return integer(name, value, minimum=0, maximum=MAX_SEED)
 
 
+def boolean(name: str, value: Any) -> bool:
+    """`value` if it is a bool (not 0/1 or a string), else `TypeError`."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+    return value
+
+
 def kernel_width(value: Any) -> str | float:
     """`kernel_width`: one of the rule names or a positive number (the width sigma of every kernel)."""
+    rules = choices(KernelWidthRuleName)
     if isinstance(value, str):
-        return choice("kernel_width", value, KERNEL_WIDTH_RULES)
+        return choice("kernel_width", value, rules)
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(
-            f"kernel_width must be one of {_quoted(KERNEL_WIDTH_RULES)} or a positive number, "
-            f"got {type(value).__name__} {value!r}"
+            f"kernel_width must be one of {_quoted(rules)} or a positive number, got {type(value).__name__} {value!r}"
         )
     return positive_float("kernel_width", value)
 
@@ -177,8 +177,9 @@ def threshold(value: Any) -> tuple[str, float | None]:
     Accepted: "auto" (level None), "gap" (None), "fdr" (q = 0.05), "alpha" (0.01), a float alpha in
     (0, 1), or a pair ("fdr", q) / ("alpha", a).
     """
+    rules = choices(ThresholdRuleName)
     if isinstance(value, str):
-        rule = choice("threshold", value, THRESHOLD_RULES)
+        rule = choice("threshold", value, rules)
         level = {"fdr": DEFAULT_FDR_LEVEL, "alpha": DEFAULT_ALPHA}.get(rule)
         return rule, level
     if isinstance(value, (tuple, list)):
@@ -186,11 +187,11 @@ def threshold(value: Any) -> tuple[str, float | None]:
             raise InvalidOptionError(
                 f"threshold as a pair must be ('fdr', q) or ('alpha', level), got {tuple(value)!r}"
             )
-        rule = choice("threshold rule", value[0], ("fdr", "alpha"))
+        rule = choice("threshold rule", value[0], choices(LeveledThresholdRuleName))
         return rule, open_unit_float(f"threshold {rule} level", value[1])
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(
-            f"threshold must be one of {_quoted(THRESHOLD_RULES)}, a level in (0, 1) or ('fdr', q), "
+            f"threshold must be one of {_quoted(rules)}, a level in (0, 1) or ('fdr', q), "
             f"got {type(value).__name__} {value!r}"
         )
     return "alpha", open_unit_float("threshold", value)

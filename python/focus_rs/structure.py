@@ -22,9 +22,24 @@ import numpy as np
 
 from focus_rs import _core
 from focus_rs import _validation as check
-from focus_rs._core import InvalidInputError, InvalidOptionError
+from focus_rs.errors import InvalidInputError, InvalidOptionError
+from focus_rs.options import (
+    BackendName,
+    CITestName,
+    ConditioningRuleName,
+    DiscoverOptions,
+    KCIOptions,
+    KernelWidth,
+    LargeNRoute,
+    NullName,
+    TargetName,
+    Threshold,
+    choices,
+)
 
 __all__ = [
+    "DiscoverOptions",
+    "KCIOptions",
     "KCIResult",
     "CausalStructure",
     "kci_test",
@@ -39,6 +54,10 @@ __all__ = [
 # Tag and version of the JSON written by `CausalStructure.save`; `load` refuses anything else.
 STRUCTURE_FORMAT = "focus-rs/causal-structure"
 STRUCTURE_FORMAT_VERSION = 1
+
+# The options' defaults, written once (in the options classes), for the keyword arguments below.
+_KCI_DEFAULTS = KCIOptions()
+_DISCOVER_DEFAULTS = DiscoverOptions()
 
 
 @dataclass(frozen=True)
@@ -74,14 +93,14 @@ def kci_test(
     y: Any,
     z: Any = None,
     *,
-    kernel_width: str | float = "auto",
-    null: str = "gamma",
-    epsilon: float = 1e-3,
-    null_samples: int = 5000,
-    seed: int = 0,
-    exact_reference: bool = False,
+    kernel_width: KernelWidth = _KCI_DEFAULTS.kernel_width,
+    null: NullName = _KCI_DEFAULTS.null,
+    epsilon: float = _KCI_DEFAULTS.epsilon,
+    null_samples: int = _KCI_DEFAULTS.null_samples,
+    seed: int = _KCI_DEFAULTS.seed,
+    exact_reference: bool = _KCI_DEFAULTS.exact_reference,
     n_jobs: int | None = None,
-    large_n: str = "auto",
+    large_n: LargeNRoute = "auto",
     block_size: int | None = None,
 ) -> KCIResult:
     """Kernel (conditional) independence test of x and y given z.
@@ -90,17 +109,8 @@ def kci_test(
         x, y: (n, d) arrays (a 1-D array is one variable).
         z: (n, d_z) conditioning set, or None for the unconditional test (HSIC). A z with zero
             columns is the unconditional test too.
-        kernel_width: "empirical" (causal-learn's fixed widths), "median" (median heuristic),
-            "gp" (z-kernel learned by Gaussian-process marginal likelihood), "auto" (the
-            calibrated default: "gp" when z is given, "empirical" otherwise) or a positive
-            number, the width sigma (theta = 1 / sigma^2) of every kernel.
-        null: "gamma" (Gamma approximation, survival function) or "spectral" (eigenvalue null
-            with `null_samples` seeded chi-square draws).
-        epsilon: ridge of the kernel regression on z (reference 1e-3; learned with "gp").
-        null_samples: draws of the spectral null (1 .. 10**7, `focus_rs._core.MAX_NULL_SAMPLES`).
-        seed: seed of the spectral draws and of any subsample (median rule).
-        exact_reference: reproduce causal-learn's eigen-truncated Gamma moments exactly instead
-            of the fast untruncated trace identities (which move p by about 1e-5).
+        kernel_width, null, epsilon, null_samples, seed, exact_reference: the test's options,
+            documented in `focus_rs.KCIOptions` (one is made from them and checked).
         n_jobs: threads for the test's independent blocks (the z and x factorisations, column
             blocks of the solves, row blocks of R K R; None or -1: all cores). The blocks are
             fixed, so the result is bit-identical for any n_jobs.
@@ -117,19 +127,20 @@ def kci_test(
     if z_matrix is not None and z_matrix.shape[1] == 0:
         z_matrix = None
     check.check_min_rows(n_rows, what="kci_test")
-    width = check.kernel_width(kernel_width)
-    null_name = check.choice("null", null, check.NULL_DISTRIBUTIONS)
-    epsilon_value = check.positive_float("epsilon", epsilon)
-    draws = check.integer("null_samples", null_samples, minimum=1, maximum=check.MAX_NULL_SAMPLES)
-    seed_value = check.seed(seed)
-    if not isinstance(exact_reference, bool):
-        raise TypeError(f"exact_reference must be a bool, got {type(exact_reference).__name__}")
+    options = KCIOptions(
+        kernel_width=kernel_width,
+        null=null,
+        epsilon=epsilon,
+        null_samples=null_samples,
+        seed=seed,
+        exact_reference=exact_reference,
+    )
     jobs = check.n_jobs(n_jobs)
     # large-n route: begin
     from focus_rs import large_n as _large_n
 
-    route = check.choice("large_n", large_n, _large_n.LARGE_N_ROUTES)
-    block_ok = width in ("auto", "gp") and null_name == "gamma" and not exact_reference
+    route = check.choice("large_n", large_n, choices(LargeNRoute))
+    block_ok = options.kernel_width in ("auto", "gp") and options.null == "gamma" and not options.exact_reference
     if route == "block" and not block_ok:
         raise InvalidOptionError(
             "large_n='block' needs kernel_width 'auto' or 'gp', null='gamma' and exact_reference=False"
@@ -137,15 +148,23 @@ def kci_test(
     auto_block = _large_n.AUTO_BLOCK_ROUTE and n_rows > _large_n.KCI_TEST_EXACT_LIMIT
     if route == "block" or (route == "auto" and block_ok and auto_block):
         pvalue, statistic, _, _ = _large_n.block_kci_test(
-            x_matrix, y_matrix, z_matrix, block_size=block_size, seed=seed_value, n_jobs=jobs
+            x_matrix, y_matrix, z_matrix, block_size=block_size, seed=options.seed, n_jobs=jobs
         )
-        return KCIResult(pvalue=pvalue, statistic=statistic, null=null_name, kernel_width=width, n_samples=n_rows)
+        return KCIResult(
+            pvalue=pvalue,
+            statistic=statistic,
+            null=options.null,
+            kernel_width=options.kernel_width,
+            n_samples=n_rows,
+        )
     # large-n route: end
-    pvalue, statistic = _core.kci_test(
-        x_matrix, y_matrix, z_matrix, width, null_name, epsilon_value, draws, seed_value, exact_reference, jobs
-    )
+    pvalue, statistic = _core.kci_test(x_matrix, y_matrix, z_matrix, options, jobs)
     return KCIResult(
-        pvalue=float(pvalue), statistic=float(statistic), null=null_name, kernel_width=width, n_samples=n_rows
+        pvalue=float(pvalue),
+        statistic=float(statistic),
+        null=options.null,
+        kernel_width=options.kernel_width,
+        n_samples=n_rows,
     )
 
 
@@ -178,7 +197,7 @@ def auto_kernel_width_rule() -> str:
     return str(rule)
 
 
-def choose_threshold(pvalues: Any, threshold: Any = "auto") -> float:
+def choose_threshold(pvalues: Any, threshold: Threshold = "auto") -> float:
     """p* of a threshold rule for a list (or matrix) of p-values: edge iff p <= p*.
 
     `threshold` as in `discover_structure`. The rules (`gap` the paper's, `fdr` Benjamini-Hochberg,
@@ -204,22 +223,22 @@ def discover_structure(
     actions: Any,
     next_states: Any,
     *,
-    test: str = "kci",
-    rule: str = "temporal",
-    threshold: Any = "auto",
-    target: str = "next",
-    kernel_width: str | float = "auto",
-    max_samples: int = 2000,
-    repeats: int = 1,
-    seed: int = 0,
-    n_jobs: int | None = None,
+    test: CITestName = _DISCOVER_DEFAULTS.test,
+    rule: ConditioningRuleName = _DISCOVER_DEFAULTS.rule,
+    threshold: Threshold = _DISCOVER_DEFAULTS.threshold,
+    target: TargetName = _DISCOVER_DEFAULTS.target,
+    kernel_width: KernelWidth = _DISCOVER_DEFAULTS.kernel_width,
+    max_samples: int = _DISCOVER_DEFAULTS.max_samples,
+    repeats: int = _DISCOVER_DEFAULTS.repeats,
+    seed: int = _DISCOVER_DEFAULTS.seed,
+    n_jobs: int | None = _DISCOVER_DEFAULTS.n_jobs,
     names: Sequence[str] | None = None,
     progress: bool | Callable[[int, int], Any] = False,
-    subtract_own_state: bool = False,
-    large_n: str = "auto",
-    block_size: int | None = None,
+    subtract_own_state: bool = _DISCOVER_DEFAULTS.subtract_own_state,
+    large_n: LargeNRoute = _DISCOVER_DEFAULTS.large_n,
+    block_size: int | None = _DISCOVER_DEFAULTS.block_size,
     episode_starts: Any = None,
-    backend: str = "local",
+    backend: BackendName = _DISCOVER_DEFAULTS.backend,
 ) -> CausalStructure:
     """Learn the FOCUS causal mask: which time-t inputs (states, actions) cause which t+1 states.
 
@@ -227,32 +246,14 @@ def discover_structure(
         states: (n, n_s) states s_t.
         actions: (n, n_a) actions a_t; n_a may be 0 (autonomous systems), or None for no actions.
         next_states: (n, n_s) states s_{t+1} (same width as `states`).
-        test: "kci" (kernel test) or "fisherz" (linear partial correlation: FOCUS(-KCI)).
-        rule: conditioning set of the test (input i, target j): "temporal" (FOCUS: all other
-            time-t inputs), "all" (also the other t+1 targets: FOCUS(-CONDITION)), "none".
-        threshold: "auto" (project default), "gap" (the paper's rule), "fdr" (Benjamini-Hochberg,
-            q = 0.05), "alpha" (0.01), a float alpha, or ("fdr", q) / ("alpha", a).
-        target: "next" (s_{t+1}) or "delta" (s_{t+1} - s_t).
-        kernel_width: as in `kci_test` ("auto" is the calibrated default).
-        max_samples: rows per sweep; with more rows, `repeats` seeded subsamples of this size
-            are swept and each edge gets the share of subsamples that kept it.
-        repeats: subsamples when n > max_samples (ignored otherwise: one sweep on all rows); at most 100,000.
-        seed: seed of the subsamples and of any random draws.
-        n_jobs: worker threads (None or -1: all cores). Results do not depend on it.
+        test, rule, threshold, target, kernel_width, max_samples, repeats, seed, n_jobs,
+            subtract_own_state, large_n, block_size, backend: the sweep's options, documented in
+            `focus_rs.DiscoverOptions` (one is made from them and checked before any work).
         names: n_s + n_a variable names (states then actions); targets get a prime.
         progress: True draws a tqdm progress bar; a callable is called as progress(done, total).
-        subtract_own_state: for i != j test s'_j - s_j instead of s'_j (the same hypothesis when
-            s_j is conditioned on, an easier regression). Needs target "next" and
-            rule "temporal" or "all".
-        large_n: "auto" (the subsample vote; the block route above max_samples once
-            `focus_rs.large_n.AUTO_BLOCK_ROUTE` is on, see docs/LARGE_N.md), "block" (the block
-            KCI test over every row; an error where it does not apply) or "subsample".
-        block_size: rows per block of the block route (None: n / 100 within [100, 500]).
         episode_starts: first row of each episode (sorted, starting at 0), when the rows are
             time steps of episodes laid end to end; checked and recorded. The block route's
             serial-dependence correction needs rows in time order within episodes.
-        backend: "local" (threads) or "ray" (the block route's units as Ray tasks; the
-            `distributed` extra). Results are bit-identical between backends.
 
     Returns:
         A `CausalStructure` with p-values and mask of shape (n_s + n_a, n_s).
@@ -271,51 +272,44 @@ def discover_structure(
             f"next_states must have one column per state dimension ({n_states}, the width of "
             f"states), got {next_matrix.shape[1]}"
         )
-    if not isinstance(subtract_own_state, bool):
-        raise TypeError(f"subtract_own_state must be a bool, got {type(subtract_own_state).__name__}")
-    width = check.kernel_width(kernel_width)
-    options = {
-        "test": check.choice("test", test, check.CI_TESTS),
-        "rule": check.choice("rule", rule, check.CONDITIONING_RULES),
-        "threshold": threshold,
-        "target": check.choice("target", target, check.TARGETS),
-        "kernel_width": width,
-        "max_samples": check.integer("max_samples", max_samples, minimum=check.MIN_SAMPLES, maximum=check.MAX_SAMPLES),
-        "repeats": check.integer("repeats", repeats, minimum=1, maximum=check.MAX_REPEATS),
-        "seed": check.seed(seed),
-        "subtract_own_state": subtract_own_state,
-    }
-    threshold_rule, threshold_level = check.threshold(threshold)
-    options["threshold"] = check.threshold_label(threshold_rule, threshold_level)
-    # Record what the "auto" defaults stood for, so a saved structure says what was run.
-    if threshold_rule == "auto":
-        options["threshold"] = "auto=" + check.threshold_label(*auto_threshold_rule())
-    if options["kernel_width"] == "auto" and options["test"] == "kci":
-        options["kernel_width"] = "auto=" + auto_kernel_width_rule()
-    jobs = check.n_jobs(n_jobs)
+    options = DiscoverOptions(
+        test=test,
+        rule=rule,
+        threshold=threshold,
+        target=target,
+        kernel_width=kernel_width,
+        max_samples=max_samples,
+        repeats=repeats,
+        seed=seed,
+        n_jobs=n_jobs,
+        subtract_own_state=subtract_own_state,
+        large_n=large_n,
+        block_size=block_size,
+        backend=backend,
+    )
+    record = _options_record(options)
     input_names, target_names = check.variable_names(names, n_states, n_actions)
     report = check.progress(progress)
-    check.check_min_rows(min(n_rows, options["max_samples"]), what="discover_structure")
+    check.check_min_rows(min(n_rows, options.max_samples), what="discover_structure")
     # large-n route: begin
     from focus_rs import large_n as _large_n
 
     episodes = _large_n.check_episode_starts(episode_starts, n_rows)
-    backend_name = check.choice("backend", backend, _large_n.BACKENDS)
     route = _large_n.choose_route(
-        large_n=large_n,
+        large_n=options.large_n,
         n_rows=n_rows,
-        max_samples=options["max_samples"],
-        repeats=options["repeats"],
-        test=options["test"],
-        rule=options["rule"],
-        kernel_width=width,
-        block_size=block_size,
+        max_samples=options.max_samples,
+        repeats=options.repeats,
+        test=options.test,
+        rule=options.rule,
+        kernel_width=options.kernel_width,
+        block_size=options.block_size,
     )
-    if backend_name == "ray" and route != "block":
+    if options.backend == "ray" and route != "block":
         raise InvalidOptionError(
             "backend='ray' runs the block route only; use large_n='block' (or 'auto' above max_samples)"
         )
-    options["large_n"] = route
+    record["large_n"] = route
     # large-n route: end
 
     bar = None
@@ -337,74 +331,133 @@ def discover_structure(
     try:
         # large-n route: begin
         if route == "block":
+            threshold_rule, threshold_level = options.threshold_rule
             raw, plan = _large_n.block_discover(
                 state_matrix,
                 action_matrix,
                 next_matrix,
-                target=options["target"],
-                subtract_own_state=subtract_own_state,
+                target=options.target,
+                subtract_own_state=options.subtract_own_state,
                 threshold_rule=threshold_rule,
                 threshold_level=threshold_level,
-                max_samples=options["max_samples"],
-                block_size=block_size,
-                seed=options["seed"],
-                n_jobs=jobs,
-                backend=backend_name,
+                max_samples=options.max_samples,
+                block_size=options.block_size,
+                seed=options.seed,
+                n_jobs=options.n_jobs,
+                backend=options.backend,
                 progress=callback,
             )
-            options.update(block_size=plan.block_size, pilot_size=plan.pilot_size, blocks=plan.n_blocks)
+            record.update(block_size=plan.block_size, pilot_size=plan.pilot_size, blocks=plan.n_blocks)
+            sweep = _Sweep.from_block_route(raw)
         else:
             # large-n route: end
-            raw = _core.discover(
-                state_matrix,
-                action_matrix,
-                next_matrix,
-                options["test"],
-                options["rule"],
-                options["target"],
-                threshold_rule,
-                threshold_level,
-                width,
-                options["max_samples"],
-                options["repeats"],
-                options["seed"],
-                jobs,
-                callback,
-                subtract_own_state,
-            )
+            sweep = _Sweep.from_core(_core.discover(state_matrix, action_matrix, next_matrix, options, callback))
     finally:
         if bar is not None:
             bar.close()
     structure = CausalStructure(
-        pvalues=raw["pvalues"],
-        mask=raw["mask"],
-        threshold=raw["threshold"],
-        edge_frequency=raw["edge_frequency"],
-        statistics=raw["statistics"],
-        repeat_pvalues=raw["repeat_pvalues"],
-        repeat_thresholds=raw["repeat_thresholds"],
+        pvalues=sweep.pvalues,
+        mask=sweep.mask,
+        threshold=sweep.threshold,
+        edge_frequency=sweep.edge_frequency,
+        statistics=sweep.statistics,
+        repeat_pvalues=sweep.repeat_pvalues,
+        repeat_thresholds=sweep.repeat_thresholds,
         input_names=input_names,
         target_names=target_names,
         n_states=n_states,
         n_actions=n_actions,
         n_samples=n_rows,
-        samples_per_sweep=int(raw["samples_per_sweep"]),
-        sweeps=int(raw["sweeps"]),
-        options=options,
+        samples_per_sweep=sweep.samples_per_sweep,
+        sweeps=sweep.sweeps,
+        options=record,
         version=_core.__version__,
     )
     # large-n route: begin
     # Rows the p-values are worth: n / (serial-dependence inflation) of the least informed test
     # on the block route; elsewhere the rows each sweep used (no serial correction is made).
-    if "effective_samples" in raw:
-        structure.effective_samples = float(np.min(raw["effective_samples"]))
-        structure.effective_samples_matrix = np.asarray(raw["effective_samples"])
+    if sweep.effective_samples is not None:
+        structure.effective_samples = float(np.min(sweep.effective_samples))
+        structure.effective_samples_matrix = sweep.effective_samples
     else:
         structure.effective_samples = float(structure.samples_per_sweep)
         structure.effective_samples_matrix = np.full(structure.shape, float(structure.samples_per_sweep))
     structure.episode_starts = episodes
     # large-n route: end
     return structure
+
+
+def _options_record(options: DiscoverOptions) -> dict[str, Any]:
+    """The options as `CausalStructure.options` records them: readable labels, and what the "auto"
+    defaults stood for, so a saved structure says what was run."""
+    threshold_rule, threshold_level = options.threshold_rule
+    threshold = check.threshold_label(threshold_rule, threshold_level)
+    if threshold_rule == "auto":
+        threshold = "auto=" + check.threshold_label(*auto_threshold_rule())
+    kernel_width: str | float = options.kernel_width
+    if kernel_width == "auto" and options.test == "kci":
+        kernel_width = "auto=" + auto_kernel_width_rule()
+    return {
+        "test": options.test,
+        "rule": options.rule,
+        "threshold": threshold,
+        "target": options.target,
+        "kernel_width": kernel_width,
+        "max_samples": options.max_samples,
+        "repeats": options.repeats,
+        "seed": options.seed,
+        "subtract_own_state": options.subtract_own_state,
+    }
+
+
+@dataclass(frozen=True)
+class _Sweep:
+    """The arrays of one route's sweep, as `CausalStructure` takes them."""
+
+    pvalues: np.ndarray
+    statistics: np.ndarray
+    edge_frequency: np.ndarray
+    mask: np.ndarray
+    threshold: float
+    repeat_pvalues: np.ndarray
+    repeat_thresholds: Sequence[float]
+    samples_per_sweep: int
+    sweeps: int
+    # Rows each p-value is worth (the block route's serial-dependence correction), or None.
+    effective_samples: np.ndarray | None = None
+
+    @classmethod
+    def from_core(cls, result: _core.SweepResult) -> _Sweep:
+        return cls(
+            pvalues=result.pvalues,
+            statistics=result.statistics,
+            edge_frequency=result.edge_frequency,
+            mask=result.mask,
+            threshold=result.threshold,
+            repeat_pvalues=result.repeat_pvalues,
+            repeat_thresholds=result.repeat_thresholds,
+            samples_per_sweep=result.samples_per_sweep,
+            sweeps=result.sweeps,
+        )
+
+    # large-n route: begin
+    @classmethod
+    def from_block_route(cls, raw: dict[str, Any]) -> _Sweep:
+        """The block route's dict: the fields of `_core.SweepResult` plus `effective_samples`."""
+        return cls(
+            pvalues=raw["pvalues"],
+            statistics=raw["statistics"],
+            edge_frequency=raw["edge_frequency"],
+            mask=raw["mask"],
+            threshold=float(raw["threshold"]),
+            repeat_pvalues=raw["repeat_pvalues"],
+            repeat_thresholds=raw["repeat_thresholds"],
+            samples_per_sweep=int(raw["samples_per_sweep"]),
+            sweeps=int(raw["sweeps"]),
+            effective_samples=np.asarray(raw["effective_samples"]),
+        )
+
+    # large-n route: end
 
 
 def structure_accuracy(mask: Any, true_mask: Any) -> float:

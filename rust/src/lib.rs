@@ -1,7 +1,7 @@
 //! focus-rs: kernel conditional independence testing for causal structure discovery
 //! in offline reinforcement learning (FOCUS).
 //!
-//! Pure Rust; the Python binding lives behind the `python` feature in `python.rs`.
+//! Pure Rust; the Python binding lives behind the `python` feature in `python/`.
 //!
 //! # Public API (stable; the binding binds exactly this)
 //! Single tests:

@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import pytest
 
-from focus_rs import CausalStructure
-from focus_rs.cli import main
-from focus_rs.commands.discover import DiscoverConfig, discover, parse_threshold
+from focus_rs import CausalStructure, DiscoverOptions
+from focus_rs.cli import main, parse_generated
+from focus_rs.commands.discover import COMMAND, DiscoverConfig, discover
 
 
 def write_npz(path, n=300, seed=0, with_actions=True):
@@ -41,7 +41,8 @@ def test_discover_prints_the_matrix_and_writes_json_and_plot(tmp_path, capsys):
             "--kernel-width",
             "empirical",
             "--threshold",
-            "fdr:0.1",
+            "fdr",
+            "0.1",
             "--no-progress",
         ]
     )
@@ -62,7 +63,8 @@ def test_discover_prints_the_matrix_and_writes_json_and_plot(tmp_path, capsys):
 
 def test_discover_without_actions_and_with_repeats(tmp_path, capsys):
     data = write_npz(tmp_path / "data.npz", n=400, with_actions=False)
-    config = DiscoverConfig(data=str(data), max_samples=150, repeats=3, kernel_width="empirical", progress=False)
+    options = DiscoverOptions(max_samples=150, repeats=3, kernel_width="empirical")
+    config = DiscoverConfig(data=str(data), options=options, progress=False)
     structure = discover(config)
     assert structure.shape == (2, 2) and structure.sweeps == 3
 
@@ -86,16 +88,57 @@ def test_bad_files_exit_with_a_message(tmp_path, capsys):
     assert "missing array(s) next_observations" in capsys.readouterr().err
     assert main(["discover", str(tmp_path / "absent.npz"), "--no-progress"]) == 2
     assert "does not exist" in capsys.readouterr().err
+    assert main(["discover", str(tmp_path / "data.npz"), "--max-samples", "2", "--no-progress"]) == 2
+    assert "max_samples must be >= " in capsys.readouterr().err
+
+
+def test_a_value_outside_the_choices_is_refused_by_the_parser(tmp_path, capsys):
+    # tyro checks the options' Literal choices while parsing: usage error, exit code 2.
     bad = write_npz(tmp_path / "data.npz")
-    assert main(["discover", str(bad), "--threshold", "bonferroni", "--no-progress"]) == 2
-    assert "threshold must be one of" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exited:
+        main(["discover", str(bad), "--threshold", "bonferroni", "--no-progress"])
+    assert exited.value.code == 2
+    assert "--threshold" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
-    "text, parsed", [("auto", "auto"), ("0.05", 0.05), ("fdr:0.2", ("fdr", 0.2)), ("alpha:0.001", ("alpha", 0.001))]
+    "words, parsed",
+    [
+        (["auto"], "auto"),
+        (["0.05"], 0.05),
+        (["fdr", "0.2"], ("fdr", 0.2)),
+        (["alpha", "0.001"], ("alpha", 0.001)),
+    ],
 )
-def test_parse_threshold(text, parsed):
-    assert parse_threshold(text) == parsed
+def test_threshold_flag_spellings(words, parsed):
+    config = parse_generated(COMMAND, ["data.npz", "--threshold", *words])
+    assert config.options.threshold == parsed
+
+
+def test_every_option_is_a_flag_with_its_default():
+    config = parse_generated(COMMAND, ["data.npz"])
+    assert config.options == DiscoverOptions() and config.progress and config.data == "data.npz"
+    given = parse_generated(
+        COMMAND,
+        ["data.npz", "--test", "fisherz", "--rule", "all", "--target", "delta", "--kernel-width", "2.5"]
+        + ["--max-samples", "300", "--repeats", "2", "--seed", "7", "--n-jobs", "1", "--subtract-own-state"]
+        + ["--large-n", "subsample", "--block-size", "200", "--backend", "ray", "--names", "x,v,throttle"],
+    )
+    assert given.options == DiscoverOptions(
+        test="fisherz",
+        rule="all",
+        target="delta",
+        kernel_width=2.5,
+        max_samples=300,
+        repeats=2,
+        seed=7,
+        n_jobs=1,
+        subtract_own_state=True,
+        large_n="subsample",
+        block_size=200,
+        backend="ray",
+    )
+    assert given.variable_names() == ["x", "v", "throttle"]
 
 
 @pytest.mark.parametrize("kind", ["hdf5", "minari-id"])

@@ -1,6 +1,7 @@
 """discover_structure: known synthetic graphs, agreement with single tests, rules, targets,
 subsample votes, determinism across thread counts, progress and Ctrl-C."""
 
+import dataclasses
 import os
 import signal
 import threading
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 import focus_rs
-from focus_rs import discover_structure, fisher_z_test, kci_test
+from focus_rs import DiscoverOptions, KCIOptions, discover_structure, fisher_z_test, kci_test
 from focus_rs._validation import threshold_label
 
 # Rows = inputs (s0, s1, s2, a0), columns = s0', s1', s2'.
@@ -164,13 +165,22 @@ def test_n_jobs_1_and_2_are_bit_identical(system, options):
         options = dict(options)
         null = options.pop("null")
         states, actions, next_states = system
+        sweep = DiscoverOptions(
+            threshold=("alpha", 0.01),
+            kernel_width=options["kernel_width"],
+            max_samples=options["max_samples"],
+            repeats=options["repeats"],
+            seed=4,
+        )
+        kci = KCIOptions(null=null)
         run = lambda jobs: focus_rs._core.discover(  # noqa: E731
-            states, actions, next_states, "kci", "temporal", "next", "alpha", 0.01, options["kernel_width"],
-            options["max_samples"], options["repeats"], 4, jobs, None, False, null,
+            states, actions, next_states, dataclasses.replace(sweep, n_jobs=jobs), kci=kci
         )
         one, two = run(1), run(2)
-        assert one["pvalues"].tobytes() == two["pvalues"].tobytes()
-        assert one["repeat_pvalues"].tobytes() == two["repeat_pvalues"].tobytes()
+        assert one.pvalues.tobytes() == two.pvalues.tobytes()
+        assert one.repeat_pvalues.tobytes() == two.repeat_pvalues.tobytes()
+        gamma = focus_rs._core.discover(states, actions, next_states, sweep)
+        assert gamma.pvalues.tobytes() != one.pvalues.tobytes()  # `kci` reached the sweep's tests
         return
     one = discover_structure(*system, n_jobs=1, seed=4, **options)
     two = discover_structure(*system, n_jobs=2, seed=4, **options)

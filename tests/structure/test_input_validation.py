@@ -276,3 +276,56 @@ def test_empty_z_is_the_unconditional_test_and_numpy_scalars_are_accepted():
     assert kci_test(x, y, kernel_width="empirical", seed=np.uint64(0), epsilon=np.float32(1e-3)) == plain
     with pytest.raises(InvalidInputError, match="row counts differ.*z has 59"):
         kci_test(x, y, np.zeros((59, 0)))
+
+
+def test_options_objects_check_every_field_when_made_and_are_frozen():
+    with pytest.raises(InvalidOptionError, match="rule must be one of 'temporal', 'all', 'none', got 'markov'"):
+        focus_rs.DiscoverOptions(rule="markov")  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="subtract_own_state must be a bool"):
+        focus_rs.DiscoverOptions(subtract_own_state=1)  # type: ignore[arg-type]
+    with pytest.raises(InvalidOptionError, match="null must be one of"):
+        focus_rs.KCIOptions(null="bootstrap")  # type: ignore[arg-type]
+    options = focus_rs.DiscoverOptions(threshold=["fdr", 0.1], n_jobs=-1, kernel_width=2)  # type: ignore[arg-type]
+    assert options.threshold == ("fdr", 0.1) and options.n_jobs is None and options.kernel_width == 2.0
+    assert options.threshold_rule == ("fdr", 0.1)
+    assert focus_rs.DiscoverOptions(threshold="fdr").threshold_rule == ("fdr", 0.05)
+    with pytest.raises(AttributeError):
+        options.test = "fisherz"  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("rule", "markov", "rule must be 'temporal', 'all' or 'none'"),
+        ("target", "previous", "target must be 'next' or 'delta'"),
+        ("test", "pearson", "test must be 'kci' or 'fisherz'"),
+        ("kernel_width", "silverman", "kernel_width must be 'auto', 'empirical', 'median', 'gp'"),
+        ("threshold", "bonferroni", "threshold must be 'auto', 'gap', 'fdr' or 'alpha'"),
+    ],
+)
+def test_the_binding_converts_the_options_once_and_refuses_what_slipped_past(data, field, value, message):
+    # Python checks first; a value forced past those checks still meets the core's conversion.
+    options = focus_rs.DiscoverOptions(**FAST)
+    if field == "threshold":
+        # The binding reads the normalised `threshold_rule`; a subclass can hand it anything.
+        class Forged(focus_rs.DiscoverOptions):
+            @property
+            def threshold_rule(self):  # type: ignore[override]
+                return (value, None)
+
+        options = Forged(**FAST)
+    else:
+        object.__setattr__(options, field, value)
+    with pytest.raises(InvalidOptionError, match=message):
+        focus_rs._core.discover(*data, options)
+
+
+def test_the_sweep_result_is_a_frozen_typed_object(data):
+    result = focus_rs._core.discover(*data, focus_rs.DiscoverOptions(**FAST))
+    assert isinstance(result, focus_rs._core.SweepResult)
+    n_inputs, n_states = data[0].shape[1] + data[1].shape[1], data[0].shape[1]
+    assert result.pvalues.shape == result.mask.shape == (n_inputs, n_states)
+    assert result.repeat_pvalues.shape == (result.sweeps, n_inputs, n_states)
+    assert result.mask.dtype == bool and len(result.repeat_thresholds) == result.sweeps
+    with pytest.raises(AttributeError):
+        result.threshold = 0.5  # type: ignore[misc]

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from focus_rs import _validation as check
-from focus_rs._core import InvalidInputError, InvalidOptionError
+from focus_rs.errors import InvalidInputError, InvalidOptionError
 from focus_rs.structure import structure_accuracy
 
 __all__ = ["LNCMConfig", "LNCMResult", "learn_structure_lncm"]

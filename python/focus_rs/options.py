@@ -125,7 +125,9 @@ class DiscoverOptions:
             (Benjamini-Hochberg, q = 0.05), "alpha" (0.01), a level alpha in (0, 1), or
             ("fdr", q) / ("alpha", a).
         target: "next" (s_{t+1}) or "delta" (s_{t+1} - s_t).
-        kernel_width: as in `KCIOptions` ("auto" is the calibrated default).
+        kernel_width: the KCI tests' width rule: "auto" (the calibrated default, the GP-learned
+            z-kernel), "empirical", "median", "gp", or the width sigma of every kernel (see
+            `KCIOptions`).
         max_samples: rows per sweep; with more rows, `repeats` seeded subsamples of this size
             are swept and each edge gets the share of subsamples that kept it.
         repeats: subsamples when there are more than `max_samples` rows (ignored otherwise: one

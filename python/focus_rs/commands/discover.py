@@ -27,12 +27,12 @@ from focus_rs.options import DiscoverOptions
 
 @dataclass
 class DiscoverConfig:
-    """Run the FOCUS structure sweep (one CI test per input at t and state at t+1) on DATA (a Minari id,
-    a D4RL-style .hdf5 or .npz, or an .npz with arrays observations, actions, next_observations) and
-    print the p-value matrix (* marks an edge).
+    """Run the FOCUS structure sweep (one CI test per input at t and state at t+1) on DATA and print the
+    p-value matrix (* marks an edge).
 
     Attributes:
-        data: a dataset id or file (see the module docstring).
+        data: a dataset id or file: a Minari id, a D4RL-style .hdf5 or .npz, or an .npz of arrays
+            observations, actions (optional) and next_observations.
         options: the sweep's options (`focus_rs.DiscoverOptions`; each field is a flag).
         names: n_s + n_a variable names, states then actions (space- or comma-separated); None: the
             env's names for a dataset of a shipped env, else s0.., a0...
@@ -42,7 +42,7 @@ class DiscoverConfig:
         address: the Ray cluster to connect to with --backend ray (None: a local Ray instance).
     """
 
-    data: tyro.conf.Positional[str]
+    data: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="DATA")]
     # name="": the options' flags are --test, --kernel-width, ... (no "--options." prefix).
     options: Annotated[DiscoverOptions, tyro.conf.arg(name="")] = field(default_factory=DiscoverOptions)
     names: list[str] | None = None

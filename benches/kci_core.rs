@@ -5,8 +5,8 @@
 //! n = 5000 sweep (one sample).
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use faer::Mat;
+use focus_rs::conditioner::gp_targets;
 use focus_rs::gp::{fit_gp_hyper, GpOptions};
-use focus_rs::kci::gp_targets;
 use focus_rs::kernel::{center_in_place, gaussian_kernel};
 use focus_rs::{
     discover, kci_test, CiTest, DiscoverOptions, KciOptions, NullDistribution, ThresholdRule,

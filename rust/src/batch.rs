@@ -22,10 +22,12 @@
 //! `statistics` the element-wise medians, `threshold` the median of the repeat thresholds
 //! (informational: with several repeats the mask is the vote, not `pvalues <= threshold`).
 //! When n <= max_samples there is one run on all rows whatever `repeats` says.
+use crate::conditioner::{CenteredKernel, Conditioner, Regressed, RegressedInput};
 use crate::error::{FocusError, Result};
 use crate::fisherz::fisher_z_zscored;
-use crate::kci::{self, CenteredKernel, KciOptions, TestResult, WidthRule};
+use crate::kci;
 use crate::kernel;
+use crate::options::{KciOptions, TestResult, WidthRule};
 use crate::rules::{conditioning_columns, ConditioningRule, Target};
 use crate::threshold::{choose_threshold, ThresholdRule};
 use faer::{Mat, MatRef};
@@ -474,6 +476,17 @@ fn single_cell(
     }
 }
 
+/// A target kernel computed once per target for every input's test: the kernel, and its
+/// precision when that depends on the conditioning set (see
+/// [`Conditioner::z_dependent_target_theta`]); a test whose own precision differs builds its own.
+struct SharedTarget {
+    theta: Option<f64>,
+    kernel: CenteredKernel,
+}
+
+/// The plain and (with subtract_own_state) delta kernel of one target.
+type SharedTargets = (SharedTarget, Option<SharedTarget>);
+
 /// The shared temporal KCI sweep: R_i, A_i once per i; target kernels once per j.
 fn temporal_kci(
     prep: &Prepared,
@@ -482,53 +495,10 @@ fn temporal_kci(
     k: &KciOptions,
     ctx: &SweepContext<'_>,
 ) -> Result<Vec<TestResult>> {
-    let n = prep.xs.nrows();
-    let width = k.width.resolved();
-    // Target kernels under the typical d_z (no constant input column), once per target
-    // (plain and, with subtract_own_state, delta); other thetas are computed on demand.
-    let d_z_typical = n_x - 1 - prep.x_const.len().min(n_x - 1);
-    let theta_y_shared = match &width {
-        WidthRule::Median | WidthRule::Manual(_) => None,
-        _ => Some(kernel::empirical_theta_kci(n, d_z_typical.max(1))),
-    };
-    let factor_ok = !k.exact_reference;
-    let shared_targets: Vec<Option<(CenteredKernel, Option<CenteredKernel>)>> = (0..n_s)
-        .into_par_iter()
-        .map(|j| {
-            let theta = match (&width, theta_y_shared) {
-                (_, Some(t)) => t,
-                (WidthRule::Manual(w), _) => 1.0 / (w * w),
-                _ => kernel::median_theta(prep.ys.col(j).as_mat(), ctx.run_seed),
-            };
-            if matches!(width, WidthRule::Gp(_)) {
-                return None; // the GP path builds its own regressed target kernels
-            }
-            let plain = kci::centered_target_kernel(prep.ys.col(j).as_mat(), theta, factor_ok);
-            let delta = prep.ds.as_ref().map(|(d, _)| {
-                let theta_d = match &width {
-                    WidthRule::Median => kernel::median_theta(d.col(j).as_mat(), ctx.run_seed),
-                    _ => theta,
-                };
-                kci::centered_target_kernel(d.col(j).as_mat(), theta_d, factor_ok)
-            });
-            Some((plain, delta))
-        })
-        .collect();
+    let shared = shared_target_kernels(prep, n_x, n_s, k, ctx);
     let per_i: Vec<Result<Vec<TestResult>>> = (0..n_x)
         .into_par_iter()
-        .map(|i| {
-            temporal_row(
-                prep,
-                i,
-                n_x,
-                n_s,
-                k,
-                &width,
-                &shared_targets,
-                theta_y_shared,
-                ctx,
-            )
-        })
+        .map(|i| temporal_row(prep, i, n_x, n_s, k, &shared, ctx))
         .collect();
     let mut out = Vec::with_capacity(n_x * n_s);
     for row in per_i {
@@ -537,30 +507,57 @@ fn temporal_kci(
     Ok(out)
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Target kernels once per target (plain and, with subtract_own_state, delta) under the
+/// conditioning set of the typical input (no constant input column); none under the GP rule,
+/// whose target regressions build their own kernels.
+fn shared_target_kernels(
+    prep: &Prepared,
+    n_x: usize,
+    n_s: usize,
+    k: &KciOptions,
+    ctx: &SweepContext<'_>,
+) -> Vec<Option<SharedTargets>> {
+    if matches!(k.width.resolved(), WidthRule::Gp(_)) {
+        return (0..n_s).map(|_| None).collect();
+    }
+    let n = prep.xs.nrows();
+    let d_z_typical = (n_x - 1 - prep.x_const.len().min(n_x - 1)).max(1);
+    let typical_z = Mat::<f64>::zeros(n, d_z_typical);
+    let conditioner = Conditioner::new(typical_z.as_ref(), k, ctx.run_seed);
+    let shared = |target: MatRef<'_, f64>| SharedTarget {
+        theta: conditioner.z_dependent_target_theta(),
+        kernel: conditioner.target_kernel(target),
+    };
+    (0..n_s)
+        .into_par_iter()
+        .map(|j| {
+            let plain = shared(prep.ys.col(j).as_mat());
+            let delta = prep.ds.as_ref().map(|(d, _)| shared(d.col(j).as_mat()));
+            Some((plain, delta))
+        })
+        .collect()
+}
+
+/// The n_s tests of input i under the temporal rule: one conditioner (R_i, A_i) for all.
 fn temporal_row(
     prep: &Prepared,
     i: usize,
     n_x: usize,
     n_s: usize,
     k: &KciOptions,
-    width: &WidthRule,
-    shared: &[Option<(CenteredKernel, Option<CenteredKernel>)>],
-    theta_y_shared: Option<f64>,
+    shared: &[Option<SharedTargets>],
     ctx: &SweepContext<'_>,
 ) -> Result<Vec<TestResult>> {
     ctx.check_cancel()?;
     let mut row = Vec::with_capacity(n_s);
-    let finish_trivial = |row: &mut Vec<TestResult>| {
+    if prep.x_const.contains(&i) {
         for _ in 0..n_s {
             row.push(TestResult::INDEPENDENT);
             ctx.tick();
         }
-    };
-    if prep.x_const.contains(&i) {
-        finish_trivial(&mut row);
         return Ok(row);
     }
+    let xi = prep.xs.col(i).as_mat();
     let zs = conditioning_matrix(prep, i, 0, n_x, n_s, ConditioningRule::Temporal);
     if zs.ncols() == 0 {
         for j in 0..n_s {
@@ -571,22 +568,20 @@ fn temporal_row(
             } else {
                 let mut o = k.clone();
                 o.seed = ctx.test_seed(i, j);
-                kci::unconditional_zscored(prep.xs.col(i).as_mat(), yj, &o, ctx.cancel)?
+                kci::unconditional_zscored(xi, yj, &o, ctx.cancel)?
             };
             row.push(r);
             ctx.tick();
         }
         return Ok(row);
     }
-    let xaug = kernel::hstack_scaled(prep.xs.col(i).as_mat(), zs.as_ref(), 0.5);
-    let n = zs.nrows();
-    if let WidthRule::Gp(g) = width {
-        let theta = kernel::empirical_theta_kci(n, zs.ncols());
+    let conditioner = Conditioner::new(zs.as_ref(), k, ctx.run_seed);
+    let (input, gp_targets) = if matches!(k.width.resolved(), WidthRule::Gp(_)) {
         // The x fit and the n_s y fits of this row are independent rayon tasks, so idle threads
         // take a share of a row (7 rows on 2 threads would otherwise leave one idle).
         // Each fit is sequential and deterministic: results do not depend on the schedule.
-        let (a, bs) = rayon::join(
-            || kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false, ctx.cancel),
+        let (input, bs) = rayon::join(
+            || conditioner.regress_input(xi, ctx.cancel),
             || {
                 (0..n_s)
                     .into_par_iter()
@@ -596,71 +591,59 @@ fn temporal_row(
                         if yc {
                             return Ok(None);
                         }
-                        kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference, ctx.cancel)
-                            .map(Some)
+                        conditioner.regress_target(None, yj, ctx.cancel).map(Some)
                     })
-                    .collect::<Vec<Result<Option<kci::Regressed>>>>()
+                    .collect::<Vec<Result<Option<Regressed>>>>()
             },
         );
-        let a = a?.into_full();
-        for (j, b) in bs.into_iter().enumerate() {
-            let r = match b? {
-                None => TestResult::INDEPENDENT,
-                Some(b) => kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j), ctx.cancel)?,
-            };
-            row.push(r);
-            ctx.tick();
-        }
-        return Ok(row);
-    }
-    let (tx, _, tz) = kci::conditional_thetas(
-        xaug.as_ref(),
-        prep.ys.col(0).as_mat(),
-        zs.as_ref(),
-        width,
-        ctx.run_seed,
-    );
-    let (r, a) = kci::regression_and_a(
-        zs.as_ref(),
-        xaug.as_ref(),
-        tz,
-        tx,
-        k.epsilon,
-        k.exact_reference,
-    )?;
-    let theta_here = kernel::empirical_theta_kci(n, zs.ncols());
+        (input?, Some(bs))
+    } else {
+        (conditioner.regress_input(xi, ctx.cancel)?, None)
+    };
+    let mut gp_targets = gp_targets.map(|bs| bs.into_iter());
     for j in 0..n_s {
         ctx.check_cancel()?;
-        let (yj, yc) = prep.target(i, j);
-        if yc {
-            row.push(TestResult::INDEPENDENT);
-            ctx.tick();
-            continue;
-        }
-        let cached = shared[j].as_ref().and_then(|(plain, delta)| {
-            if prep.uses_delta(i, j) {
-                delta.as_ref()
-            } else {
-                Some(plain)
-            }
-        });
-        let b = match (cached, theta_y_shared) {
-            // The shared kernel used the typical theta; recompute if this z has another d_z.
-            (Some(ky), Some(t)) if t == theta_here => kci::regressed(&r, ky, k.exact_reference),
-            (Some(ky), None) => kci::regressed(&r, ky, k.exact_reference),
-            _ => {
-                let ky = kci::centered_target_kernel(yj, theta_here, !k.exact_reference);
-                kci::regressed(&r, &ky, k.exact_reference)
-            }
+        let b = match gp_targets.as_mut().and_then(Iterator::next) {
+            Some(b) => b?,
+            None => fixed_width_target(prep, &conditioner, &input, shared, i, j, ctx)?,
         };
-        row.push(kci::conditional_from_ab(
-            &a,
-            &b,
-            k,
-            ctx.test_seed(i, j),
-            ctx.cancel,
-        )?);
+        let r = match b {
+            None => TestResult::INDEPENDENT,
+            Some(b) => kci::conditional_from_ab(&input.a, &b, k, ctx.test_seed(i, j), ctx.cancel)?,
+        };
+        row.push(r);
         ctx.tick();
     }
     Ok(row)
+}
+
+/// B_ij under fixed widths: from the target's shared kernel when its precision fits this
+/// conditioning set, else from a kernel of its own; None for a constant target.
+fn fixed_width_target(
+    prep: &Prepared,
+    conditioner: &Conditioner<'_>,
+    input: &RegressedInput,
+    shared: &[Option<SharedTargets>],
+    i: usize,
+    j: usize,
+    ctx: &SweepContext<'_>,
+) -> Result<Option<Regressed>> {
+    let (yj, yc) = prep.target(i, j);
+    if yc {
+        return Ok(None);
+    }
+    let cached = shared[j].as_ref().and_then(|(plain, delta)| {
+        if prep.uses_delta(i, j) {
+            delta.as_ref()
+        } else {
+            Some(plain)
+        }
+    });
+    let b = match (cached, input.shared_regression()) {
+        (Some(t), Some(r)) if t.theta == conditioner.z_dependent_target_theta() => {
+            conditioner.regress_kernel(r, &t.kernel)
+        }
+        _ => conditioner.regress_target(Some(input), yj, ctx.cancel)?,
+    };
+    Ok(Some(b))
 }

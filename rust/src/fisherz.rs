@@ -4,9 +4,9 @@
 //! erfc, so it does not underflow to 0 early).
 //! Constant x or y: statistic 0, p = 1. Constant z columns are dropped.
 use crate::error::{FocusError, Result};
-use crate::kci::TestResult;
 use crate::kernel;
 use crate::linalg;
+use crate::options::TestResult;
 use faer::{Mat, MatRef};
 
 /// Partial-correlation test of the single columns x and y given the columns of z (may be
@@ -24,16 +24,7 @@ pub fn fisher_z_test(
             y.ncols()
         )));
     }
-    if y.nrows() != n || z.is_some_and(|z| z.nrows() != n) {
-        return Err(FocusError::InvalidInput(
-            "x, y and z must have the same number of rows".into(),
-        ));
-    }
-    kernel::check_finite(x, "x")?;
-    kernel::check_finite(y, "y")?;
-    if let Some(z) = z {
-        kernel::check_finite(z, "z")?;
-    }
+    kernel::check_test_data(x, y, z)?;
     let (xs, xc) = kernel::zscore(x);
     let (ys, yc) = kernel::zscore(y);
     if !xc.is_empty() || !yc.is_empty() {

@@ -8,163 +8,17 @@
 //!   (it then contributes nothing to the kernel);
 //! - constant columns of z are dropped (d_z in the empirical width counts the rest); when every
 //!   column of z is constant the test is the unconditional one.
+use crate::conditioner::{Conditioner, Regressed};
 use crate::error::{FocusError, Result};
-use crate::gp::{self, GpOptions};
+use crate::gp;
 use crate::kernel::{self, center_in_place, gaussian_kernel};
-use crate::linalg::{self, fused_pair_sums, RegressionOperator};
+use crate::linalg::{self, fused_pair_sums};
 use crate::null::{gamma_pvalue, spectral_pvalue, truncate_spectrum};
+pub use crate::options::{
+    auto_width_rule, KciOptions, NullDistribution, TestResult, WidthRule, MIN_ROWS,
+};
 use faer::{Mat, MatRef};
 use std::sync::atomic::AtomicBool;
-
-/// Kernel-width rule for the Gaussian kernels.
-#[derive(Debug, Clone)]
-pub enum WidthRule {
-    /// The reference rule: fixed widths by sample size and dimension.
-    Empirical,
-    /// theta = 1 / (2 md^2), md = median non-zero pairwise distance of the z-scored data
-    /// (seeded 1000-row subsample when n > 1000). (causal-learn's unconditional test takes the
-    /// median before z-scoring; this core always uses z-scored data.)
-    Median,
-    /// theta = 1 / width^2 for every kernel; width > 0.
-    Manual(f64),
-    /// Calibrated conditional test: empirical widths for x and y, the z-kernel (ARD length
-    /// scales, signal variance) and epsilon learned by GP marginal likelihood (`gp.rs`),
-    /// separately for the x and the y regression, as causal-learn's `use_gp=True`.
-    /// Without z it is the empirical unconditional test.
-    Gp(GpOptions),
-    /// The project default, resolved by [`WidthRule::resolved`] to [`auto_width_rule`].
-    Auto,
-}
-
-/// What `WidthRule::Auto` means: the GP-learned z-kernel, the calibrated conditional test.
-/// Measured (benches/calibration.py, 200 null repeats per cell, rejection rate at 0.05, x and y
-/// nonlinear in a correlated z): the reference `Empirical` widths reject far too often as |z|
-/// grows (0.28 at n = 500, 0.53 at n = 2000 with |z| = 6), `Gp` stays near alpha (README,
-/// "Calibration"), and recovers more of the Toy Car graph (0.98 against 0.93 at n = 800).
-/// It costs 2 to 40x the reference's time per test (20-40x at n = 500, 2-4x at n = 2000; 49
-/// hyperparameter fits per 7 x 6 sweep).
-/// Without z (unconditional test) it is the reference HSIC.
-pub fn auto_width_rule() -> WidthRule {
-    WidthRule::Gp(GpOptions::default())
-}
-
-impl WidthRule {
-    /// `Auto` replaced by the rule it stands for.
-    pub fn resolved(&self) -> WidthRule {
-        match self {
-            WidthRule::Auto => auto_width_rule(),
-            other => other.clone(),
-        }
-    }
-}
-
-/// Null distribution of the statistic.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum NullDistribution {
-    /// Gamma approximation by moment matching; p from the survival function.
-    Gamma,
-    /// Weighted chi^2_1 sum over the spectrum, `samples` seeded draws.
-    Spectral { samples: usize },
-}
-
-/// Options of one test.
-#[derive(Debug, Clone)]
-pub struct KciOptions {
-    pub width: WidthRule,
-    pub null: NullDistribution,
-    /// Ridge of the kernel regression on z (reference 1e-3); ignored by `WidthRule::Gp`,
-    /// which learns it.
-    pub epsilon: f64,
-    /// Seed of the spectral draws and of the median-width subsample.
-    pub seed: u64,
-    /// Conditional Gamma/spectral null exactly as the reference (eigenpairs of A and B above
-    /// 1e-5 of the largest); `false` (default) uses the untruncated trace identities
-    /// (no eigendecomposition on the Gamma path; p moves by about 1e-5).
-    pub exact_reference: bool,
-}
-
-impl Default for KciOptions {
-    fn default() -> Self {
-        Self {
-            width: WidthRule::Auto,
-            null: NullDistribution::Gamma,
-            epsilon: 1e-3,
-            seed: 0,
-            exact_reference: false,
-        }
-    }
-}
-
-impl KciOptions {
-    /// Rejects out-of-domain option values, naming the option.
-    pub fn validate(&self) -> Result<()> {
-        if !(self.epsilon > 0.0 && self.epsilon.is_finite()) {
-            return Err(FocusError::InvalidOption(format!(
-                "epsilon must be a positive finite number, got {}",
-                self.epsilon
-            )));
-        }
-        if let WidthRule::Manual(w) = self.width {
-            if !(w > 0.0 && w.is_finite()) {
-                return Err(FocusError::InvalidOption(format!(
-                    "kernel_width must be a positive finite number, got {w}"
-                )));
-            }
-        }
-        if let WidthRule::Gp(g) = &self.width {
-            if g.max_fit_samples < 2 || g.max_iter == 0 {
-                return Err(FocusError::InvalidOption(format!(
-                    "gp options need max_fit_samples >= 2 and max_iter >= 1, got {} and {}",
-                    g.max_fit_samples, g.max_iter
-                )));
-            }
-        }
-        if let NullDistribution::Spectral { samples } = self.null {
-            if samples == 0 || samples > crate::null::MAX_NULL_SAMPLES {
-                return Err(FocusError::InvalidOption(format!(
-                    "null_samples must be >= 1 and <= {}, got {samples}",
-                    crate::null::MAX_NULL_SAMPLES
-                )));
-            }
-        }
-        Ok(())
-    }
-}
-
-/// Result of one test.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TestResult {
-    pub statistic: f64,
-    pub pvalue: f64,
-}
-
-impl TestResult {
-    /// The defined result of a trivially true independence (constant x or y).
-    pub const INDEPENDENT: TestResult = TestResult {
-        statistic: 0.0,
-        pvalue: 1.0,
-    };
-
-    /// The result, or [`FocusError::Numerical`] naming `what` when the statistic is NaN or
-    /// infinite (an infinite statistic is allowed only with p = 0: Fisher z at |r| = 1) or the
-    /// p-value is not a number in [0, 1]: a failed computation never passes for a p-value.
-    pub(crate) fn checked(self, what: &str) -> Result<TestResult> {
-        let p_ok = (0.0..=1.0).contains(&self.pvalue);
-        let stat_ok =
-            self.statistic.is_finite() || (self.statistic == f64::INFINITY && self.pvalue == 0.0);
-        if p_ok && stat_ok {
-            return Ok(self);
-        }
-        Err(FocusError::Numerical(format!(
-            "the {what} gave statistic {} and p-value {}; the data may be degenerate (duplicated \
-             or near-constant columns)",
-            self.statistic, self.pvalue
-        )))
-    }
-}
-
-/// Fewest rows a test accepts.
-pub const MIN_ROWS: usize = 5;
 
 /// KCI test of x independent of y (given z when `z` is Some with >= 1 column).
 /// x: n x d_x, y: n x d_y, z: n x d_z; rows are samples. Errors: mismatched rows, zero columns
@@ -190,12 +44,8 @@ pub fn kci_test_cancellable(
 ) -> Result<TestResult> {
     opts.validate()?;
     let n = x.nrows();
-    check_shapes(x, y, z)?;
-    kernel::check_finite(x, "x")?;
-    kernel::check_finite(y, "y")?;
-    if let Some(z) = z {
-        kernel::check_finite(z, "z")?;
-    }
+    kernel::check_test_data(x, y, z)?;
+    check_columns_and_rows(x, y)?;
     let d_z = z.map_or(0, |z| z.ncols());
     crate::resources::check_memory_bytes(
         n,
@@ -231,22 +81,9 @@ pub fn test_bytes(n: usize, d_z: usize, opts: &KciOptions) -> u64 {
     }
 }
 
-fn check_shapes(x: MatRef<'_, f64>, y: MatRef<'_, f64>, z: Option<MatRef<'_, f64>>) -> Result<()> {
+/// x and y need a column each and the test at least [`MIN_ROWS`] rows.
+fn check_columns_and_rows(x: MatRef<'_, f64>, y: MatRef<'_, f64>) -> Result<()> {
     let n = x.nrows();
-    if y.nrows() != n {
-        return Err(FocusError::InvalidInput(format!(
-            "x has {n} rows but y has {} rows",
-            y.nrows()
-        )));
-    }
-    if let Some(z) = z {
-        if z.nrows() != n {
-            return Err(FocusError::InvalidInput(format!(
-                "x has {n} rows but z has {} rows",
-                z.nrows()
-            )));
-        }
-    }
     if x.ncols() == 0 || y.ncols() == 0 {
         return Err(FocusError::InvalidInput(format!(
             "x and y need at least one column, got {} and {}",
@@ -329,76 +166,6 @@ pub(crate) fn unconditional_zscored(
     .checked("unconditional KCI test")
 }
 
-/// A centred kernel, either as the full matrix or as a factor Q with K~ ~= Q Q^T.
-pub(crate) enum CenteredKernel {
-    Full(Mat<f64>),
-    Factor(Mat<f64>),
-}
-
-/// Tolerance of the low-rank target factor: residual trace <= this * n (see the p-value check
-/// in the tests: p moves by far less than 1e-3).
-pub(crate) const TARGET_FACTOR_RTOL: f64 = 1e-10;
-/// Largest rank tried for a target factor before falling back to the full kernel.
-pub(crate) const TARGET_FACTOR_MAX_RANK: usize = 200;
-
-/// The centred Gaussian kernel of y (z-scored), low-rank when a tight factor exists.
-pub(crate) fn centered_target_kernel(
-    ys: MatRef<'_, f64>,
-    theta: f64,
-    allow_factor: bool,
-) -> CenteredKernel {
-    let n = ys.nrows();
-    if allow_factor {
-        let max_rank = TARGET_FACTOR_MAX_RANK.min(n / 4);
-        if let Some(mut g) =
-            kernel::pivoted_cholesky_gaussian(ys, theta, TARGET_FACTOR_RTOL * n as f64, max_rank)
-        {
-            kernel::center_columns_in_place(&mut g);
-            return CenteredKernel::Factor(g);
-        }
-    }
-    let mut k = gaussian_kernel(ys, theta);
-    center_in_place(&mut k);
-    CenteredKernel::Full(k)
-}
-
-/// The regression operator R = eps (Kz + eps I)^-1, Kz given (centred or not).
-pub(crate) fn regression_operator(kz: Mat<f64>, eps: f64) -> Result<RegressionOperator> {
-    RegressionOperator::new(kz, eps, "the regularised z kernel (Kz + epsilon I)")
-}
-
-/// R K~ R, as the full matrix, or as the factor R Q when K~ = Q Q^T (never formed then).
-pub(crate) enum Regressed {
-    Full(Mat<f64>),
-    Factor(Mat<f64>),
-}
-
-impl Regressed {
-    /// The full matrix, moved out (formed from the factor when needed).
-    pub(crate) fn into_full(self) -> Mat<f64> {
-        match self {
-            Regressed::Full(m) => m,
-            Regressed::Factor(p) => linalg::outer_gram(p.as_ref()),
-        }
-    }
-
-    pub(crate) fn full(&self) -> std::borrow::Cow<'_, Mat<f64>> {
-        match self {
-            Regressed::Full(m) => std::borrow::Cow::Borrowed(m),
-            Regressed::Factor(p) => std::borrow::Cow::Owned(linalg::outer_gram(p.as_ref())),
-        }
-    }
-}
-
-/// R K~ R for a centred kernel in either representation (`exact`: see
-/// [`RegressionOperator::sandwich`]).
-pub(crate) fn regressed(r: &RegressionOperator, k: &CenteredKernel, exact: bool) -> Regressed {
-    match k {
-        CenteredKernel::Full(k) => Regressed::Full(r.sandwich(k.clone(), exact)),
-        CenteredKernel::Factor(q) => Regressed::Factor(r.apply(q.as_ref())),
-    }
-}
-
 /// Statistic and p-value from A = R K~x R and B = R K~y R.
 pub(crate) fn conditional_from_ab(
     a: &Mat<f64>,
@@ -464,29 +231,6 @@ fn truncated_reconstruction(m: &Mat<f64>, what: &str) -> Result<Mat<f64>> {
     Ok(linalg::outer_gram(scaled.as_ref()))
 }
 
-/// Kernel precisions (theta_x on x_aug, theta_y, theta_z) for the non-GP conditional rules.
-pub(crate) fn conditional_thetas(
-    xaug: MatRef<'_, f64>,
-    ys: MatRef<'_, f64>,
-    zs: MatRef<'_, f64>,
-    width: &WidthRule,
-    seed: u64,
-) -> (f64, f64, f64) {
-    let n = zs.nrows();
-    match width.resolved() {
-        WidthRule::Median => (
-            kernel::median_theta(xaug, seed),
-            kernel::median_theta(ys, seed),
-            kernel::median_theta(zs, seed),
-        ),
-        WidthRule::Manual(w) => (1.0 / (w * w), 1.0 / (w * w), 1.0 / (w * w)),
-        _ => {
-            let t = kernel::empirical_theta_kci(n, zs.ncols());
-            (t, t, t)
-        }
-    }
-}
-
 /// Conditional test on z-scored x, y and z (z without constant columns, >= 1 column).
 pub(crate) fn conditional_zscored(
     xs: MatRef<'_, f64>,
@@ -495,215 +239,32 @@ pub(crate) fn conditional_zscored(
     opts: &KciOptions,
     cancel: &AtomicBool,
 ) -> Result<TestResult> {
-    let xaug = kernel::hstack_scaled(xs, zs, 0.5);
-    let (tx, ty, tz) = conditional_thetas(xaug.as_ref(), ys, zs, &opts.width, opts.seed);
-    if let WidthRule::Gp(g) = opts.width.resolved() {
-        return gp_conditional(xaug.as_ref(), ys, zs, tx, ty, &g, opts, cancel);
-    }
-    let (ra, ky) = rayon::join(
-        || {
-            regression_and_a(
-                zs,
-                xaug.as_ref(),
-                tz,
-                tx,
-                opts.epsilon,
-                opts.exact_reference,
-            )
-        },
-        // The exact path keeps the full target kernel: parity with the reference to round-off.
-        || centered_target_kernel(ys, ty, !opts.exact_reference),
-    );
-    let (r, a) = ra?;
-    let b = regressed(&r, &ky, opts.exact_reference);
-    drop(r);
-    conditional_from_ab(&a, &b, opts, opts.seed, cancel)
-}
-
-/// R = eps (K~z + eps I)^-1 and A = R K~x R under fixed kernel precisions. The z side (kernel,
-/// centring, factor) and the x side (kernel, centring, jittered factor) are independent rayon
-/// tasks; sequential inside, so the values do not depend on the thread count.
-pub(crate) fn regression_and_a(
-    zs: MatRef<'_, f64>,
-    xaug: MatRef<'_, f64>,
-    tz: f64,
-    tx: f64,
-    eps: f64,
-    exact: bool,
-) -> Result<(RegressionOperator, Mat<f64>)> {
-    let (r, kx) = rayon::join(
-        || {
-            let mut kz = gaussian_kernel(zs, tz);
-            center_in_place(&mut kz);
-            regression_operator(kz, eps)
-        },
-        || {
-            let mut kx = gaussian_kernel(xaug, tx);
-            center_in_place(&mut kx);
-            if exact {
-                linalg::JitteredFactor::Unfactored(kx)
-            } else {
-                linalg::jittered_factor(kx)
-            }
-        },
-    );
-    let r = r?;
-    let a = r.sandwich_from_factor(kx);
-    Ok((r, a))
-}
-
-/// Largest number of GP targets. The reference uses min(400, n/4); the fit's cost grows
-/// linearly with the number of target columns (measured with gp.rs at 400 fit rows, d_z = 6:
-/// 0.43 s for 1 column, 3.1 s for 50, 11 s for 300), and the leading eigenvectors carry the
-/// kernel: with 20 instead of up to 125 targets the p-value moved by about 0.01 on the
-/// measured cases (n = 500, |z| = 3).
-const GP_MAX_TARGETS: usize = 20;
-/// Rank cap of the pivoted-Cholesky factor whose eigenvectors give the GP targets.
-const GP_FACTOR_MAX_RANK: usize = 600;
-
-/// GP regression targets for a centred kernel as the reference: eigenvectors of K~ with
-/// eigenvalue > 1e-5 of the largest (top min(400, n/4)), scaled by sqrt(w) * 2 sqrt(n) / sqrt(w_0).
-/// Computed from a pivoted-Cholesky factor of the uncentred kernel instead of an n x n
-/// eigendecomposition (same leading eigenpairs up to the factor's residual).
-pub fn gp_targets(data: MatRef<'_, f64>, theta: f64) -> Result<Mat<f64>> {
-    let n = data.nrows();
-    let (mut g, _) =
-        kernel::pivoted_cholesky_partial(data, theta, 1e-8 * n as f64, GP_FACTOR_MAX_RANK.min(n));
-    kernel::center_columns_in_place(&mut g);
-    let gram = linalg::matmul(g.transpose(), g.as_ref());
-    let (vals, vecs) =
-        linalg::symmetric_eigen(gram.as_ref(), true, "the GP target factor Gram matrix")?;
-    let u = vecs.expect("vectors requested");
-    let r = vals.len();
-    let w0 = vals.last().copied().unwrap_or(0.0);
-    if !(w0 > 0.0) {
-        return Err(FocusError::Numerical(
-            "GP targets: the centred kernel is zero".into(),
-        ));
-    }
-    let limit = GP_MAX_TARGETS.min(n / 4).max(1);
-    let order: Vec<usize> = (0..r)
-        .rev()
-        .take(limit)
-        .filter(|&k| vals[k] > w0 * 1e-5)
-        .collect();
-    // G u_k = v_k sqrt(w_k) (u_k unit eigenvector of G^T G).
-    let mut sel = Mat::<f64>::zeros(r, order.len());
-    for (c, &k) in order.iter().enumerate() {
-        for i in 0..r {
-            sel[(i, c)] = u[(i, k)];
-        }
-    }
-    let mut t = linalg::matmul(g.as_ref(), sel.as_ref());
-    linalg::scale_in_place(&mut t, 2.0 * (n as f64).sqrt() / w0.sqrt());
-    Ok(t)
-}
-
-/// Relative ridge of the least-squares index fit (keeps collinear z columns solvable).
-const GP_INDEX_RIDGE: f64 = 1e-8;
-
-/// [z, u] with u the z-scored least-squares index z b, b = argmin |target - c - z b|^2 (see
-/// `GpOptions::index_feature`); None when z has one column or the index is constant.
-/// `zs` is z-scored (column means 0), so the intercept only shifts the target's mean.
-fn with_index_column(
-    zs: MatRef<'_, f64>,
-    target: faer::ColRef<'_, f64>,
-) -> Result<Option<Mat<f64>>> {
-    let (n, d) = (zs.nrows(), zs.ncols());
-    if d < 2 {
-        return Ok(None);
-    }
-    let mean_t = (0..n).map(|i| target[i]).sum::<f64>() / n as f64;
-    let mut gram = linalg::matmul(zs.transpose(), zs);
-    let ridge = GP_INDEX_RIDGE * (0..d).map(|k| gram[(k, k)]).sum::<f64>() / d as f64;
-    for k in 0..d {
-        gram[(k, k)] += ridge.max(1e-300);
-    }
-    let mut b = Mat::from_fn(d, 1, |k, _| {
-        (0..n)
-            .map(|i| zs[(i, k)] * (target[i] - mean_t))
-            .sum::<f64>()
-    });
-    linalg::cholesky_in_place(&mut gram, "the z Gram matrix of the GP index fit")?;
-    linalg::cholesky_solve_in_place(&gram, &mut b);
-    let u = linalg::matmul(zs, b.as_ref());
-    let mean_u = (0..n).map(|i| u[(i, 0)]).sum::<f64>() / n as f64;
-    let var_u = (0..n).map(|i| (u[(i, 0)] - mean_u).powi(2)).sum::<f64>() / (n as f64 - 1.0);
-    if !(var_u > 1e-24) || !var_u.is_finite() {
-        return Ok(None);
-    }
-    let sd_u = var_u.sqrt();
-    Ok(Some(Mat::from_fn(n, d + 1, |i, k| {
-        if k < d {
-            zs[(i, k)]
-        } else {
-            (u[(i, 0)] - mean_u) / sd_u
-        }
-    })))
-}
-
-/// The GP-calibrated conditional test (causal-learn's `use_gp=True` semantics: the learned
-/// z-kernels are NOT centred; epsilon_x, epsilon_y are the learned noise variances).
-#[allow(clippy::too_many_arguments)]
-fn gp_conditional(
-    xaug: MatRef<'_, f64>,
-    ys: MatRef<'_, f64>,
-    zs: MatRef<'_, f64>,
-    tx: f64,
-    ty: f64,
-    gp_opts: &GpOptions,
-    opts: &KciOptions,
-    cancel: &AtomicBool,
-) -> Result<TestResult> {
-    let a = gp_regressed(xaug, zs, tx, gp_opts, false, cancel)?.into_full();
-    let b = gp_regressed(ys, zs, ty, gp_opts, !opts.exact_reference, cancel)?;
-    conditional_from_ab(&a, &b, opts, opts.seed, cancel)
-}
-
-/// R K~ R with R = eps (Kz + eps I)^-1 from GP hyperparameters fitted to the targets of `data`.
-pub(crate) fn gp_regressed(
-    data: MatRef<'_, f64>,
-    zs: MatRef<'_, f64>,
-    theta: f64,
-    gp_opts: &GpOptions,
-    allow_factor: bool,
-    cancel: &AtomicBool,
-) -> Result<Regressed> {
-    let targets = gp_targets(data, theta)?;
-    let z_index = if gp_opts.index_feature {
-        with_index_column(zs, targets.col(0))?
+    let conditioner = Conditioner::new(zs, opts, opts.seed);
+    let (input, b) = if matches!(opts.width.resolved(), WidthRule::Gp(_)) {
+        let input = conditioner.regress_input(xs, cancel)?;
+        let b = conditioner.regress_target(Some(&input), ys, cancel)?;
+        (input, b)
     } else {
-        None
+        // The target kernel is built beside R and A (independent rayon tasks).
+        let (input, ky) = rayon::join(
+            || conditioner.regress_input(xs, cancel),
+            || conditioner.target_kernel(ys),
+        );
+        let input = input?;
+        let b = match input.shared_regression() {
+            Some(r) => conditioner.regress_kernel(r, &ky),
+            None => conditioner.regress_target(Some(&input), ys, cancel)?,
+        };
+        (input, b)
     };
-    let zs = z_index.as_ref().map_or(zs, |m| m.as_ref());
-    let hyper = gp::fit_gp_hyper_cancellable(zs, targets.as_ref(), gp_opts, cancel)?;
-    let eps = hyper.noise_variance;
-    if !(eps > 0.0 && eps.is_finite()) {
-        return Err(FocusError::Numerical(format!(
-            "GP fit returned a noise variance of {eps}"
-        )));
-    }
-    let kz = gp::ard_kernel(zs, &hyper);
-    const WHAT: &str = "the regularised GP z kernel (Kz + epsilon I)";
-    match centered_target_kernel(data, theta, allow_factor) {
-        // R Q by two triangular solves: no n x n inverse.
-        CenteredKernel::Factor(q) => Ok(Regressed::Factor(
-            RegressionOperator::new(kz, eps, WHAT)?.apply(q.as_ref()),
-        )),
-        CenteredKernel::Full(k) => {
-            // The z factor and K's jittered factor are independent rayon tasks.
-            let (r, c) = rayon::join(
-                || RegressionOperator::new(kz, eps, WHAT),
-                || linalg::jittered_factor(k),
-            );
-            Ok(Regressed::Full(r?.sandwich_from_factor(c)))
-        }
-    }
+    conditional_from_ab(&input.a, &b, opts, opts.seed, cancel)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::conditioner::{centered_target_kernel, regressed, regression_operator};
+    use crate::gp::GpOptions;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -769,28 +330,6 @@ mod tests {
             ind,
             "deterministic"
         );
-    }
-
-    #[test]
-    fn index_column_is_the_standardised_least_squares_index() {
-        let n = 120;
-        let mut rng = ChaCha8Rng::seed_from_u64(21);
-        let z = Mat::from_fn(n, 3, |_, _| rng.random::<f64>() * 2.0 - 1.0);
-        let (zs, _) = kernel::zscore(z.as_ref());
-        let index: Vec<f64> = (0..n).map(|i| zs[(i, 0)] - 2.0 * zs[(i, 2)]).collect();
-        let t = Mat::from_fn(n, 1, |i, _| 3.0 * index[i] + 5.0);
-        let za = with_index_column(zs.as_ref(), t.col(0)).unwrap().unwrap();
-        assert_eq!(za.ncols(), 4);
-        let m = index.iter().sum::<f64>() / n as f64;
-        let sd = (index.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n as f64 - 1.0)).sqrt();
-        for i in 0..n {
-            assert!((za[(i, 3)] - (index[i] - m) / sd).abs() < 1e-6);
-            assert_eq!(za[(i, 1)], zs[(i, 1)]);
-        }
-        // One z column: nothing to add.
-        assert!(with_index_column(zs.subcols(0, 1), t.col(0))
-            .unwrap()
-            .is_none());
     }
 
     /// x and y depend on a 4-dim z only through s = sum z_k / 2: the ARD GP alone leaves the

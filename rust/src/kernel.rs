@@ -285,6 +285,30 @@ pub fn pivoted_cholesky_partial(
     (Mat::from_fn(n, cols.len(), |r, c| cols[c][r]), true)
 }
 
+/// The data checks every test makes before any work: x, y (and z) have the same number of
+/// rows and only finite values; the error names the array (and the row and column).
+pub fn check_test_data(
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    z: Option<MatRef<'_, f64>>,
+) -> Result<()> {
+    let n = x.nrows();
+    for (other, name) in [(Some(y), "y"), (z, "z")] {
+        if let Some(other) = other.filter(|o| o.nrows() != n) {
+            return Err(FocusError::InvalidInput(format!(
+                "x has {n} rows but {name} has {} rows",
+                other.nrows()
+            )));
+        }
+    }
+    check_finite(x, "x")?;
+    check_finite(y, "y")?;
+    if let Some(z) = z {
+        check_finite(z, "z")?;
+    }
+    Ok(())
+}
+
 /// Checks that every entry of `x` is finite; the error names the array, row and column.
 pub fn check_finite(x: MatRef<'_, f64>, name: &str) -> Result<()> {
     for c in 0..x.ncols() {

@@ -27,12 +27,13 @@
 //! Memory: never an n x n matrix; per worker about 6 block_size^2 float64 (the z factor, K~x
 //! and its solve, A, the target's regression factor, B when the target has no low-rank factor),
 //! checked against the available memory before any work; plus O(n d) for the z-scored data.
+use crate::conditioner::gp_targets;
 use crate::error::{FocusError, Result};
 use crate::gp::{self, GpHyper, GpOptions};
-use crate::kci::{gp_targets, TestResult, MIN_ROWS};
 use crate::kernel;
 use crate::linalg::{self, RegressionOperator};
 use crate::null::gamma_pvalue;
+use crate::options::{TestResult, MIN_ROWS};
 use crate::rules::Target;
 use faer::{Mat, MatRef};
 use rand::seq::index::sample;
@@ -542,16 +543,7 @@ pub fn block_kci_test(
     opts: &BlockOptions,
 ) -> Result<(BlockResult, usize)> {
     let n = x.nrows();
-    if y.nrows() != n || z.is_some_and(|z| z.nrows() != n) {
-        return Err(FocusError::InvalidInput(
-            "x, y and z must have the same number of rows".into(),
-        ));
-    }
-    kernel::check_finite(x, "x")?;
-    kernel::check_finite(y, "y")?;
-    if let Some(z) = z {
-        kernel::check_finite(z, "z")?;
-    }
+    kernel::check_test_data(x, y, z)?;
     let n_blocks = opts.n_blocks(n)?;
     check_block_memory(opts.block_size, rayon::current_num_threads())?;
     let (xs, x_const) = kernel::zscore(x);
@@ -566,11 +558,7 @@ pub fn block_kci_test(
         ));
     }
     let zs = match z {
-        Some(z) => {
-            let (zs, z_const) = kernel::zscore(z);
-            let keep: Vec<usize> = (0..z.ncols()).filter(|c| !z_const.contains(c)).collect();
-            kernel::select_columns(zs.as_ref(), &keep)
-        }
+        Some(z) => kernel::zscore_without_constant(z),
         None => Mat::zeros(n, 0),
     };
     let p = Problem {

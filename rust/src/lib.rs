@@ -19,7 +19,7 @@
 //! - [`choose_threshold`]`(pvalues, &ThresholdRule) -> Result<f64>`: p* (edge iff p <= p*).
 //! - [`estimate_sweep_bytes`] / [`check_memory`]: the memory guard (also applied inside `discover`).
 //!
-//! Defaults and constants the lead may revise: `WidthRule::Auto` -> [`kci::auto_width_rule`]
+//! Defaults and constants the lead may revise: `WidthRule::Auto` -> [`options::auto_width_rule`]
 //! (the GP-learned z-kernel), `ThresholdRule::Auto` -> [`threshold::AUTO_THRESHOLD`] (Alpha(0.01)).
 //! Constant columns: constant x or y gives statistic 0, p = 1; constant z columns are dropped
 //! (see [`kci`]). Seeds: every test of a sweep gets a seed derived from (seed, repeat, i, j),
@@ -31,6 +31,7 @@
 //! Matrices are `faer::MatRef<f64>` with rows = samples, columns = variables.
 
 pub mod batch;
+pub mod conditioner;
 pub mod error;
 pub mod fisherz;
 pub mod gp;
@@ -41,6 +42,7 @@ pub mod large_n;
 // large-n route: end
 pub mod linalg;
 pub mod null;
+pub mod options;
 pub mod resources;
 pub mod rules;
 pub mod threshold;
@@ -49,9 +51,8 @@ pub use batch::{discover, estimate_sweep_bytes, CiTest, DiscoverOptions, Structu
 pub use error::{FocusError, Result};
 pub use fisherz::fisher_z_test;
 pub use gp::{GpHyper, GpOptions};
-pub use kci::{
-    kci_test, kci_test_cancellable, KciOptions, NullDistribution, TestResult, WidthRule,
-};
+pub use kci::{kci_test, kci_test_cancellable};
+pub use options::{KciOptions, NullDistribution, TestResult, WidthRule};
 pub use resources::{check_memory, check_memory_bytes};
 pub use rules::{ConditioningRule, Target};
 pub use threshold::{choose_threshold, ThresholdRule};

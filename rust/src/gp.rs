@@ -256,9 +256,10 @@ pub fn ard_kernel(z: MatRef<'_, f64>, hyper: &GpHyper) -> Mat<f64> {
 }
 
 /// Negative log marginal likelihood of `targets` (n x d, used as given: no centring or scaling)
-/// under `hyper` on inputs `z`, and its gradient with respect to
+/// under `hyper` on inputs `z`, with the fit's diagonal jitter (`JITTER`, 1e-10) added to the
+/// noise variance, and its gradient with respect to
 /// (log l_1 .. log l_dz, log signal_variance, log noise_variance). Exposed for tests and
-/// diagnostics; `fit_gp_hyper` minimises the same function.
+/// diagnostics; `fit_gp_hyper` minimises the same function divided by n d.
 pub fn gp_nll_and_grad(
     z: MatRef<'_, f64>,
     targets: MatRef<'_, f64>,
@@ -276,8 +277,11 @@ pub fn gp_nll_and_grad(
     let mut theta: Vec<f64> = hyper.lengthscales.iter().map(|l| l.ln()).collect();
     theta.push(hyper.signal_variance.ln());
     theta.push(hyper.noise_variance.ln());
-    nll_and_grad(&sq, targets, &theta)
-        .ok_or_else(|| FocusError::Numerical("GP kernel matrix is not positive definite".into()))
+    // The optimiser works on NLL / (n d) (a scale-free step size); this reports the NLL itself.
+    let scale = (targets.nrows() * targets.ncols()) as f64;
+    let (f, grad) = nll_and_grad(&sq, targets, &theta)
+        .ok_or_else(|| FocusError::Numerical("GP kernel matrix is not positive definite".into()))?;
+    Ok((f * scale, grad.into_iter().map(|g| g * scale).collect()))
 }
 
 fn clamp(v: f64, (lo, hi): (f64, f64)) -> f64 {
@@ -622,7 +626,8 @@ mod tests {
             tm[k] -= h;
             let fp = nll_and_grad(&sq, y.as_ref(), &tp).unwrap().0;
             let fm = nll_and_grad(&sq, y.as_ref(), &tm).unwrap().0;
-            let fd = (fp - fm) / (2.0 * h);
+            // nll_and_grad is the NLL / (n d); gp_nll_and_grad reports the NLL.
+            let fd = (fp - fm) / (2.0 * h) * (40 * 2) as f64;
             assert!(
                 (fd - g[k]).abs() < 1e-6 * (1.0 + fd.abs()),
                 "param {k}: fd {fd} vs analytic {}",

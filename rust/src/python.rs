@@ -602,6 +602,30 @@ fn _matrix_checksum(array: PyReadonlyArray2<'_, f64>) -> (usize, usize, f64) {
     (mat.nrows(), mat.ncols(), weighted)
 }
 
+#[cfg(feature = "test-hooks")]
+/// Test hook: the GP negative log marginal likelihood of `targets` on `z` under the given
+/// hyperparameters, and its gradient (log length scales, log signal, log noise), so the tests can
+/// check it against an independent multivariate-normal density.
+#[pyfunction]
+fn _gp_nll_for_tests(
+    py: Python<'_>,
+    z: PyReadonlyArray2<'_, f64>,
+    targets: PyReadonlyArray2<'_, f64>,
+    lengthscales: Vec<f64>,
+    signal_variance: f64,
+    noise_variance: f64,
+) -> PyResult<(f64, Vec<f64>)> {
+    let (z, targets) = (to_mat(&z), to_mat(&targets));
+    let hyper = crate::gp::GpHyper {
+        lengthscales,
+        signal_variance,
+        noise_variance,
+    };
+    guarded_inline(py, || {
+        crate::gp::gp_nll_and_grad(z.as_ref(), targets.as_ref(), &hyper)
+    })
+}
+
 // large-n route: begin
 #[path = "large_n/binding.rs"]
 mod large_n_binding;
@@ -633,6 +657,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
         m.add_function(wrap_pyfunction!(_spin_for_tests, m)?)?;
         m.add_function(wrap_pyfunction!(_raise_for_tests, m)?)?;
         m.add_function(wrap_pyfunction!(_matrix_checksum, m)?)?;
+        m.add_function(wrap_pyfunction!(_gp_nll_for_tests, m)?)?;
     }
     large_n_binding::register(m)?;
     Ok(())

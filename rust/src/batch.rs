@@ -343,31 +343,51 @@ impl SweepContext<'_> {
         let d = self.done.fetch_add(1, Ordering::Relaxed) + 1;
         (self.progress)(d, self.total);
     }
+    /// Whether the KCI test keeps constant z columns (never for Fisher z, which drops them).
+    fn keeps_constant_z_columns(&self) -> bool {
+        matches!(&self.opts.test, CiTest::Kci(k) if k.width.keeps_constant_z_columns())
+    }
     fn test_seed(&self, i: usize, j: usize) -> u64 {
         derive_seed(self.run_seed, 0x7E57, i as u64, j as u64)
     }
 }
 
-/// Z-scored data of one run: inputs, targets, optional own-state-subtracted targets.
-struct Prepared {
+/// The data of one run, z-scored and as given: inputs, targets, optional own-state-subtracted
+/// targets.
+struct Prepared<'a> {
+    x: MatRef<'a, f64>,
+    y: MatRef<'a, f64>,
     xs: Mat<f64>,
     x_const: Vec<usize>,
     ys: Mat<f64>,
     y_const: Vec<usize>,
-    /// z-scored s'_j - s_j (only with subtract_own_state).
-    ds: Option<(Mat<f64>, Vec<usize>)>,
+    /// s'_j - s_j as given and z-scored (only with subtract_own_state).
+    ds: Option<(Mat<f64>, Mat<f64>, Vec<usize>)>,
 }
 
-impl Prepared {
+impl Prepared<'_> {
     /// The z-scored target column for test (i, j) and whether it is constant.
     fn target(&self, i: usize, j: usize) -> (MatRef<'_, f64>, bool) {
         match &self.ds {
-            Some((d, dc)) if i != j => (d.col(j).as_mat(), dc.contains(&j)),
+            Some((_, d, dc)) if i != j => (d.col(j).as_mat(), dc.contains(&j)),
             _ => (self.ys.col(j).as_mat(), self.y_const.contains(&j)),
         }
     }
     fn uses_delta(&self, i: usize, j: usize) -> bool {
         self.ds.is_some() && i != j
+    }
+    /// Input i and the target of test (i, j) for an unconditional test.
+    fn unconditional(&self, i: usize, j: usize) -> kci::Standardised<'_> {
+        let y = match &self.ds {
+            Some((d, _, _)) if i != j => d.col(j).as_mat(),
+            _ => self.y.col(j).as_mat(),
+        };
+        kci::Standardised {
+            xs: self.xs.col(i).as_mat(),
+            ys: self.target(i, j).0,
+            x: self.x.col(i).as_mat(),
+            y,
+        }
     }
 }
 
@@ -385,11 +405,14 @@ fn sweep(
             let d = Mat::from_fn(x.nrows(), n_s, |r, c| y[(r, c)] - x[(r, c)]);
             // A difference of finite values can still overflow (values beyond about 1e308).
             kernel::check_finite(d.as_ref(), "next_states - states (subtract_own_state)")?;
-            Some(kernel::zscore(d.as_ref()))
+            let (dz, d_const) = kernel::zscore(d.as_ref());
+            Some((d, dz, d_const))
         }
         false => None,
     };
     let prep = Prepared {
+        x,
+        y,
         xs,
         x_const,
         ys,
@@ -415,24 +438,26 @@ fn sweep(
     }
 }
 
-/// z-scored conditioning matrix for (i, j) without constant columns.
+/// z-scored conditioning matrix for (i, j); constant columns dropped unless the test keeps
+/// them (see [`WidthRule::keeps_constant_z_columns`]).
 fn conditioning_matrix(
     prep: &Prepared,
     i: usize,
     j: usize,
     n_x: usize,
     n_s: usize,
-    rule: ConditioningRule,
+    ctx: &SweepContext<'_>,
 ) -> Mat<f64> {
-    let (xc, yc) = conditioning_columns(rule, i, j, n_x, n_s);
+    let (xc, yc) = conditioning_columns(ctx.opts.rule, i, j, n_x, n_s);
+    let keep = ctx.keeps_constant_z_columns();
     let xc: Vec<usize> = xc
         .into_iter()
-        .filter(|c| !prep.x_const.contains(c))
+        .filter(|c| keep || !prep.x_const.contains(c))
         .collect();
     // t+1 variables in Z are the plain (or delta) targets of the run.
     let yc: Vec<usize> = yc
         .into_iter()
-        .filter(|c| !prep.y_const.contains(c))
+        .filter(|c| keep || !prep.y_const.contains(c))
         .collect();
     let n = prep.xs.nrows();
     Mat::from_fn(n, xc.len() + yc.len(), |r, c| {
@@ -461,14 +486,14 @@ fn single_cell(
         return Ok(TestResult::INDEPENDENT);
     }
     let xi = prep.xs.col(i).as_mat();
-    let z = conditioning_matrix(prep, i, j, n_x, n_s, ctx.opts.rule);
+    let z = conditioning_matrix(prep, i, j, n_x, n_s, ctx);
     match &ctx.opts.test {
         CiTest::FisherZ => fisher_z_zscored(xi, yj, z.as_ref()),
         CiTest::Kci(k) => {
             let mut o = k.clone();
             o.seed = ctx.test_seed(i, j);
             if z.ncols() == 0 {
-                kci::unconditional_zscored(xi, yj, &o, ctx.cancel)
+                kci::unconditional_zscored(&prep.unconditional(i, j), &o, ctx.cancel)
             } else {
                 kci::conditional_zscored(xi, yj, z.as_ref(), &o, ctx.cancel)
             }
@@ -521,7 +546,11 @@ fn shared_target_kernels(
         return (0..n_s).map(|_| None).collect();
     }
     let n = prep.xs.nrows();
-    let d_z_typical = (n_x - 1 - prep.x_const.len().min(n_x - 1)).max(1);
+    let dropped = match ctx.keeps_constant_z_columns() {
+        true => 0,
+        false => prep.x_const.len().min(n_x - 1),
+    };
+    let d_z_typical = (n_x - 1 - dropped).max(1);
     let typical_z = Mat::<f64>::zeros(n, d_z_typical);
     let conditioner = Conditioner::new(typical_z.as_ref(), k, ctx.run_seed);
     let shared = |target: MatRef<'_, f64>| SharedTarget {
@@ -532,7 +561,7 @@ fn shared_target_kernels(
         .into_par_iter()
         .map(|j| {
             let plain = shared(prep.ys.col(j).as_mat());
-            let delta = prep.ds.as_ref().map(|(d, _)| shared(d.col(j).as_mat()));
+            let delta = prep.ds.as_ref().map(|(_, d, _)| shared(d.col(j).as_mat()));
             Some((plain, delta))
         })
         .collect()
@@ -558,17 +587,16 @@ fn temporal_row(
         return Ok(row);
     }
     let xi = prep.xs.col(i).as_mat();
-    let zs = conditioning_matrix(prep, i, 0, n_x, n_s, ConditioningRule::Temporal);
+    let zs = conditioning_matrix(prep, i, 0, n_x, n_s, ctx);
     if zs.ncols() == 0 {
         for j in 0..n_s {
             ctx.check_cancel()?;
-            let (yj, yc) = prep.target(i, j);
-            let r = if yc {
+            let r = if prep.target(i, j).1 {
                 TestResult::INDEPENDENT
             } else {
                 let mut o = k.clone();
                 o.seed = ctx.test_seed(i, j);
-                kci::unconditional_zscored(xi, yj, &o, ctx.cancel)?
+                kci::unconditional_zscored(&prep.unconditional(i, j), &o, ctx.cancel)?
             };
             row.push(r);
             ctx.tick();

@@ -6,8 +6,10 @@
 //!   (a constant is independent of everything);
 //! - a constant column among several of x or y: z-scored to zeros, as the reference
 //!   (it then contributes nothing to the kernel);
-//! - constant columns of z are dropped (d_z in the empirical width counts the rest); when every
-//!   column of z is constant the test is the unconditional one.
+//! - constant columns of z: kept as zero columns under the empirical rule, as the reference
+//!   (they count in its d_z; a z of constant columns only gives the conditional test with
+//!   R = I up to epsilon), dropped under the other rules (when every column of z is constant
+//!   the test is then the unconditional one); see [`WidthRule::keeps_constant_z_columns`].
 use crate::conditioner::{Conditioner, Regressed};
 use crate::error::{FocusError, Result};
 use crate::gp;
@@ -57,12 +59,23 @@ pub fn kci_test_cancellable(
     if x_const.len() == x.ncols() || y_const.len() == y.ncols() {
         return Ok(TestResult::INDEPENDENT);
     }
-    let zs = z.map(kernel::zscore_without_constant);
+    let zs = z.map(|z| match opts.width.keeps_constant_z_columns() {
+        true => kernel::zscore(z).0,
+        false => kernel::zscore_without_constant(z),
+    });
     match zs {
         Some(zs) if zs.ncols() > 0 => {
             conditional_zscored(xs.as_ref(), ys.as_ref(), zs.as_ref(), opts, cancel)
         }
-        _ => unconditional_zscored(xs.as_ref(), ys.as_ref(), opts, cancel),
+        _ => {
+            let standardised = Standardised {
+                xs: xs.as_ref(),
+                ys: ys.as_ref(),
+                x,
+                y,
+            };
+            unconditional_zscored(&standardised, opts, cancel)
+        }
     }
 }
 
@@ -99,18 +112,34 @@ fn check_columns_and_rows(x: MatRef<'_, f64>, y: MatRef<'_, f64>) -> Result<()> 
     Ok(())
 }
 
+/// x and y of an unconditional test: z-scored (the kernels' data) and as given (the data of
+/// the reference's median width, on the exact-reference path).
+pub(crate) struct Standardised<'a> {
+    pub(crate) xs: MatRef<'a, f64>,
+    pub(crate) ys: MatRef<'a, f64>,
+    pub(crate) x: MatRef<'a, f64>,
+    pub(crate) y: MatRef<'a, f64>,
+}
+
 /// Unconditional test (HSIC) on z-scored x, y.
 pub(crate) fn unconditional_zscored(
-    xs: MatRef<'_, f64>,
-    ys: MatRef<'_, f64>,
+    data: &Standardised<'_>,
     opts: &KciOptions,
     cancel: &AtomicBool,
 ) -> Result<TestResult> {
+    let (xs, ys) = (data.xs, data.ys);
     let n = xs.nrows();
     let (tx, ty) = match opts.width.resolved() {
         WidthRule::Empirical | WidthRule::Gp(_) | WidthRule::Auto => (
             kernel::empirical_theta_hsic(n, xs.ncols()),
             kernel::empirical_theta_hsic(n, ys.ncols()),
+        ),
+        // The reference takes this median before z-scoring, so its width follows the data's
+        // units (a 1e10 scale makes the kernel constant and p = 1): reproduced on the
+        // exact-reference path only, the default stays scale-free.
+        WidthRule::Median if opts.exact_reference => (
+            kernel::median_theta_as_given(data.x, opts.seed),
+            kernel::median_theta_as_given(data.y, opts.seed),
         ),
         WidthRule::Median => (
             kernel::median_theta(xs, opts.seed),

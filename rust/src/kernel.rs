@@ -225,6 +225,24 @@ pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
     1.0 / (2.0 * md * md)
 }
 
+/// [`median_theta`] of data as given (not z-scored), safe at any magnitude: data whose largest
+/// magnitude is outside [2^-400, 2^400] are first multiplied by a power of two (exact), the
+/// precision scaled back after; ordinary data take [`median_theta`] bit for bit. A precision
+/// that the units push beyond f64 (data near 1e-160 or 1e160) comes back as inf or 0, the width
+/// rule's own answer there.
+pub fn median_theta_as_given(x: MatRef<'_, f64>, seed: u64) -> f64 {
+    let max_abs = (0..x.ncols())
+        .flat_map(|c| (0..x.nrows()).map(move |r| x[(r, c)].abs()))
+        .fold(0.0, f64::max);
+    let (s1, s2) = safe_scale(max_abs);
+    if (s1, s2) == (1.0, 1.0) {
+        return median_theta(x, seed);
+    }
+    let scaled = Mat::from_fn(x.nrows(), x.ncols(), |r, c| x[(r, c)] * s1 * s2);
+    // theta scales as 1 / distance^2: distances of the scaled data are s1 s2 times larger.
+    median_theta(scaled.as_ref(), seed) * s1 * s1 * s2 * s2
+}
+
 /// Pivoted Cholesky factor G (n x r) of the Gaussian kernel of `x` with precision `theta`,
 /// K ~= G G^T, stopping when the trace of the residual is <= `tol` (absolute) or at
 /// `max_rank` columns. Returns None when `max_rank` is reached before `tol`.

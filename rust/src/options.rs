@@ -8,11 +8,13 @@ use crate::gp::GpOptions;
 /// Kernel-width rule for the Gaussian kernels.
 #[derive(Debug, Clone)]
 pub enum WidthRule {
-    /// The reference rule: fixed widths by sample size and dimension.
+    /// The reference rule: fixed widths by sample size and dimension (d_z counts constant z
+    /// columns too, as the reference keeps them).
     Empirical,
     /// theta = 1 / (2 md^2), md = median non-zero pairwise distance of the z-scored data
-    /// (seeded 1000-row subsample when n > 1000). (causal-learn's unconditional test takes the
-    /// median before z-scoring; this core always uses z-scored data.)
+    /// (seeded 1000-row subsample when n > 1000). In the unconditional test with
+    /// `exact_reference`, of the data as given instead, as causal-learn (which takes that median
+    /// before z-scoring, so its width follows the data's units).
     Median,
     /// theta = 1 / width^2 for every kernel; width > 0.
     Manual(f64),
@@ -45,6 +47,15 @@ impl WidthRule {
             other => other.clone(),
         }
     }
+
+    /// Whether constant z columns stay in z (z-scored to zeros) instead of being dropped. The
+    /// reference keeps them: they add nothing to a kernel but count in the empirical width's
+    /// d_z, and a z of constant columns only still gives a conditional test (R = I up to
+    /// epsilon). The empirical rule is the parity rule, so it keeps them; the others drop them
+    /// (the median and manual kernels do not change; the GP rule has nothing to learn from them).
+    pub fn keeps_constant_z_columns(&self) -> bool {
+        matches!(self.resolved(), WidthRule::Empirical)
+    }
 }
 
 /// Null distribution of the statistic.
@@ -66,9 +77,11 @@ pub struct KciOptions {
     pub epsilon: f64,
     /// Seed of the spectral draws and of the median-width subsample.
     pub seed: u64,
-    /// Conditional Gamma/spectral null exactly as the reference (eigenpairs of A and B above
-    /// 1e-5 of the largest); `false` (default) uses the untruncated trace identities
-    /// (no eigendecomposition on the Gamma path; p moves by about 1e-5).
+    /// Parity mode: the conditional Gamma/spectral null exactly as the reference (eigenpairs of
+    /// A and B above 1e-5 of the largest), and the unconditional median width on the data as
+    /// given (see [`WidthRule::Median`]); `false` (default) uses the untruncated trace
+    /// identities (no eigendecomposition on the Gamma path; p moves by about 1e-5) and the
+    /// scale-free median.
     pub exact_reference: bool,
 }
 

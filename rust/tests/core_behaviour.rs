@@ -334,12 +334,20 @@ fn errors_and_constant_columns() {
     let c = Mat::from_fn(n, 1, |_, _| 4.0);
     let r = kci_test(c.as_ref(), y.as_ref(), Some(x.as_ref()), &o).unwrap();
     assert_eq!((r.statistic, r.pvalue), (0.0, 1.0));
-    // A constant z column is dropped: same as the unconditional test.
-    let un = kci_test(x.as_ref(), y.as_ref(), None, &o).unwrap();
-    assert_eq!(
-        kci_test(x.as_ref(), y.as_ref(), Some(c.as_ref()), &o).unwrap(),
-        un
-    );
+    // A constant z column is dropped under the median, manual and GP rules: the test is then
+    // the unconditional one. The empirical (parity) rule keeps it, as the reference: a
+    // conditional test whose regression on z is the identity up to epsilon.
+    for width in [WidthRule::Median, WidthRule::Manual(0.8), WidthRule::Auto] {
+        let ow = KciOptions { width, ..o.clone() };
+        let un = kci_test(x.as_ref(), y.as_ref(), None, &ow).unwrap();
+        assert_eq!(
+            kci_test(x.as_ref(), y.as_ref(), Some(c.as_ref()), &ow).unwrap(),
+            un
+        );
+    }
+    let kept = kci_test(x.as_ref(), y.as_ref(), Some(c.as_ref()), &o).unwrap();
+    assert_ne!(kept, kci_test(x.as_ref(), y.as_ref(), None, &o).unwrap());
+    assert!(kept.statistic > 0.0 && (0.0..=1.0).contains(&kept.pvalue));
     y[(7, 0)] = f64::NAN;
     match kci_test(x.as_ref(), y.as_ref(), None, &o) {
         Err(FocusError::InvalidInput(m)) => assert!(

@@ -1,5 +1,10 @@
-"""kci_test against causal-learn 0.1.4.8 (the reference semantics), the spectral null against the
-exact tail, chain/fork/collider, and invariances."""
+"""kci_test against causal-learn 0.1.4.8 (the reference semantics) and against the p-values recorded
+in causal-learn's own test suite, the spectral null against the exact tail, chain/fork/collider, and
+invariances.
+
+Tolerances are the README's claims: the statistic within 1e-6 relative, the p-value within 1e-10
+relative on the exact-reference path (and the unconditional test), within 3.4e-4 relative on the fast
+conditional path (untruncated trace identities instead of the reference's eigen-truncation)."""
 
 import numpy as np
 import pytest
@@ -33,6 +38,10 @@ UNCONDITIONAL_CASES = [  # (n, d_x, d_y, dependent, seed)
 
 # causal-learn's p is 1 - cdf: about 1e-16 absolute rounding, 0 below that.
 REFERENCE_P_FLOOR = 1e-15
+# The README's claims (see the module docstring).
+STAT_RTOL = 1e-6
+EXACT_P_RTOL = 1e-10
+FAST_P_RTOL = 3.4e-4
 
 CONDITIONAL_CASES = [  # (n, d_x, d_y, d_z, dependent, seed)
     (150, 1, 1, 1, False, 11),
@@ -50,10 +59,10 @@ def test_unconditional_matches_causal_learn(n, d_x, d_y, dependent, seed):
     x, y, _ = nonlinear_case(n, d_x, d_y, 0, dependent, seed)
     ref_p, ref_stat = KCI_UInd().compute_pvalue(x, y)
     ours = kci_test(x, y, kernel_width="empirical", null="gamma")
-    assert ours.statistic == pytest.approx(ref_stat, rel=1e-6)
+    assert ours.statistic == pytest.approx(ref_stat, rel=STAT_RTOL)
     # Same moments, survival function against 1 - cdf: the reference's p carries ~1e-16 absolute
     # rounding (and is 0 where it underflows), so a relative tolerance with that absolute floor.
-    assert ours.pvalue == pytest.approx(ref_p, rel=1e-10, abs=REFERENCE_P_FLOOR)
+    assert ours.pvalue == pytest.approx(ref_p, rel=EXACT_P_RTOL, abs=REFERENCE_P_FLOOR)
     if dependent:
         assert ours.pvalue < 0.01
 
@@ -65,12 +74,123 @@ def test_conditional_matches_causal_learn(n, d_x, d_y, d_z, dependent, seed):
     fast = kci_test(x, y, z, kernel_width="empirical", null="gamma")
     exact = kci_test(x, y, z, kernel_width="empirical", null="gamma", exact_reference=True)
     # Fast path: Cholesky solve and untruncated trace identities.
-    assert fast.statistic == pytest.approx(ref_stat, rel=1e-6)
+    assert fast.statistic == pytest.approx(ref_stat, rel=STAT_RTOL)
     # Untruncated moments move p by up to 7.1e-5 absolute, 3.4e-4 relative on these cases.
-    assert fast.pvalue == pytest.approx(ref_p, rel=5e-4, abs=REFERENCE_P_FLOOR)
+    assert fast.pvalue == pytest.approx(ref_p, rel=FAST_P_RTOL, abs=REFERENCE_P_FLOOR)
     # Exact-reference path: the eigen-truncated moments of causal-learn.
-    assert exact.statistic == pytest.approx(ref_stat, rel=1e-6)
-    assert exact.pvalue == pytest.approx(ref_p, rel=1e-10, abs=REFERENCE_P_FLOOR)
+    assert exact.statistic == pytest.approx(ref_stat, rel=STAT_RTOL)
+    assert exact.pvalue == pytest.approx(ref_p, rel=EXACT_P_RTOL, abs=REFERENCE_P_FLOOR)
+
+
+def _constant_z_case(n=200, seed=71):
+    x, y, z = nonlinear_case(n, 1, 1, 2, False, seed)
+    return x, y, np.column_stack([z, np.full(n, 3.0)])
+
+
+def test_empirical_width_counts_a_constant_z_column_as_causal_learn():
+    # causal-learn keeps a constant z column (z-scored to zeros): it adds nothing to a kernel but
+    # counts in the empirical width's d_z. Parity mode keeps it too.
+    x, y, z = _constant_z_case()
+    ref_p, ref_stat = KCI_CInd().compute_pvalue(x, y, z)
+    exact = kci_test(x, y, z, kernel_width="empirical", exact_reference=True)
+    assert exact.statistic == pytest.approx(ref_stat, rel=STAT_RTOL)
+    assert exact.pvalue == pytest.approx(ref_p, rel=EXACT_P_RTOL, abs=REFERENCE_P_FLOOR)
+    fast = kci_test(x, y, z, kernel_width="empirical")
+    assert fast.statistic == pytest.approx(ref_stat, rel=STAT_RTOL)
+    assert fast.pvalue == pytest.approx(ref_p, rel=FAST_P_RTOL, abs=REFERENCE_P_FLOOR)
+    # A z of constant columns only is still a conditional test there (the regression is the
+    # identity up to epsilon), not the unconditional one.
+    only_constant = np.full((len(x), 2), -1.5)
+    ref_p, ref_stat = KCI_CInd().compute_pvalue(x, y, only_constant)
+    exact = kci_test(x, y, only_constant, kernel_width="empirical", exact_reference=True)
+    assert exact.statistic == pytest.approx(ref_stat, rel=STAT_RTOL)
+    assert exact.pvalue == pytest.approx(ref_p, rel=EXACT_P_RTOL, abs=REFERENCE_P_FLOOR)
+
+
+def test_calibrated_rule_still_drops_a_constant_z_column():
+    x, y, z = _constant_z_case()
+    assert kci_test(x, y, z, kernel_width="auto") == kci_test(x, y, z[:, :2], kernel_width="auto")
+
+
+# causal-learn's tests/TestCIT_KCI.py: 300 rows from np.random.seed(10) of four distributions;
+# X independent of X', X -> Y -> Z. Its recorded p-values (rounded to 4 decimals) for the
+# configurations focus-rs claims parity with: Gaussian kernels, the Gamma null (approx=True), widths
+# empirical / median / manual 0.05, 0.1, 0.2, and no GP (use_gp=True is the calibrated rule, which
+# learns its z-kernel with another optimiser). Keys: (distribution, width) -> (p(X, X'), p(X, Z),
+# p(X, Z | Y)).
+RECORDED_PVALUES = {
+    ("gaussian", "empirical"): (0.5404, 0.0, 0.5807),
+    ("gaussian", "median"): (0.6106, 0.0, 0.6179),
+    ("gaussian", 0.05): (0.4664, 0.0034, 0.0023),
+    ("gaussian", 0.1): (0.6452, 0.0, 0.0835),
+    ("gaussian", 0.2): (0.7733, 0.0, 0.6973),
+    ("exponential", "empirical"): (0.8513, 0.0, 0.4076),
+    ("exponential", "median"): (0.5809, 0.0, 0.6756),
+    ("exponential", 0.05): (0.4553, 0.0, 0.0052),
+    ("exponential", 0.1): (0.4201, 0.0, 0.1631),
+    ("exponential", 0.2): (0.8815, 0.0, 0.4175),
+    ("uniform", "empirical"): (0.8099, 0.0, 0.6124),
+    ("uniform", "median"): (0.7897, 0.0, 0.8887),
+    ("uniform", 0.05): (0.603, 0.0, 0.0007),
+    ("uniform", 0.1): (0.455, 0.0, 0.0169),
+    ("uniform", 0.2): (0.4707, 0.0, 0.3281),
+    ("mixed", "empirical"): (0.6565, 0.0, 0.1561),
+    ("mixed", "median"): (0.5346, 0.0, 0.1217),
+    ("mixed", 0.05): (0.408, 0.1379, 0.0021),
+    ("mixed", 0.1): (0.3017, 0.0511, 0.0586),
+    ("mixed", 0.2): (0.5735, 0.0044, 0.3128),
+}
+
+
+def causal_learn_suite_data(distribution):
+    """X, X', Y, Z exactly as causal-learn's test generates them (numpy's legacy global seed)."""
+    rng = np.random.RandomState(10)
+    draw = {
+        "gaussian": lambda: rng.randn(300, 1),
+        "exponential": lambda: rng.exponential(size=(300, 1)),
+        "uniform": lambda: rng.uniform(size=(300, 1)),
+    }
+    if distribution == "mixed":
+        x, x_prime = rng.uniform(size=(300, 1)), rng.randn(300, 1)
+        y = x + 0.5 * rng.exponential(size=(300, 1))
+        return x, x_prime, y, y + 0.5 * rng.randn(300, 1)
+    x, x_prime = draw[distribution](), draw[distribution]()
+    y = x + 0.5 * draw[distribution]()
+    return x, x_prime, y, y + 0.5 * draw[distribution]()
+
+
+# Half a unit of the recorded 4th decimal, plus the claimed relative error of the path.
+ROUNDING = 5e-5
+
+
+@pytest.mark.parametrize("distribution, width", sorted(RECORDED_PVALUES, key=str))
+def test_replays_causal_learn_recorded_pvalues(distribution, width):
+    x, x_prime, y, z = causal_learn_suite_data(distribution)
+    want_independent, want_dependent, want_conditional = RECORDED_PVALUES[(distribution, width)]
+    parity = {"kernel_width": width, "null": "gamma", "exact_reference": True}
+    independent = kci_test(x, x_prime, **parity).pvalue
+    dependent = kci_test(x, z, **parity).pvalue
+    exact = kci_test(x, z, y, **parity).pvalue
+    fast = kci_test(x, z, y, kernel_width=width, null="gamma").pvalue
+    assert abs(independent - want_independent) <= ROUNDING + EXACT_P_RTOL * want_independent
+    assert abs(dependent - want_dependent) <= ROUNDING + EXACT_P_RTOL * want_dependent
+    assert abs(exact - want_conditional) <= ROUNDING + EXACT_P_RTOL * want_conditional
+    assert abs(fast - want_conditional) <= ROUNDING + FAST_P_RTOL * want_conditional
+    if width != "median":  # the unconditional test has one path for the other widths
+        assert kci_test(x, x_prime, kernel_width=width, null="gamma").pvalue == independent
+
+
+@pytest.mark.parametrize("distribution", ["gaussian", "exponential", "uniform", "mixed"])
+def test_unconditional_median_width_matches_causal_learn_on_the_exact_path(distribution):
+    # causal-learn takes the unconditional median width on the data before z-scoring.
+    x, x_prime, _, _ = causal_learn_suite_data(distribution)
+    ref_p, ref_stat = KCI_UInd(est_width="median").compute_pvalue(x, x_prime)
+    ours = kci_test(x, x_prime, kernel_width="median", exact_reference=True)
+    assert ours.statistic == pytest.approx(ref_stat, rel=STAT_RTOL)
+    assert ours.pvalue == pytest.approx(ref_p, rel=EXACT_P_RTOL, abs=REFERENCE_P_FLOOR)
+    # That width follows the data's units; the default median stays scale-free.
+    scaled = kci_test(x * 1e3, x_prime, kernel_width="median").pvalue
+    assert scaled == pytest.approx(kci_test(x, x_prime, kernel_width="median").pvalue, rel=1e-9)
 
 
 def test_gamma_pvalue_does_not_underflow_where_the_reference_does():

@@ -669,7 +669,7 @@ fn fixed_width_target(
     });
     let b = match (cached, input.shared_regression()) {
         (Some(t), Some(r)) if t.theta == conditioner.z_dependent_target_theta() => {
-            conditioner.regress_kernel(r, &t.kernel)
+            conditioner.regress_kernel(r, &t.kernel, ctx.cancel)?
         }
         _ => conditioner.regress_target(Some(input), yj, ctx.cancel)?,
     };

@@ -4,7 +4,7 @@
 //! share. Under fixed widths one R serves x and every target; under the GP rule each side gets
 //! its own z-kernel from a marginal-likelihood fit (`gp.rs`), as causal-learn's `use_gp=True`
 //! (the learned z-kernels are not centred; epsilon is the learned noise variance).
-use crate::error::{FocusError, Result};
+use crate::error::{check_cancel, FocusError, Result};
 use crate::gp::{self, GpOptions};
 use crate::kernel::{self, center_in_place, gaussian_kernel};
 use crate::linalg::{self, RegressionOperator};
@@ -84,6 +84,7 @@ impl<'z> Conditioner<'z> {
         xs: MatRef<'_, f64>,
         cancel: &AtomicBool,
     ) -> Result<RegressedInput> {
+        check_cancel(cancel)?;
         let xaug = kernel::hstack_scaled(xs, self.zs, 0.5);
         if let WidthRule::Gp(g) = &self.width {
             let a = gp_regressed(
@@ -112,7 +113,8 @@ impl<'z> Conditioner<'z> {
             },
         );
         let r = r?;
-        let a = r.sandwich_from_factor(kx);
+        check_cancel(cancel)?;
+        let a = r.sandwich_from_factor_cancellable(kx, cancel)?;
         Ok(RegressedInput { a, shared: Some(r) })
     }
 
@@ -137,14 +139,19 @@ impl<'z> Conditioner<'z> {
         }
         let ky = self.target_kernel(ys);
         match input.and_then(RegressedInput::shared_regression) {
-            Some(r) => Ok(self.regress_kernel(r, &ky)),
-            None => Ok(self.regress_kernel(&self.z_regression()?, &ky)),
+            Some(r) => self.regress_kernel(r, &ky, cancel),
+            None => self.regress_kernel(&self.z_regression()?, &ky, cancel),
         }
     }
 
     /// B = R K~y R for a target kernel computed once and shared (fixed widths).
-    pub(crate) fn regress_kernel(&self, r: &RegressionOperator, ky: &CenteredKernel) -> Regressed {
-        regressed(r, ky, self.exact)
+    pub(crate) fn regress_kernel(
+        &self,
+        r: &RegressionOperator,
+        ky: &CenteredKernel,
+        cancel: &AtomicBool,
+    ) -> Result<Regressed> {
+        regressed(r, ky, self.exact, cancel)
     }
 }
 
@@ -218,11 +225,18 @@ impl Regressed {
 
 /// R K~ R for a centred kernel in either representation (`exact`: see
 /// [`RegressionOperator::sandwich`]).
-pub(crate) fn regressed(r: &RegressionOperator, k: &CenteredKernel, exact: bool) -> Regressed {
-    match k {
-        CenteredKernel::Full(k) => Regressed::Full(r.sandwich(k.clone(), exact)),
+pub(crate) fn regressed(
+    r: &RegressionOperator,
+    k: &CenteredKernel,
+    exact: bool,
+    cancel: &AtomicBool,
+) -> Result<Regressed> {
+    Ok(match k {
+        CenteredKernel::Full(k) => {
+            Regressed::Full(r.sandwich_cancellable(k.clone(), exact, cancel)?)
+        }
         CenteredKernel::Factor(q) => Regressed::Factor(r.apply(q.as_ref())),
-    }
+    })
 }
 
 /// Largest number of GP targets. The reference uses min(400, n/4); the fit's cost grows
@@ -351,7 +365,10 @@ pub(crate) fn gp_regressed(
                 || RegressionOperator::new(kz, eps, WHAT),
                 || linalg::jittered_factor(k),
             );
-            Ok(Regressed::Full(r?.sandwich_from_factor(c)))
+            check_cancel(cancel)?;
+            Ok(Regressed::Full(
+                r?.sandwich_from_factor_cancellable(c, cancel)?,
+            ))
         }
     }
 }

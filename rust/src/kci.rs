@@ -281,7 +281,7 @@ pub(crate) fn conditional_zscored(
         );
         let input = input?;
         let b = match input.shared_regression() {
-            Some(r) => conditioner.regress_kernel(r, &ky),
+            Some(r) => conditioner.regress_kernel(r, &ky, cancel)?,
             None => conditioner.regress_target(Some(&input), ys, cancel)?,
         };
         (input, b)
@@ -320,14 +320,26 @@ mod tests {
         let mut kx = gaussian_kernel(xaug.as_ref(), t);
         center_in_place(&mut kx);
         let a = r.sandwich(kx, false);
-        let full = regressed(&r, &centered_target_kernel(ys.as_ref(), t, false), false);
-        let fact = regressed(&r, &centered_target_kernel(ys.as_ref(), t, true), false);
+        let go = AtomicBool::new(false);
+        let full = regressed(
+            &r,
+            &centered_target_kernel(ys.as_ref(), t, false),
+            false,
+            &go,
+        )
+        .unwrap();
+        let fact = regressed(
+            &r,
+            &centered_target_kernel(ys.as_ref(), t, true),
+            false,
+            &go,
+        )
+        .unwrap();
         assert!(matches!(full, Regressed::Full(_)) && matches!(fact, Regressed::Factor(_)));
         let o = KciOptions {
             width: WidthRule::Empirical,
             ..KciOptions::default()
         };
-        let go = AtomicBool::new(false);
         let pf = conditional_from_ab(&a, &full, &o, 0, &go).unwrap();
         let pl = conditional_from_ab(&a, &fact, &o, 0, &go).unwrap();
         // The full route's Cholesky jitter (1e-12 tr K) moves the statistic by ~1e-8 relative.

@@ -2,11 +2,12 @@
 //! tasks over fixed pieces of work: the batch engine's tests, and inside one test the fixed
 //! column and row blocks of R K R (`PARALLEL_BLOCK`). The pieces never depend on the thread
 //! count and each runs sequential faer, so results are bit-identical for any thread count.
-use crate::error::{FocusError, Result};
+use crate::error::{check_cancel, FocusError, Result};
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Clears the upper halves of the vector registers (`vzeroupper`) when the CPU has AVX.
 ///
@@ -150,13 +151,51 @@ impl RegressionOperator {
         self.sandwich_from_factor(jittered_factor(k))
     }
 
+    /// [`RegressionOperator::sandwich`] polling `cancel` between blocks (see
+    /// [`RegressionOperator::sandwich_from_factor_cancellable`]).
+    pub fn sandwich_cancellable(
+        &self,
+        k: Mat<f64>,
+        exact: bool,
+        cancel: &AtomicBool,
+    ) -> Result<Mat<f64>> {
+        if exact {
+            return Ok(self.explicit_sandwich(k));
+        }
+        self.sandwich_from_factor_cancellable(jittered_factor(k), cancel)
+    }
+
     /// R K R from the outcome of [`jittered_factor`] (consumed): from C, E = L^-T (L^-1 C) in
     /// place, then eps^2 E E^T; from K (the factorisation failed), the explicit route.
     pub fn sandwich_from_factor(&self, factored: JitteredFactor) -> Mat<f64> {
+        self.sandwich_skipping_on(factored, &AtomicBool::new(false))
+    }
+
+    /// [`RegressionOperator::sandwich_from_factor`] that stops with
+    /// [`FocusError::Interrupted`] soon after `cancel` is set: it is polled before every column
+    /// block of the solves and every row block of E E^T (a fraction of a second each at
+    /// n = 6000), so Ctrl-C does not wait for the whole n^3 product.
+    pub fn sandwich_from_factor_cancellable(
+        &self,
+        factored: JitteredFactor,
+        cancel: &AtomicBool,
+    ) -> Result<Mat<f64>> {
+        let out = self.sandwich_skipping_on(factored, cancel);
+        // Once `cancel` is set the remaining blocks were skipped: `out` is incomplete.
+        check_cancel(cancel)?;
+        Ok(out)
+    }
+
+    /// The factor route with every block skipped once `cancel` is set (the result is then
+    /// incomplete; the cancellable caller discards it).
+    fn sandwich_skipping_on(&self, factored: JitteredFactor, cancel: &AtomicBool) -> Mat<f64> {
         match factored {
             JitteredFactor::Factor(mut c) => {
-                self.solve_factor_in_place(c.as_mut());
-                lower_gram_in_blocks(c.as_ref(), self.eps * self.eps)
+                self.solve_factor_in_place(c.as_mut(), cancel);
+                if cancel.load(Ordering::Relaxed) {
+                    return c;
+                }
+                lower_gram_in_blocks_skipping_on(c.as_ref(), self.eps * self.eps, cancel)
             }
             JitteredFactor::Unfactored(k) => self.explicit_sandwich(k),
         }
@@ -171,7 +210,7 @@ impl RegressionOperator {
     /// are rayon tasks (faer sequential in each; the blocks do not depend on the thread count,
     /// so neither do the values). Columns j0.. of C are zero above row j0: the first solve of a
     /// block only runs on the trailing rows.
-    fn solve_factor_in_place(&self, c: MatMut<'_, f64>) {
+    fn solve_factor_in_place(&self, c: MatMut<'_, f64>, cancel: &AtomicBool) {
         use faer::linalg::triangular_solve::{
             solve_lower_triangular_in_place, solve_upper_triangular_in_place,
         };
@@ -180,6 +219,9 @@ impl RegressionOperator {
         column_blocks_mut(c, PARALLEL_BLOCK)
             .into_par_iter()
             .for_each(|(j0, mut block)| {
+                if cancel.load(Ordering::Relaxed) {
+                    return;
+                }
                 let w = block.ncols();
                 solve_lower_triangular_in_place(
                     l.submatrix(j0, j0, n - j0, n - j0),
@@ -250,12 +292,24 @@ fn column_blocks_mut(m: MatMut<'_, f64>, width: usize) -> Vec<(usize, MatMut<'_,
 /// the lower triangle of E_I E_I^T) are independent rayon tasks (sequential faer each); the
 /// upper triangle is mirrored at the end.
 pub fn lower_gram_in_blocks(e: MatRef<'_, f64>, scale: f64) -> Mat<f64> {
+    lower_gram_in_blocks_skipping_on(e, scale, &AtomicBool::new(false))
+}
+
+/// [`lower_gram_in_blocks`] with the row blocks still to run skipped once `cancel` is set.
+fn lower_gram_in_blocks_skipping_on(
+    e: MatRef<'_, f64>,
+    scale: f64,
+    cancel: &AtomicBool,
+) -> Mat<f64> {
     let n = e.nrows();
     let mut out = Mat::<f64>::zeros(n, n);
     // Column blocks of the transposed view are the row blocks of `out`.
     column_blocks_mut(out.as_mut().transpose_mut(), PARALLEL_BLOCK)
         .into_par_iter()
         .for_each(|(i0, block_t)| {
+            if cancel.load(Ordering::Relaxed) {
+                return;
+            }
             let block = block_t.transpose_mut();
             let h = block.nrows();
             let rows = e.subrows(i0, h);

@@ -8,9 +8,8 @@ conditional path (untruncated trace identities instead of the reference's eigen-
 
 import numpy as np
 import pytest
-from scipy import integrate
-
 from causallearn.utils.KCI.KCI import KCI_CInd, KCI_UInd
+from scipy import integrate
 
 from focus_rs import kci_test
 

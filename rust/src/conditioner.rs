@@ -289,10 +289,10 @@ pub fn gp_targets(data: MatRef<'_, f64>, theta: f64) -> Result<Mat<f64>> {
 /// Relative ridge of the least-squares index fit (keeps collinear z columns solvable).
 const GP_INDEX_RIDGE: f64 = 1e-8;
 
-/// [z, u] with u the z-scored least-squares index z b, b = argmin |target - c - z b|^2 (see
-/// `GpOptions::index_feature`); None when z has one column or the index is constant.
-/// `zs` is z-scored (column means 0), so the intercept only shifts the target's mean.
-fn with_index_column(
+/// b = argmin |target - c - z b|^2 (d x 1, a relative ridge keeping collinear columns
+/// solvable) for z with column means 0, so the intercept only shifts the target's mean; None
+/// when z has fewer than 2 columns (an index adds nothing to one column).
+pub(crate) fn index_coefficients(
     zs: MatRef<'_, f64>,
     target: faer::ColRef<'_, f64>,
 ) -> Result<Option<Mat<f64>>> {
@@ -313,6 +313,20 @@ fn with_index_column(
     });
     linalg::cholesky_in_place(&mut gram, "the z Gram matrix of the GP index fit")?;
     linalg::cholesky_solve_in_place(&gram, &mut b);
+    Ok(Some(b))
+}
+
+/// [z, u] with u the z-scored least-squares index z b, b = argmin |target - c - z b|^2 (see
+/// `GpOptions::index_feature`); None when z has one column or the index is constant.
+/// `zs` is z-scored (column means 0), so the intercept only shifts the target's mean.
+fn with_index_column(
+    zs: MatRef<'_, f64>,
+    target: faer::ColRef<'_, f64>,
+) -> Result<Option<Mat<f64>>> {
+    let (n, d) = (zs.nrows(), zs.ncols());
+    let Some(b) = index_coefficients(zs, target)? else {
+        return Ok(None);
+    };
     let u = linalg::matmul(zs, b.as_ref());
     let mean_u = (0..n).map(|i| u[(i, 0)]).sum::<f64>() / n as f64;
     let var_u = (0..n).map(|i| (u[(i, 0)] - mean_u).powi(2)).sum::<f64>() / (n as f64 - 1.0);

@@ -27,7 +27,7 @@
 //! Memory: never an n x n matrix; per worker about 6 block_size^2 float64 (the z factor, K~x
 //! and its solve, A, the target's regression factor, B when the target has no low-rank factor),
 //! checked against the available memory before any work; plus O(n d) for the z-scored data.
-use crate::conditioner::gp_targets;
+use crate::conditioner::{gp_targets, index_coefficients};
 use crate::error::{FocusError, Result};
 use crate::gp::{self, GpHyper, GpOptions};
 use crate::kernel;
@@ -51,8 +51,6 @@ pub const MATRICES_PER_WORKER: usize = 6;
 /// Tolerance and rank cap of the low-rank target factor (as the exact test).
 const TARGET_FACTOR_RTOL: f64 = 1e-10;
 const TARGET_FACTOR_MAX_RANK: usize = 200;
-/// Relative ridge of the least-squares index fit.
-const INDEX_RIDGE: f64 = 1e-8;
 
 /// Options of the block route.
 #[derive(Debug, Clone)]
@@ -266,22 +264,9 @@ fn fit_side(
 /// None when z has one column or the index is constant.
 fn index_map(z: MatRef<'_, f64>, target: faer::ColRef<'_, f64>) -> Result<Option<IndexMap>> {
     let (n, d) = (z.nrows(), z.ncols());
-    if d < 2 {
+    let Some(b) = index_coefficients(z, target)? else {
         return Ok(None);
-    }
-    let mean_t = (0..n).map(|i| target[i]).sum::<f64>() / n as f64;
-    let mut gram = linalg::matmul(z.transpose(), z);
-    let ridge = INDEX_RIDGE * (0..d).map(|k| gram[(k, k)]).sum::<f64>() / d as f64;
-    for k in 0..d {
-        gram[(k, k)] += ridge.max(1e-300);
-    }
-    let mut b = Mat::from_fn(d, 1, |k, _| {
-        (0..n)
-            .map(|i| z[(i, k)] * (target[i] - mean_t))
-            .sum::<f64>()
-    });
-    linalg::cholesky_in_place(&mut gram, "the z Gram matrix of the GP index fit")?;
-    linalg::cholesky_solve_in_place(&gram, &mut b);
+    };
     let coef: Vec<f64> = (0..d).map(|k| b[(k, 0)]).collect();
     let u: Vec<f64> = (0..n)
         .map(|i| (0..d).map(|k| z[(i, k)] * coef[k]).sum())

@@ -22,10 +22,12 @@
 //! `statistics` the element-wise medians, `threshold` the median of the repeat thresholds
 //! (informational: with several repeats the mask is the vote, not `pvalues <= threshold`).
 //! When n <= max_samples there is one run on all rows whatever `repeats` says.
+use crate::conditioner::{CenteredKernel, Conditioner, Regressed, RegressedInput};
 use crate::error::{FocusError, Result};
 use crate::fisherz::fisher_z_zscored;
-use crate::kci::{self, CenteredKernel, KciOptions, TestResult, WidthRule};
+use crate::kci;
 use crate::kernel;
+use crate::options::{KciOptions, TestResult, WidthRule, MIN_ROWS};
 use crate::rules::{conditioning_columns, ConditioningRule, Target};
 use crate::threshold::{choose_threshold, ThresholdRule};
 use faer::{Mat, MatRef};
@@ -163,10 +165,10 @@ pub fn discover(
     kernel::check_finite(actions, "actions")?;
     kernel::check_finite(next_states, "next_states")?;
     validate(opts)?;
-    if n < kci::MIN_ROWS {
+    if n < MIN_ROWS {
         return Err(FocusError::InvalidInput(format!(
             "states has {n} rows; the sweep needs at least {}",
-            kci::MIN_ROWS
+            MIN_ROWS
         )));
     }
     let n_x = n_s + n_a;
@@ -285,11 +287,10 @@ fn validate(opts: &DiscoverOptions) -> Result<()> {
         k.validate()?;
     }
     opts.threshold.validate()?;
-    if opts.max_samples < kci::MIN_ROWS {
+    if opts.max_samples < MIN_ROWS {
         return Err(FocusError::InvalidOption(format!(
             "max_samples must be >= {}, got {}",
-            kci::MIN_ROWS,
-            opts.max_samples
+            MIN_ROWS, opts.max_samples
         )));
     }
     if opts.max_samples > MAX_SAMPLES {
@@ -341,31 +342,51 @@ impl SweepContext<'_> {
         let d = self.done.fetch_add(1, Ordering::Relaxed) + 1;
         (self.progress)(d, self.total);
     }
+    /// Whether the KCI test keeps constant z columns (never for Fisher z, which drops them).
+    fn keeps_constant_z_columns(&self) -> bool {
+        matches!(&self.opts.test, CiTest::Kci(k) if k.width.keeps_constant_z_columns())
+    }
     fn test_seed(&self, i: usize, j: usize) -> u64 {
         derive_seed(self.run_seed, 0x7E57, i as u64, j as u64)
     }
 }
 
-/// Z-scored data of one run: inputs, targets, optional own-state-subtracted targets.
-struct Prepared {
+/// The data of one run, z-scored and as given: inputs, targets, optional own-state-subtracted
+/// targets.
+struct Prepared<'a> {
+    x: MatRef<'a, f64>,
+    y: MatRef<'a, f64>,
     xs: Mat<f64>,
     x_const: Vec<usize>,
     ys: Mat<f64>,
     y_const: Vec<usize>,
-    /// z-scored s'_j - s_j (only with subtract_own_state).
-    ds: Option<(Mat<f64>, Vec<usize>)>,
+    /// s'_j - s_j as given and z-scored (only with subtract_own_state).
+    ds: Option<(Mat<f64>, Mat<f64>, Vec<usize>)>,
 }
 
-impl Prepared {
+impl Prepared<'_> {
     /// The z-scored target column for test (i, j) and whether it is constant.
     fn target(&self, i: usize, j: usize) -> (MatRef<'_, f64>, bool) {
         match &self.ds {
-            Some((d, dc)) if i != j => (d.col(j).as_mat(), dc.contains(&j)),
+            Some((_, d, dc)) if i != j => (d.col(j).as_mat(), dc.contains(&j)),
             _ => (self.ys.col(j).as_mat(), self.y_const.contains(&j)),
         }
     }
     fn uses_delta(&self, i: usize, j: usize) -> bool {
         self.ds.is_some() && i != j
+    }
+    /// Input i and the target of test (i, j) for an unconditional test.
+    fn unconditional(&self, i: usize, j: usize) -> kci::Standardised<'_> {
+        let y = match &self.ds {
+            Some((d, _, _)) if i != j => d.col(j).as_mat(),
+            _ => self.y.col(j).as_mat(),
+        };
+        kci::Standardised {
+            xs: self.xs.col(i).as_mat(),
+            ys: self.target(i, j).0,
+            x: self.x.col(i).as_mat(),
+            y,
+        }
     }
 }
 
@@ -383,11 +404,14 @@ fn sweep(
             let d = Mat::from_fn(x.nrows(), n_s, |r, c| y[(r, c)] - x[(r, c)]);
             // A difference of finite values can still overflow (values beyond about 1e308).
             kernel::check_finite(d.as_ref(), "next_states - states (subtract_own_state)")?;
-            Some(kernel::zscore(d.as_ref()))
+            let (dz, d_const) = kernel::zscore(d.as_ref());
+            Some((d, dz, d_const))
         }
         false => None,
     };
     let prep = Prepared {
+        x,
+        y,
         xs,
         x_const,
         ys,
@@ -413,24 +437,26 @@ fn sweep(
     }
 }
 
-/// z-scored conditioning matrix for (i, j) without constant columns.
+/// z-scored conditioning matrix for (i, j); constant columns dropped unless the test keeps
+/// them (see [`WidthRule::keeps_constant_z_columns`]).
 fn conditioning_matrix(
     prep: &Prepared,
     i: usize,
     j: usize,
     n_x: usize,
     n_s: usize,
-    rule: ConditioningRule,
+    ctx: &SweepContext<'_>,
 ) -> Mat<f64> {
-    let (xc, yc) = conditioning_columns(rule, i, j, n_x, n_s);
+    let (xc, yc) = conditioning_columns(ctx.opts.rule, i, j, n_x, n_s);
+    let keep = ctx.keeps_constant_z_columns();
     let xc: Vec<usize> = xc
         .into_iter()
-        .filter(|c| !prep.x_const.contains(c))
+        .filter(|c| keep || !prep.x_const.contains(c))
         .collect();
     // t+1 variables in Z are the plain (or delta) targets of the run.
     let yc: Vec<usize> = yc
         .into_iter()
-        .filter(|c| !prep.y_const.contains(c))
+        .filter(|c| keep || !prep.y_const.contains(c))
         .collect();
     let n = prep.xs.nrows();
     Mat::from_fn(n, xc.len() + yc.len(), |r, c| {
@@ -459,20 +485,31 @@ fn single_cell(
         return Ok(TestResult::INDEPENDENT);
     }
     let xi = prep.xs.col(i).as_mat();
-    let z = conditioning_matrix(prep, i, j, n_x, n_s, ctx.opts.rule);
+    let z = conditioning_matrix(prep, i, j, n_x, n_s, ctx);
     match &ctx.opts.test {
         CiTest::FisherZ => fisher_z_zscored(xi, yj, z.as_ref()),
         CiTest::Kci(k) => {
             let mut o = k.clone();
             o.seed = ctx.test_seed(i, j);
             if z.ncols() == 0 {
-                kci::unconditional_zscored(xi, yj, &o, ctx.cancel)
+                kci::unconditional_zscored(&prep.unconditional(i, j), &o, ctx.cancel)
             } else {
                 kci::conditional_zscored(xi, yj, z.as_ref(), &o, ctx.cancel)
             }
         }
     }
 }
+
+/// A target kernel computed once per target for every input's test: the kernel, and its
+/// precision when that depends on the conditioning set (see
+/// [`Conditioner::z_dependent_target_theta`]); a test whose own precision differs builds its own.
+struct SharedTarget {
+    theta: Option<f64>,
+    kernel: CenteredKernel,
+}
+
+/// The plain and (with subtract_own_state) delta kernel of one target.
+type SharedTargets = (SharedTarget, Option<SharedTarget>);
 
 /// The shared temporal KCI sweep: R_i, A_i once per i; target kernels once per j.
 fn temporal_kci(
@@ -482,53 +519,10 @@ fn temporal_kci(
     k: &KciOptions,
     ctx: &SweepContext<'_>,
 ) -> Result<Vec<TestResult>> {
-    let n = prep.xs.nrows();
-    let width = k.width.resolved();
-    // Target kernels under the typical d_z (no constant input column), once per target
-    // (plain and, with subtract_own_state, delta); other thetas are computed on demand.
-    let d_z_typical = n_x - 1 - prep.x_const.len().min(n_x - 1);
-    let theta_y_shared = match &width {
-        WidthRule::Median | WidthRule::Manual(_) => None,
-        _ => Some(kernel::empirical_theta_kci(n, d_z_typical.max(1))),
-    };
-    let factor_ok = !k.exact_reference;
-    let shared_targets: Vec<Option<(CenteredKernel, Option<CenteredKernel>)>> = (0..n_s)
-        .into_par_iter()
-        .map(|j| {
-            let theta = match (&width, theta_y_shared) {
-                (_, Some(t)) => t,
-                (WidthRule::Manual(w), _) => 1.0 / (w * w),
-                _ => kernel::median_theta(prep.ys.col(j).as_mat(), ctx.run_seed),
-            };
-            if matches!(width, WidthRule::Gp(_)) {
-                return None; // the GP path builds its own regressed target kernels
-            }
-            let plain = kci::centered_target_kernel(prep.ys.col(j).as_mat(), theta, factor_ok);
-            let delta = prep.ds.as_ref().map(|(d, _)| {
-                let theta_d = match &width {
-                    WidthRule::Median => kernel::median_theta(d.col(j).as_mat(), ctx.run_seed),
-                    _ => theta,
-                };
-                kci::centered_target_kernel(d.col(j).as_mat(), theta_d, factor_ok)
-            });
-            Some((plain, delta))
-        })
-        .collect();
+    let shared = shared_target_kernels(prep, n_x, n_s, k, ctx);
     let per_i: Vec<Result<Vec<TestResult>>> = (0..n_x)
         .into_par_iter()
-        .map(|i| {
-            temporal_row(
-                prep,
-                i,
-                n_x,
-                n_s,
-                k,
-                &width,
-                &shared_targets,
-                theta_y_shared,
-                ctx,
-            )
-        })
+        .map(|i| temporal_row(prep, i, n_x, n_s, k, &shared, ctx))
         .collect();
     let mut out = Vec::with_capacity(n_x * n_s);
     for row in per_i {
@@ -537,56 +531,84 @@ fn temporal_kci(
     Ok(out)
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Target kernels once per target (plain and, with subtract_own_state, delta) under the
+/// conditioning set of the typical input (no constant input column); none under the GP rule,
+/// whose target regressions build their own kernels.
+fn shared_target_kernels(
+    prep: &Prepared,
+    n_x: usize,
+    n_s: usize,
+    k: &KciOptions,
+    ctx: &SweepContext<'_>,
+) -> Vec<Option<SharedTargets>> {
+    if matches!(k.width.resolved(), WidthRule::Gp(_)) {
+        return (0..n_s).map(|_| None).collect();
+    }
+    let n = prep.xs.nrows();
+    let dropped = match ctx.keeps_constant_z_columns() {
+        true => 0,
+        false => prep.x_const.len().min(n_x - 1),
+    };
+    let d_z_typical = (n_x - 1 - dropped).max(1);
+    let typical_z = Mat::<f64>::zeros(n, d_z_typical);
+    let conditioner = Conditioner::new(typical_z.as_ref(), k, ctx.run_seed);
+    let shared = |target: MatRef<'_, f64>| SharedTarget {
+        theta: conditioner.z_dependent_target_theta(),
+        kernel: conditioner.target_kernel(target),
+    };
+    (0..n_s)
+        .into_par_iter()
+        .map(|j| {
+            let plain = shared(prep.ys.col(j).as_mat());
+            let delta = prep.ds.as_ref().map(|(_, d, _)| shared(d.col(j).as_mat()));
+            Some((plain, delta))
+        })
+        .collect()
+}
+
+/// The n_s tests of input i under the temporal rule: one conditioner (R_i, A_i) for all.
 fn temporal_row(
     prep: &Prepared,
     i: usize,
     n_x: usize,
     n_s: usize,
     k: &KciOptions,
-    width: &WidthRule,
-    shared: &[Option<(CenteredKernel, Option<CenteredKernel>)>],
-    theta_y_shared: Option<f64>,
+    shared: &[Option<SharedTargets>],
     ctx: &SweepContext<'_>,
 ) -> Result<Vec<TestResult>> {
     ctx.check_cancel()?;
     let mut row = Vec::with_capacity(n_s);
-    let finish_trivial = |row: &mut Vec<TestResult>| {
+    if prep.x_const.contains(&i) {
         for _ in 0..n_s {
             row.push(TestResult::INDEPENDENT);
             ctx.tick();
         }
-    };
-    if prep.x_const.contains(&i) {
-        finish_trivial(&mut row);
         return Ok(row);
     }
-    let zs = conditioning_matrix(prep, i, 0, n_x, n_s, ConditioningRule::Temporal);
+    let xi = prep.xs.col(i).as_mat();
+    let zs = conditioning_matrix(prep, i, 0, n_x, n_s, ctx);
     if zs.ncols() == 0 {
         for j in 0..n_s {
             ctx.check_cancel()?;
-            let (yj, yc) = prep.target(i, j);
-            let r = if yc {
+            let r = if prep.target(i, j).1 {
                 TestResult::INDEPENDENT
             } else {
                 let mut o = k.clone();
                 o.seed = ctx.test_seed(i, j);
-                kci::unconditional_zscored(prep.xs.col(i).as_mat(), yj, &o, ctx.cancel)?
+                kci::unconditional_zscored(&prep.unconditional(i, j), &o, ctx.cancel)?
             };
             row.push(r);
             ctx.tick();
         }
         return Ok(row);
     }
-    let xaug = kernel::hstack_scaled(prep.xs.col(i).as_mat(), zs.as_ref(), 0.5);
-    let n = zs.nrows();
-    if let WidthRule::Gp(g) = width {
-        let theta = kernel::empirical_theta_kci(n, zs.ncols());
+    let conditioner = Conditioner::new(zs.as_ref(), k, ctx.run_seed);
+    let (input, gp_targets) = if matches!(k.width.resolved(), WidthRule::Gp(_)) {
         // The x fit and the n_s y fits of this row are independent rayon tasks, so idle threads
         // take a share of a row (7 rows on 2 threads would otherwise leave one idle).
         // Each fit is sequential and deterministic: results do not depend on the schedule.
-        let (a, bs) = rayon::join(
-            || kci::gp_regressed(xaug.as_ref(), zs.as_ref(), theta, g, false, ctx.cancel),
+        let (input, bs) = rayon::join(
+            || conditioner.regress_input(xi, ctx.cancel),
             || {
                 (0..n_s)
                     .into_par_iter()
@@ -596,71 +618,59 @@ fn temporal_row(
                         if yc {
                             return Ok(None);
                         }
-                        kci::gp_regressed(yj, zs.as_ref(), theta, g, !k.exact_reference, ctx.cancel)
-                            .map(Some)
+                        conditioner.regress_target(None, yj, ctx.cancel).map(Some)
                     })
-                    .collect::<Vec<Result<Option<kci::Regressed>>>>()
+                    .collect::<Vec<Result<Option<Regressed>>>>()
             },
         );
-        let a = a?.into_full();
-        for (j, b) in bs.into_iter().enumerate() {
-            let r = match b? {
-                None => TestResult::INDEPENDENT,
-                Some(b) => kci::conditional_from_ab(&a, &b, k, ctx.test_seed(i, j), ctx.cancel)?,
-            };
-            row.push(r);
-            ctx.tick();
-        }
-        return Ok(row);
-    }
-    let (tx, _, tz) = kci::conditional_thetas(
-        xaug.as_ref(),
-        prep.ys.col(0).as_mat(),
-        zs.as_ref(),
-        width,
-        ctx.run_seed,
-    );
-    let (r, a) = kci::regression_and_a(
-        zs.as_ref(),
-        xaug.as_ref(),
-        tz,
-        tx,
-        k.epsilon,
-        k.exact_reference,
-    )?;
-    let theta_here = kernel::empirical_theta_kci(n, zs.ncols());
+        (input?, Some(bs))
+    } else {
+        (conditioner.regress_input(xi, ctx.cancel)?, None)
+    };
+    let mut gp_targets = gp_targets.map(|bs| bs.into_iter());
     for j in 0..n_s {
         ctx.check_cancel()?;
-        let (yj, yc) = prep.target(i, j);
-        if yc {
-            row.push(TestResult::INDEPENDENT);
-            ctx.tick();
-            continue;
-        }
-        let cached = shared[j].as_ref().and_then(|(plain, delta)| {
-            if prep.uses_delta(i, j) {
-                delta.as_ref()
-            } else {
-                Some(plain)
-            }
-        });
-        let b = match (cached, theta_y_shared) {
-            // The shared kernel used the typical theta; recompute if this z has another d_z.
-            (Some(ky), Some(t)) if t == theta_here => kci::regressed(&r, ky, k.exact_reference),
-            (Some(ky), None) => kci::regressed(&r, ky, k.exact_reference),
-            _ => {
-                let ky = kci::centered_target_kernel(yj, theta_here, !k.exact_reference);
-                kci::regressed(&r, &ky, k.exact_reference)
-            }
+        let b = match gp_targets.as_mut().and_then(Iterator::next) {
+            Some(b) => b?,
+            None => fixed_width_target(prep, &conditioner, &input, shared, i, j, ctx)?,
         };
-        row.push(kci::conditional_from_ab(
-            &a,
-            &b,
-            k,
-            ctx.test_seed(i, j),
-            ctx.cancel,
-        )?);
+        let r = match b {
+            None => TestResult::INDEPENDENT,
+            Some(b) => kci::conditional_from_ab(&input.a, &b, k, ctx.test_seed(i, j), ctx.cancel)?,
+        };
+        row.push(r);
         ctx.tick();
     }
     Ok(row)
+}
+
+/// B_ij under fixed widths: from the target's shared kernel when its precision fits this
+/// conditioning set, else from a kernel of its own; None for a constant target.
+fn fixed_width_target(
+    prep: &Prepared,
+    conditioner: &Conditioner<'_>,
+    input: &RegressedInput,
+    shared: &[Option<SharedTargets>],
+    i: usize,
+    j: usize,
+    ctx: &SweepContext<'_>,
+) -> Result<Option<Regressed>> {
+    let (yj, yc) = prep.target(i, j);
+    if yc {
+        return Ok(None);
+    }
+    let cached = shared[j].as_ref().and_then(|(plain, delta)| {
+        if prep.uses_delta(i, j) {
+            delta.as_ref()
+        } else {
+            Some(plain)
+        }
+    });
+    let b = match (cached, input.shared_regression()) {
+        (Some(t), Some(r)) if t.theta == conditioner.z_dependent_target_theta() => {
+            conditioner.regress_kernel(r, &t.kernel, ctx.cancel)?
+        }
+        _ => conditioner.regress_target(Some(input), yj, ctx.cancel)?,
+    };
+    Ok(Some(b))
 }

@@ -152,7 +152,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", crate::VERSION)?;
     errors::register(m)?;
     m.add_class::<SweepResult>()?;
-    m.add("MIN_ROWS", crate::kci::MIN_ROWS)?;
+    m.add("MIN_ROWS", crate::options::MIN_ROWS)?;
     m.add("MAX_NULL_SAMPLES", crate::null::MAX_NULL_SAMPLES)?;
     m.add("MAX_SAMPLES", crate::batch::MAX_SAMPLES)?;
     m.add("MAX_REPEATS", crate::batch::MAX_REPEATS)?;

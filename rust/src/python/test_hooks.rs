@@ -10,7 +10,7 @@ use pyo3::prelude::*;
 
 use super::convert::to_mat;
 use super::errors::to_pyerr;
-use super::guard::run_guarded;
+use super::guard::{guarded_inline, run_guarded};
 use crate::error::FocusError as CoreError;
 
 /// Test hook: panics inside the guarded runner, so tests can check a core panic becomes
@@ -71,10 +71,34 @@ fn _matrix_checksum(array: PyReadonlyArray2<'_, f64>) -> (usize, usize, f64) {
     (mat.nrows(), mat.ncols(), weighted)
 }
 
+/// Test hook: the GP negative log marginal likelihood of `targets` on `z` under the given
+/// hyperparameters, and its gradient (log length scales, log signal, log noise), so the tests can
+/// check it against an independent multivariate-normal density.
+#[pyfunction]
+fn _gp_nll_for_tests(
+    py: Python<'_>,
+    z: PyReadonlyArray2<'_, f64>,
+    targets: PyReadonlyArray2<'_, f64>,
+    lengthscales: Vec<f64>,
+    signal_variance: f64,
+    noise_variance: f64,
+) -> PyResult<(f64, Vec<f64>)> {
+    let (z, targets) = (to_mat(&z), to_mat(&targets));
+    let hyper = crate::gp::GpHyper {
+        lengthscales,
+        signal_variance,
+        noise_variance,
+    };
+    guarded_inline(py, || {
+        crate::gp::gp_nll_and_grad(z.as_ref(), targets.as_ref(), &hyper)
+    })
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
     m.add_function(wrap_pyfunction!(_spin_for_tests, m)?)?;
     m.add_function(wrap_pyfunction!(_raise_for_tests, m)?)?;
     m.add_function(wrap_pyfunction!(_matrix_checksum, m)?)?;
+    m.add_function(wrap_pyfunction!(_gp_nll_for_tests, m)?)?;
     Ok(())
 }

@@ -12,6 +12,7 @@ Layout (``TrainConfig.out``)::
     fit_report.json        world-model training summary
     metrics.csv            one row per epoch (the same scalars as TensorBoard events in tensorboard/)
     checkpoints/last.pt    atomic, every epoch: agent, MOPO loop state, metrics so far
+    checkpoints/world_model_fit.pt  atomic, every world-model epoch; removed once world_model/ is saved
     policy.pt              the final policy (tensors and JSON-able data only)
     learning_curve.png     evaluation return against gradient steps
     result.json            final evaluation (raw and normalised return)

@@ -1,12 +1,19 @@
-"""The large-n route of the structure step: a block KCI test over every row.
+"""The large-n routes of the structure step: tests that use every row at a cost linear in n.
 
 `discover_structure` and `kci_test` call this module above `max_samples` rows (see
-docs/LARGE_N.md for the method, its null and its assumptions). The numeric work is in the Rust
-core; this module picks the route, checks its options, lays out the (block, input) units and
-runs them on the local thread pool or on Ray (`backend="ray"`), then aggregates.
+docs/LARGE_N.md for the methods, their nulls and their assumptions). Two routes:
 
-Determinism: each unit is computed sequentially and the block sums run in block order, so the
-result depends on the seed only, not on n_jobs or the backend.
+- "residual": a residual-covariance test (kernel ridge regressions of x and y features on z
+  fitted out of fold, Hotelling test of the residual products' batch means, batches long
+  against the measured autocorrelation time). Calibrated on the measured nulls.
+- "block": exact KCI statistics on disjoint row blocks, summed (opt-in: not calibrated).
+
+The numeric work is in the Rust core; this module picks the route, checks its options, lays out
+the independent units (inputs for "residual", (block, input) pairs for "block") and runs them
+on the local thread pool or on Ray (`backend="ray"`).
+
+Determinism: each unit is computed with a fixed reduction order, so the result depends on the
+seed only, not on n_jobs or the backend.
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ from focus_rs import _core
 from focus_rs import _validation as check
 from focus_rs._core import InvalidInputError, InvalidOptionError
 
-LARGE_N_ROUTES = ("auto", "block", "subsample")
+LARGE_N_ROUTES = ("auto", "residual", "block", "subsample")
 BACKENDS = ("local", "ray")
 MIN_BLOCKS = int(_core.LARGE_N_MIN_BLOCKS)
 # Default block size: cost grows as n * block_size^2, and the serial-correlation estimate wants
@@ -105,7 +112,10 @@ def choose_route(
     kernel_width: Any,
     block_size: int | None,
 ) -> str:
-    """ "block" or "subsample" (which also covers n <= max_samples: one sweep on all rows).
+    """ "residual", "block" or "subsample" (which also covers n <= max_samples: one sweep on all rows).
+
+    "auto" takes the residual route when AUTO_RESIDUAL_ROUTE is on (else the block route when
+    AUTO_BLOCK_ROUTE is on) above max_samples.
 
     "auto" takes the block route (when AUTO_BLOCK_ROUTE is on) above max_samples for the default
     calibrated test (KCI, rule "temporal", kernel_width "auto" or "gp") unless `repeats` > 1 asks
@@ -116,6 +126,20 @@ def choose_route(
     if route == "subsample":
         return route
     supported = test == "kci" and rule == "temporal" and kernel_width in ("auto", "gp")
+    if route == "residual" or (route == "auto" and AUTO_RESIDUAL_ROUTE):
+        if route == "auto":
+            fits = supported and n_rows > max_samples and n_rows >= RESIDUAL_MIN_ROWS and repeats == 1
+            return "residual" if fits else "subsample"
+        if not supported:
+            raise InvalidOptionError(
+                "large_n='residual' needs test='kci', rule='temporal' and kernel_width 'auto' or 'gp' "
+                f"(got test={test!r}, rule={rule!r}, kernel_width={kernel_width!r})"
+            )
+        if n_rows < RESIDUAL_MIN_ROWS:
+            raise InvalidOptionError(
+                f"large_n='residual' needs at least {RESIDUAL_MIN_ROWS} rows, got {n_rows}; use large_n='subsample'"
+            )
+        return route
     size = block_size if block_size is not None else default_block_size(n_rows, max_samples)
     enough_rows = n_rows // size >= MIN_BLOCKS
     if route == "block":
@@ -216,3 +240,127 @@ def block_kci_test(
 def block_memory_bytes(block_size: int, workers: int) -> int:
     """Bytes of the block matrices the route holds with `workers` threads (what it checks)."""
     return int(_core.large_n_block_bytes(block_size, workers))
+
+
+# Residual route defaults (docs/LARGE_N.md): Nystrom landmarks per regression, the GP pilot,
+# the most batch means (the shortest batch is n / RESIDUAL_MAX_BATCHES rows) and the random
+# Fourier features added to each side's own columns.
+RESIDUAL_LANDMARKS = 200
+RESIDUAL_PILOT_SIZE = 400
+RESIDUAL_MAX_BATCHES = 50
+RESIDUAL_EXTRA_FEATURES = 1
+# Fewest rows of the residual route (10 rows per batch mean at the most batches).
+RESIDUAL_MIN_ROWS = 10 * RESIDUAL_MAX_BATCHES
+# Whether large_n="auto" takes the residual route above max_samples (kci_test: above
+# KCI_TEST_EXACT_LIMIT); set from the calibration table in docs/LARGE_N.md.
+AUTO_RESIDUAL_ROUTE = False
+
+
+@dataclass(frozen=True)
+class ResidualTest:
+    """One residual test: p, Hotelling statistic, autocorrelation time, batches, F numerator dof."""
+
+    pvalue: float
+    statistic: float
+    autocorr_time: float
+    batches: int
+    dof: int
+
+
+def residual_test(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray | None,
+    *,
+    seed: int,
+    n_jobs: int | None = None,
+    landmarks: int = RESIDUAL_LANDMARKS,
+    max_batches: int = RESIDUAL_MAX_BATCHES,
+) -> ResidualTest:
+    """The residual test of x and y given z on validated float64 (n, d) matrices (z may be None)."""
+    check.check_min_rows(x.shape[0], RESIDUAL_MIN_ROWS, what="the residual route")
+    row = _core.large_n_residual_test(
+        x,
+        y,
+        z,
+        seed,
+        landmarks=check.integer("landmarks", landmarks, minimum=10),
+        pilot_size=RESIDUAL_PILOT_SIZE,
+        max_batches=check.integer("max_batches", max_batches, minimum=10),
+        extra_features=RESIDUAL_EXTRA_FEATURES,
+        n_jobs=n_jobs,
+    )
+    return ResidualTest(float(row[0]), float(row[1]), float(row[2]), int(row[3]), int(row[4]))
+
+
+def residual_discover(
+    state_matrix: np.ndarray,
+    action_matrix: np.ndarray,
+    next_matrix: np.ndarray,
+    *,
+    target: str,
+    subtract_own_state: bool,
+    threshold_rule: str,
+    threshold_level: float | None,
+    seed: int,
+    n_jobs: int | None,
+    backend: str = "local",
+    progress: Callable[[int, int], Any] | None = None,
+) -> tuple[dict[str, Any], BlockPlan]:
+    """The residual sweep; returns the raw result (as `_core.discover`'s, plus `inflation` (the
+    autocorrelation times) and `effective_samples` matrices) and the plan."""
+    n_rows = state_matrix.shape[0]
+    check.check_min_rows(n_rows, RESIDUAL_MIN_ROWS, what="the residual route")
+    backend_name = check.choice("backend", backend, BACKENDS)
+    n_inputs = state_matrix.shape[1] + action_matrix.shape[1]
+    arrays = (state_matrix, action_matrix, next_matrix)
+    settings = {
+        "landmarks": RESIDUAL_LANDMARKS,
+        "pilot_size": RESIDUAL_PILOT_SIZE,
+        "max_batches": RESIDUAL_MAX_BATCHES,
+        "extra_features": RESIDUAL_EXTRA_FEATURES,
+    }
+    if backend_name == "ray":
+        from focus_rs.distributed.ray_backend import run_residual_inputs
+
+        rows = run_residual_inputs(arrays, target, subtract_own_state, seed, settings, n_inputs)
+    else:
+        rows = _core.large_n_residual_sweep(
+            *arrays,
+            target,
+            subtract_own_state,
+            list(range(n_inputs)),
+            seed,
+            n_jobs=n_jobs,
+            progress=progress,
+            **settings,
+        )
+    pvalues = np.ascontiguousarray(rows[:, :, 0])
+    thr = float(_core.choose_threshold(np.ascontiguousarray(pvalues.ravel()), threshold_rule, threshold_level))
+    mask = pvalues <= thr
+    tau = rows[:, :, 2]
+    raw = {
+        "pvalues": pvalues,
+        "statistics": np.ascontiguousarray(rows[:, :, 1]),
+        "edge_frequency": mask.astype(np.float64),
+        "mask": mask,
+        "threshold": thr,
+        "repeat_pvalues": pvalues[None].copy(),
+        "repeat_thresholds": [thr],
+        "samples_per_sweep": n_rows,
+        "sweeps": 1,
+        "inflation": tau,
+        "effective_samples": n_rows / tau,
+    }
+    batches = int(np.min(rows[:, :, 3][rows[:, :, 3] > 0])) if np.any(rows[:, :, 3] > 0) else 0
+    return raw, BlockPlan(
+        block_size=n_rows // max(batches, 1),
+        pilot_size=RESIDUAL_PILOT_SIZE,
+        n_blocks=batches,
+        backend=backend_name,
+    )
+
+
+def auto_residual(n_rows: int) -> bool:
+    """Whether kci_test's large_n="auto" takes the residual route at n_rows."""
+    return AUTO_RESIDUAL_ROUTE and n_rows > KCI_TEST_EXACT_LIMIT

@@ -135,6 +135,13 @@ def kci_test(
             "large_n='block' needs kernel_width 'auto' or 'gp', null='gamma' and exact_reference=False"
         )
     auto_block = _large_n.AUTO_BLOCK_ROUTE and n_rows > _large_n.KCI_TEST_EXACT_LIMIT
+    if route == "residual" and not block_ok:
+        raise InvalidOptionError(
+            "large_n='residual' needs kernel_width 'auto' or 'gp', null='gamma' and exact_reference=False"
+        )
+    if route == "residual" or (route == "auto" and block_ok and _large_n.auto_residual(n_rows)):
+        res = _large_n.residual_test(x_matrix, y_matrix, z_matrix, seed=seed_value, n_jobs=jobs)
+        return KCIResult(pvalue=res.pvalue, statistic=res.statistic, null="F", kernel_width=width, n_samples=n_rows)
     if route == "block" or (route == "auto" and block_ok and auto_block):
         pvalue, statistic, _, _ = _large_n.block_kci_test(
             x_matrix, y_matrix, z_matrix, block_size=block_size, seed=seed_value, n_jobs=jobs
@@ -311,9 +318,9 @@ def discover_structure(
         kernel_width=width,
         block_size=block_size,
     )
-    if backend_name == "ray" and route != "block":
+    if backend_name == "ray" and route not in ("block", "residual"):
         raise InvalidOptionError(
-            "backend='ray' runs the block route only; use large_n='block' (or 'auto' above max_samples)"
+            "backend='ray' runs the large-n routes only; use large_n='residual' or 'block' (or 'auto' above max_samples)"
         )
     options["large_n"] = route
     # large-n route: end
@@ -353,6 +360,21 @@ def discover_structure(
                 progress=callback,
             )
             options.update(block_size=plan.block_size, pilot_size=plan.pilot_size, blocks=plan.n_blocks)
+        elif route == "residual":
+            raw, plan = _large_n.residual_discover(
+                state_matrix,
+                action_matrix,
+                next_matrix,
+                target=options["target"],
+                subtract_own_state=subtract_own_state,
+                threshold_rule=threshold_rule,
+                threshold_level=threshold_level,
+                seed=options["seed"],
+                n_jobs=jobs,
+                backend=backend_name,
+                progress=callback,
+            )
+            options.update(pilot_size=plan.pilot_size, batches=plan.n_blocks)
         else:
             # large-n route: end
             raw = _core.discover(

@@ -40,6 +40,7 @@ use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+pub mod residual;
 #[cfg(test)]
 mod tests;
 

@@ -1,16 +1,20 @@
-"""Calibration and power of the large-n (block) KCI route, with iid and serially dependent rows.
+"""Calibration and power of the large-n routes (residual, block), with iid and serially dependent rows.
 
-    python scripts/calibration/large_n_calibration.py null  [--n 20000] [--dz 1 3 6 12] [--repeats 200]
+    python scripts/calibration/large_n_calibration.py null  [--method residual] [--n 20000] [--dz 1 3 6 12]
+        [--scenario nonlinear single-index heavy-tails discrete-z] [--repeats 200]
     python scripts/calibration/large_n_calibration.py ar    [--n 2000 20000] [--phi 0.9 0.99] [--episode 100 1000]
     python scripts/calibration/large_n_calibration.py power [--dependence 0.05] [--repeats 50]
 
-null:  rejection rate at alpha of `kci_test(..., large_n="block")` on the iid nonlinear nulls of
-       benches/synthetic.ci_triple (x and y nonlinear in a correlated z).
+--method residual (default): focus_rs.large_n.residual_test; block: kci_test(..., large_n="block").
+null:  rejection rate at alpha on iid nulls: "nonlinear" is benches/synthetic.ci_triple (x and y
+       nonlinear in a correlated z); "single-index" makes x and y the same-shaped functions of one
+       oblique direction of z (the case an axis-aligned kernel misses); "heavy-tails" adds
+       Student-t(3) noise and a Student-t(3) z; "discrete-z" rounds z to 5 levels per column.
 ar:    the same null laid out in time: within each episode z, and the noises of x and y, follow
        AR(1) processes with coefficient phi (rows are consecutive time steps); n <= 5000 runs the
        exact test on all rows (what discover_structure does at n <= max_samples), larger n the
        block route.
-power: y += dependence * sin(2 x): the exact test at n = 2000 against the block route at --n.
+power: y += dependence * sin(2 x): the exact test at n = 2000 against the large-n route at --n.
 Every rate is printed with its Clopper-Pearson 95% interval (scipy.stats.binomtest).
 Seeds: problem r of a cell uses Generator(PCG64([seed, tag, n, dz, r])).
 """
@@ -30,6 +34,7 @@ from scipy.stats import binomtest
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "benches"))
 import focus_rs
 import synthetic
+from focus_rs import large_n
 
 
 def load_average() -> list[str]:
@@ -69,22 +74,66 @@ def ar_triple(rng: np.random.Generator, n: int, d_z: int, phi: float, episode: i
     return x[:, None], y[:, None], z
 
 
+def scenario_triple(rng: np.random.Generator, n: int, d_z: int, scenario: str, dependence: float = 0.0):
+    """One iid null (dependence 0) of the named scenario; x, y (n, 1), z (n, d_z)."""
+    if scenario == "nonlinear":
+        return synthetic.ci_triple(rng, n, d_z, dependence=dependence)
+    if scenario == "single-index":
+        z = synthetic.correlated_normal(rng, n, d_z, 0.5)
+        s = z.sum(axis=1) / np.sqrt(d_z * (1 + 0.5 * (d_z - 1)))
+        x = np.sin(2.0 * s) + 0.3 * rng.standard_normal(n)
+        y = np.sin(2.0 * s) + 0.5 * s**2 + 0.3 * rng.standard_normal(n)
+    elif scenario == "heavy-tails":
+        z = rng.standard_t(3, size=(n, d_z)) / np.sqrt(3.0)
+        w_x = rng.normal(size=d_z) / np.sqrt(d_z)
+        w_y = rng.normal(size=d_z) / np.sqrt(d_z)
+        x = np.sin(1.5 * z @ w_x) + 0.5 * np.tanh(z[:, -1]) + 0.3 * rng.standard_t(3, size=n)
+        y = np.cos(1.2 * z @ w_y) + 0.3 * np.tanh(z[:, 0]) ** 2 + 0.3 * rng.standard_t(3, size=n)
+    elif scenario == "discrete-z":
+        z = np.round(np.clip(synthetic.correlated_normal(rng, n, d_z, 0.5), -2, 2))
+        w_x = rng.normal(size=d_z) / np.sqrt(d_z)
+        w_y = rng.normal(size=d_z) / np.sqrt(d_z)
+        x = np.sin(1.5 * z @ w_x) + 0.5 * np.tanh(z[:, -1]) + 0.3 * rng.standard_normal(n)
+        y = np.cos(1.2 * z @ w_y) + 0.3 * z[:, 0] ** 2 + 0.3 * rng.standard_normal(n)
+    else:
+        raise ValueError(f"unknown scenario {scenario!r}")
+    y = y + dependence * np.sin(2.0 * x)
+    return x[:, None], y[:, None], z
+
+
 BLOCK_SIZE: int | None = None
+METHOD = "residual"
 
 
-def pvalue(x, y, z, n: int, seed: int) -> float:
-    route = "block" if n > 5000 else "subsample"
-    return float(focus_rs.kci_test(x, y, z, seed=seed, large_n=route, block_size=BLOCK_SIZE).pvalue)
+def pvalue(x, y, z, n: int, seed: int) -> tuple[float, float, int]:
+    """(p, autocorrelation time, batches) of the chosen route; n <= 5000 runs the exact test."""
+    if n <= 5000:
+        return float(focus_rs.kci_test(x, y, z, seed=seed, large_n="subsample").pvalue), 1.0, 0
+    if METHOD == "block":
+        return float(focus_rs.kci_test(x, y, z, seed=seed, large_n="block", block_size=BLOCK_SIZE).pvalue), 1.0, 0
+    res = large_n.residual_test(x, y, z, seed=seed, n_jobs=1)
+    return res.pvalue, res.autocorr_time, res.batches
 
 
 def run_cell(label: str, make, n: int, repeats: int, alpha: float) -> None:
     start = time.perf_counter()
     rejections = 0
+    taus, batches = [], []
     for r in range(repeats):
         x, y, z = make(r)
-        rejections += pvalue(x, y, z, n, seed=r) <= alpha
+        p, tau, b = pvalue(x, y, z, n, seed=r)
+        rejections += p <= alpha
+        taus.append(tau)
+        batches.append(b)
+        if (r + 1) % 10 == 0:  # partial counts, so that a cut-short run still reports
+            print(f"# {label} n={n}: {rejections} of {r + 1} rejected", file=sys.stderr, flush=True)
     secs = time.perf_counter() - start
-    print(f"| {label} | {n} | {repeats} | {interval(rejections, repeats)} | {secs / repeats:.2f} |", flush=True)
+    method = METHOD if n > 5000 else "exact"
+    print(
+        f"| {label} | {method} | {n} | {repeats} | {interval(rejections, repeats)} | "
+        f"{np.median(taus):.1f} | {int(np.median(batches))} | {secs / repeats:.2f} |",
+        flush=True,
+    )
 
 
 def main() -> None:
@@ -99,19 +148,32 @@ def main() -> None:
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--block-size", type=int, default=None, help="rows per block (default: the route's)")
+    parser.add_argument("--method", choices=["residual", "block"], default="residual")
+    parser.add_argument(
+        "--scenario", nargs="+", default=["nonlinear"], choices=["nonlinear", "single-index", "heavy-tails", "discrete-z"]
+    )
     args = parser.parse_args()
-    global BLOCK_SIZE
+    global BLOCK_SIZE, METHOD
     BLOCK_SIZE = args.block_size
+    METHOD = args.method
     print(f"load average: {load_average()}")
-    print("| cell | n | repeats | rejection rate [95% CI] | s/test |\n| --- | --- | --- | --- | --- |")
+    print(
+        "| cell | route | n | repeats | rejection rate [95% CI] | median tau | median batches | s/test |\n"
+        "| --- | --- | --- | --- | --- | --- | --- | --- |"
+    )
     if args.mode == "null":
         for n in args.n or [20000]:
-            for dz in args.dz or [1, 3, 6, 12]:
-                def make(r, n=n, dz=dz):
-                    rng = np.random.Generator(np.random.PCG64([args.seed, 1, n, dz, r]))
-                    return synthetic.ci_triple(rng, n, dz)
+            for scenario in args.scenario:
+                for dz in args.dz or [1, 3, 6, 12]:
+                    tag = ["nonlinear", "single-index", "heavy-tails", "discrete-z"].index(scenario)
 
-                run_cell(f"iid null, dz={dz}", make, n, args.repeats, args.alpha)
+                    def make(r, n=n, dz=dz, scenario=scenario, tag=tag):
+                        # The nonlinear cells keep their original seeds (tag 0 adds no entry).
+                        key = [args.seed, 1, n, dz, r] + ([10 + tag] if tag else [])
+                        rng = np.random.Generator(np.random.PCG64(key))
+                        return scenario_triple(rng, n, dz, scenario)
+
+                    run_cell(f"iid {scenario} null, dz={dz}", make, n, args.repeats, args.alpha)
     elif args.mode == "ar":
         for n in args.n or [2000, 20000]:
             for phi in args.phi:

@@ -23,3 +23,21 @@ def test_ray_backend_equals_local_backend():
     assert np.array_equal(local.pvalues, remote.pvalues)
     assert np.array_equal(local.statistics, remote.statistics)
     assert np.array_equal(local.mask, remote.mask)
+
+
+def test_ray_backend_equals_local_backend_on_the_residual_route():
+    rng = np.random.default_rng(1)
+    n = 1500
+    s = rng.uniform(-1.5, 1.5, size=(n, 2))
+    a = rng.uniform(-1, 1, size=(n, 1))
+    nxt = np.column_stack([0.8 * s[:, 0] + 0.8 * a[:, 0], np.sin(s[:, 1]) + 0.1 * s[:, 0]])
+    nxt += 0.2 * rng.standard_normal(nxt.shape)
+    local = discover_structure(s, a, nxt, large_n="residual", seed=3, n_jobs=2)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = discover_structure(s, a, nxt, large_n="residual", seed=3, backend="ray")
+    finally:
+        ray.shutdown()
+    assert np.array_equal(local.pvalues, remote.pvalues)
+    assert np.array_equal(local.statistics, remote.statistics)
+    assert np.array_equal(local.mask, remote.mask)

@@ -133,3 +133,78 @@ def test_block_memory_is_stated_per_worker():
     assert large_n.block_memory_bytes(500, 2) == 2 * large_n.block_memory_bytes(500, 1)
     assert large_n.block_memory_bytes(500, 1) == 6 * 501 * 501 * 8
     assert focus_rs.discover_structure is discover_structure
+
+
+# ---------------------------------------------------------------------------------------------
+# The residual route
+# ---------------------------------------------------------------------------------------------
+
+
+def test_residual_route_recovers_the_graph_and_is_bit_identical_for_one_and_two_threads():
+    s, a, nxt = small_system(3000, 0)
+    one = discover_structure(s, a, nxt, large_n="residual", seed=2, n_jobs=1)
+    two = discover_structure(s, a, nxt, large_n="residual", seed=2, n_jobs=2)
+    assert one.options["large_n"] == "residual"
+    assert np.array_equal(one.mask, TRUE_MASK), one.pvalues
+    assert np.array_equal(one.pvalues, two.pvalues)
+    assert np.array_equal(one.statistics, two.statistics)
+    assert one.samples_per_sweep == 3000
+    assert 0 < one.effective_samples <= 3000
+    assert one.options["batches"] >= 10
+
+
+def test_residual_route_is_chosen_by_auto_when_switched_on(monkeypatch):
+    s, a, nxt = small_system(1500, 0)
+    monkeypatch.setattr(large_n, "AUTO_RESIDUAL_ROUTE", True)
+    assert discover_structure(s, a, nxt, max_samples=500, seed=1).options["large_n"] == "residual"
+    assert discover_structure(s[:400], a[:400], nxt[:400], max_samples=500).options["large_n"] == "subsample"
+
+
+def test_residual_test_calibration_smoke():
+    """40 seeded nulls of 2000 rows: rejections at alpha 0.05 within the binomial 99.9% bound."""
+    repeats, alpha = 40, 0.05
+    rejections = sum(
+        kci_test(*null_problem(2000, r), large_n="residual", seed=r).pvalue <= alpha for r in range(repeats)
+    )
+    assert rejections <= binom.ppf(0.999, repeats, alpha), rejections
+
+
+def test_residual_test_calibration_smoke_under_serial_dependence():
+    """30 nulls whose z and noises are AR(1) in time (phi 0.95, one episode of 3000 rows): the
+    batch means stay calibrated where a test that assumes independent rows rejects most."""
+    repeats, alpha, n, phi = 30, 0.05, 3000, 0.95
+    rejections = 0
+    for r in range(repeats):
+        rng = np.random.default_rng([9, r])
+        e = rng.standard_normal((n, 4))
+        ar = np.empty_like(e)
+        ar[0] = e[0]
+        for t in range(1, n):
+            ar[t] = phi * ar[t - 1] + np.sqrt(1 - phi * phi) * e[t]
+        z = ar[:, :2]
+        x = np.sin(1.5 * z[:, 0]) + 0.3 * ar[:, 2]
+        y = np.cos(1.2 * z[:, 1]) + 0.3 * z[:, 0] ** 2 + 0.3 * ar[:, 3]
+        res = large_n.residual_test(x[:, None], y[:, None], z, seed=r)
+        assert res.batches < large_n.RESIDUAL_MAX_BATCHES  # the ladder saw the serial dependence
+        rejections += res.pvalue <= alpha
+    assert rejections <= binom.ppf(0.999, repeats, alpha), rejections
+
+
+def test_residual_test_power():
+    """A dependence the exact test on 400 rows mostly misses is found on 4000 rows."""
+    hits = sum(
+        kci_test(*null_problem(4000, 100 + r, 0.15), large_n="residual", seed=r).pvalue <= 0.05 for r in range(10)
+    )
+    assert hits >= 9, hits
+
+
+def test_residual_route_errors_name_the_route():
+    x, y, z = null_problem(400, 1)
+    with pytest.raises(InvalidInputError, match="residual route"):
+        kci_test(x, y, z, large_n="residual")
+    s, a, nxt = small_system(400, 0)
+    with pytest.raises(InvalidOptionError, match="large_n='residual' needs at least"):
+        discover_structure(s, a, nxt, large_n="residual")
+    s, a, nxt = small_system(1000, 0)
+    with pytest.raises(InvalidOptionError, match="large_n='residual' needs test='kci'"):
+        discover_structure(s, a, nxt, large_n="residual", test="fisherz")

@@ -1,4 +1,4 @@
-"""Ray backend of the large-n route: the (block, input) units as Ray tasks.
+"""Ray backend of the large-n routes: the (block, input) units or the inputs as Ray tasks.
 
 Each task computes a contiguous chunk of units with the same core function as the local
 backend, on one thread; the chunks are put back in unit order, so the moments (and therefore
@@ -58,4 +58,35 @@ def run_units(
     fits_ref = ray.put(fits)
     chunks = [units[start : start + units_per_task] for start in range(0, len(units), units_per_task)]
     futures = [remote.remote(arrays_ref, target, subtract_own_state, block_size, fits_ref, c) for c in chunks]
+    return np.concatenate(ray.get(futures), axis=0)
+
+
+def _residual_task(
+    arrays: tuple[np.ndarray, np.ndarray, np.ndarray],
+    target: str,
+    subtract_own_state: bool,
+    seed: int,
+    settings: dict[str, int],
+    inputs: list[int],
+) -> np.ndarray:
+    from focus_rs import _core
+
+    return _core.large_n_residual_sweep(*arrays, target, subtract_own_state, inputs, seed, n_jobs=1, **settings)
+
+
+def run_residual_inputs(
+    arrays: tuple[np.ndarray, np.ndarray, np.ndarray],
+    target: str,
+    subtract_own_state: bool,
+    seed: int,
+    settings: dict[str, int],
+    n_inputs: int,
+) -> np.ndarray:
+    """Residual tests of every input (one Ray task per input), stacked in input order."""
+    ray = _import_ray()
+    if not ray.is_initialized():
+        ray.init()
+    remote = ray.remote(num_cpus=1)(_residual_task)
+    arrays_ref = ray.put(arrays)
+    futures = [remote.remote(arrays_ref, target, subtract_own_state, seed, settings, [i]) for i in range(n_inputs)]
     return np.concatenate(ray.get(futures), axis=0)

@@ -5,6 +5,7 @@
 //! `large_n_aggregate`; `large_n_discover` runs the three locally in one call.
 use super::{invalid_option, run_guarded, to_mat};
 use crate::error::FocusError as CoreError;
+use crate::large_n::residual::{self, ResidualOptions, ResidualResult};
 use crate::large_n::{self, BlockOptions, ProblemFit, SideFit, SweepData};
 use crate::Target;
 use numpy::ndarray::{Array2, Array3};
@@ -22,6 +23,17 @@ fn parse_target(py: Python<'_>, target: &str) -> PyResult<Target> {
             format!("target must be 'next' or 'delta', got {other:?}"),
         )),
     }
+}
+
+/// The sweep's z-scored data from the three converted arrays (one place for every entry point).
+fn sweep_data(
+    s: &faer::Mat<f64>,
+    a: &faer::Mat<f64>,
+    ns: &faer::Mat<f64>,
+    target: Target,
+    subtract_own_state: bool,
+) -> Result<SweepData, CoreError> {
+    SweepData::new(s.as_ref(), a.as_ref(), ns.as_ref(), target, subtract_own_state)
 }
 
 fn block_options(
@@ -118,13 +130,7 @@ fn large_n_fit<'py>(
     let opts = block_options(block_size, pilot_size, seed, gp_max_iter);
     let (s, a, ns) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
     let (fits, n_blocks, n_s) = run_guarded(py, 1, None, move |_| {
-        let data = SweepData::new(
-            s.as_ref(),
-            a.as_ref(),
-            ns.as_ref(),
-            target,
-            subtract_own_state,
-        )?;
+        let data = sweep_data(&s, &a, &ns, target, subtract_own_state)?;
         let n_blocks = opts.n_blocks(data.xs.nrows())?;
         let fits = pool(n_jobs)?.install(|| large_n::fit_sweep(&data, n_blocks, &opts))?;
         Ok((fits, n_blocks, data.n_outputs()))
@@ -178,13 +184,7 @@ fn large_n_units<'py>(
     let total = unit_list.len();
     let n_s = s.ncols();
     let flat = run_guarded(py, total, progress.as_ref(), move |control| {
-        let data = SweepData::new(
-            s.as_ref(),
-            a.as_ref(),
-            ns.as_ref(),
-            target,
-            subtract_own_state,
-        )?;
+        let data = sweep_data(&s, &a, &ns, target, subtract_own_state)?;
         let n_blocks = opts.n_blocks(data.xs.nrows())?;
         let fits = decode_fits(&fits, data.n_inputs(), data.n_outputs())?;
         let workers = crate::resources::resolve_workers(n_jobs);
@@ -300,12 +300,136 @@ fn large_n_block_bytes(block_size: usize, workers: usize) -> u64 {
     large_n::block_bytes(block_size, workers)
 }
 
+fn residual_options(
+    seed: u64,
+    landmarks: usize,
+    pilot_size: usize,
+    max_batches: usize,
+    extra_features: usize,
+    gp_max_iter: usize,
+) -> ResidualOptions {
+    let mut o = ResidualOptions::new(seed);
+    o.landmarks = landmarks;
+    o.pilot_size = pilot_size;
+    o.max_batches = max_batches;
+    o.extra_features = extra_features;
+    o.gp.max_iter = gp_max_iter;
+    o
+}
+
+fn residual_row(r: &ResidualResult) -> [f64; 5] {
+    [
+        r.pvalue,
+        r.statistic,
+        r.autocorr_time,
+        r.batches as f64,
+        r.dof as f64,
+    ]
+}
+
+/// One residual test; returns [pvalue, statistic, autocorrelation time, batches, dof].
+#[pyfunction]
+#[pyo3(signature = (x, y, z, seed, landmarks=300, pilot_size=400, max_batches=50, extra_features=1,
+    gp_max_iter=100, n_jobs=None))]
+#[allow(clippy::too_many_arguments)]
+fn large_n_residual_test(
+    py: Python<'_>,
+    x: PyReadonlyArray2<'_, f64>,
+    y: PyReadonlyArray2<'_, f64>,
+    z: Option<PyReadonlyArray2<'_, f64>>,
+    seed: u64,
+    landmarks: usize,
+    pilot_size: usize,
+    max_batches: usize,
+    extra_features: usize,
+    gp_max_iter: usize,
+    n_jobs: Option<usize>,
+) -> PyResult<[f64; 5]> {
+    let opts = residual_options(seed, landmarks, pilot_size, max_batches, extra_features, gp_max_iter);
+    let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
+    let r = run_guarded(py, 1, None, move |control| {
+        let out = pool(n_jobs)?.install(|| {
+            residual::residual_test(x.as_ref(), y.as_ref(), z.as_ref().map(|z| z.as_ref()), &opts)
+        })?;
+        control.report(1, 1);
+        Ok(out)
+    })?;
+    Ok(residual_row(&r))
+}
+
+/// Residual tests of the listed inputs of a temporal sweep against every target;
+/// returns (len(inputs), n_s, 5): [pvalue, statistic, autocorrelation time, batches, dof].
+#[pyfunction]
+#[pyo3(signature = (states, actions, next_states, target, subtract_own_state, inputs, seed,
+    landmarks=300, pilot_size=400, max_batches=50, extra_features=1, gp_max_iter=100, n_jobs=None,
+    progress=None))]
+#[allow(clippy::too_many_arguments)]
+fn large_n_residual_sweep<'py>(
+    py: Python<'py>,
+    states: PyReadonlyArray2<'py, f64>,
+    actions: PyReadonlyArray2<'py, f64>,
+    next_states: PyReadonlyArray2<'py, f64>,
+    target: &str,
+    subtract_own_state: bool,
+    inputs: Vec<i64>,
+    seed: u64,
+    landmarks: usize,
+    pilot_size: usize,
+    max_batches: usize,
+    extra_features: usize,
+    gp_max_iter: usize,
+    n_jobs: Option<usize>,
+    progress: Option<Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
+    let target = parse_target(py, target)?;
+    let opts = residual_options(seed, landmarks, pilot_size, max_batches, extra_features, gp_max_iter);
+    let (s, a, ns) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
+    let n_x = s.ncols() + a.ncols();
+    let mut input_list = Vec::with_capacity(inputs.len());
+    for &i in &inputs {
+        if i < 0 || i as usize >= n_x {
+            return Err(invalid_option(
+                py,
+                format!("inputs: {i} is outside the {n_x} inputs (states then actions)"),
+            ));
+        }
+        input_list.push(i as usize);
+    }
+    let total = input_list.len();
+    let n_s = s.ncols();
+    let rows = run_guarded(py, total, progress.as_ref(), move |control| {
+        let data = sweep_data(&s, &a, &ns, target, subtract_own_state)?;
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let pool = pool(n_jobs)?;
+        let mut out = Vec::with_capacity(total);
+        for &i in &input_list {
+            if control.cancel.load(Ordering::Relaxed) {
+                return Err(CoreError::Interrupted);
+            }
+            out.push(pool.install(|| residual::residual_sweep_input(&data, i, &opts))?);
+            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+            control.report(d, total);
+        }
+        Ok(out)
+    })?;
+    let values: Vec<f64> = rows
+        .iter()
+        .flat_map(|row| row.iter().flat_map(residual_row))
+        .collect();
+    let out = Array3::from_shape_vec((total, n_s, 5), values).map_err(|_| {
+        super::FocusError::new_err("internal error: residual results have the wrong length")
+    })?;
+    Ok(out.into_pyarray(py))
+}
+
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(large_n_fit, m)?)?;
     m.add_function(wrap_pyfunction!(large_n_units, m)?)?;
     m.add_function(wrap_pyfunction!(large_n_aggregate, m)?)?;
     m.add_function(wrap_pyfunction!(large_n_kci_test, m)?)?;
     m.add_function(wrap_pyfunction!(large_n_block_bytes, m)?)?;
+    m.add_function(wrap_pyfunction!(large_n_residual_test, m)?)?;
+    m.add_function(wrap_pyfunction!(large_n_residual_sweep, m)?)?;
     m.add("LARGE_N_MIN_BLOCKS", large_n::MIN_BLOCKS)?;
     Ok(())
 }

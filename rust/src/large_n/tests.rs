@@ -125,3 +125,91 @@ fn inflation_is_one_for_independent_blocks_and_large_for_correlated_ones() {
     let shifted: Vec<[f64; 3]> = iid.iter().map(|m| [m[0] + 5.0, m[1], m[2]]).collect();
     assert!((serial_inflation(&shifted) - serial_inflation(&iid)).abs() < 1e-9);
 }
+
+mod residual_route {
+    use super::super::residual::*;
+    use super::*;
+
+    fn ar_products(n: usize, phi: f64, seed: u64) -> Mat<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (mut a, mut b) = (0.0f64, 0.0f64);
+        let scale = (1.0 - phi * phi).sqrt();
+        Mat::from_fn(n, 1, |_, _| {
+            let (ga, gb): (f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
+            a = phi * a + scale * ga;
+            b = phi * b + scale * gb;
+            a * b
+        })
+    }
+
+    #[test]
+    fn residual_test_is_bit_identical_for_any_thread_count() {
+        let (x, y, z) = system(3000, 0.0, 1);
+        let opts = ResidualOptions::new(3);
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| residual_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap())
+        };
+        let one = run(1);
+        assert_eq!(one, run(2));
+        assert_eq!(one, run(3));
+        assert_eq!(one.batches, 50);
+    }
+
+    #[test]
+    fn residual_test_detects_dependence_and_accepts_the_null() {
+        let opts = ResidualOptions::new(0);
+        let (x, y, z) = system(3000, 0.3, 2);
+        let dep = residual_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap();
+        assert!(dep.pvalue < 1e-4, "{dep:?}");
+        let (x, y, z) = system(3000, 0.0, 2);
+        let ind = residual_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap();
+        assert!(ind.pvalue > 0.01, "{ind:?}");
+    }
+
+    #[test]
+    fn too_few_rows_is_an_option_error() {
+        let (x, y, z) = system(400, 0.0, 2);
+        let err = residual_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &ResidualOptions::new(0))
+            .unwrap_err();
+        assert!(
+            matches!(err, FocusError::InvalidOption(ref m) if m.contains("residual route")),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn f_survival_matches_statrs_fisher_snedecor() {
+        use statrs::distribution::{ContinuousCDF, FisherSnedecor};
+        for &(f, d1, d2) in &[(0.5, 4.0, 40.0), (2.6, 4.0, 46.0), (9.0, 1.0, 10.0), (30.0, 9.0, 11.0)] {
+            let want = 1.0 - FisherSnedecor::new(d1, d2).unwrap().cdf(f);
+            assert!((f_survival(f, d1, d2) - want).abs() < 1e-10, "{f} {d1} {d2}");
+        }
+        assert_eq!(f_survival(0.0, 2.0, 5.0), 1.0);
+        assert_eq!(f_survival(f64::NAN, 2.0, 5.0), 1.0);
+    }
+
+    #[test]
+    fn batches_lengthen_with_the_autocorrelation_time() {
+        let iid = batch_hotelling(ar_products(20_000, 0.0, 5).as_ref(), 50).unwrap();
+        assert_eq!(iid.batches, 50, "{iid:?}");
+        assert!(iid.autocorr_time < 2.0, "{iid:?}");
+        // Product of two AR(1) with phi = 0.95: tau = (1 + 0.9025) / (1 - 0.9025), about 19.5.
+        let slow = batch_hotelling(ar_products(20_000, 0.95, 5).as_ref(), 50).unwrap();
+        assert!(slow.autocorr_time > 8.0, "{slow:?}");
+        assert!(slow.batches < 50, "{slow:?}");
+        assert!(20_000.0 / slow.batches as f64 >= BATCH_AUTOCORR_TIMES * slow.autocorr_time || slow.batches <= 14);
+    }
+
+    #[test]
+    fn batch_hotelling_is_calibrated_on_serially_dependent_nulls() {
+        // 200 AR(1) nulls with phi = 0.95: rejections at 0.05 within the binomial 99.9% range.
+        let rejected = (0..200)
+            .filter(|&s| batch_hotelling(ar_products(5_000, 0.95, 100 + s).as_ref(), 50).unwrap().pvalue <= 0.05)
+            .count();
+        assert!((2..=22).contains(&rejected), "{rejected} of 200");
+    }
+}

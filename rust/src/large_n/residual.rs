@@ -1,0 +1,539 @@
+//! The residual route: a cross-fitted, batch-means residual-covariance test of x and y given z.
+//!
+//! Method (a generalised covariance measure with out-of-fold regressions):
+//! - Features. Each side gets its z-scored columns plus `extra_features` seeded random Fourier
+//!   features sqrt(2) cos(w . u + b) (w ~ N(0, I), b ~ U(0, 2 pi)), so the test sees more than
+//!   the linear covariance of the residuals.
+//! - Regressions. The features of each side are regressed on z by Nystrom kernel ridge with the
+//!   GP kernel (ARD length scales, signal, noise and the index column) learned once on a seeded
+//!   pilot. The rows are cut into 2 * FOLD_CHUNKS contiguous chunks, alternately in two folds;
+//!   each fold's residuals come from the regression fitted on the other fold, so a row's own
+//!   noise never enters its fitted value. Cost O(n m^2) per side for m landmarks; the kernel is
+//!   streamed in row chunks (never an n x n or an n x m matrix).
+//! - Statistic. R_t = vec(rx_t rx_t^T ...): the products of every x-residual feature with every
+//!   y-residual feature (p = q_x q_y columns). Under the null E[R_t] = 0 up to the product of
+//!   the two regression errors, which is why the regressions are fitted well (GP kernel, all
+//!   rows) rather than on a block.
+//! - Null with serial dependence. R_t is averaged over contiguous batches (batch means). The
+//!   batch length L is the smallest on a doubling ladder from n / max_batches with
+//!   L >= BATCH_AUTOCORR_TIMES * tau(L), tau(L) = L var(batch means) / var(R) the estimated
+//!   integrated autocorrelation time (the largest over the p columns): batches then hold nearly
+//!   independent sums even when the rows are time steps of long episodes. With b batches the
+//!   Hotelling statistic of the batch means gives (b - p) / (p (b - 1)) T^2 ~ F(p, b - p).
+//!   The effective sample size reported is n / tau.
+//!
+//! Determinism: every reduction runs in row order inside one task; the two folds and the sides
+//! are independent rayon tasks, so the p-value does not depend on the thread count.
+use super::{index_map, mix, pilot_rows, take_rows, SideFit};
+use crate::error::{FocusError, Result};
+use crate::gp::{self, GpHyper, GpOptions};
+use crate::kernel;
+use crate::linalg;
+use faer::{Mat, MatRef};
+use rand::Rng;
+use rand_chacha::rand_core::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
+
+/// Contiguous chunks per fold (the folds alternate chunk by chunk).
+pub const FOLD_CHUNKS: usize = 10;
+/// Rows of kernel evaluated at once while streaming the Nystrom normal equations.
+const STREAM_ROWS: usize = 1024;
+/// A batch must be this many estimated autocorrelation times long.
+pub const BATCH_AUTOCORR_TIMES: f64 = 10.0;
+/// Fewest batches beyond the p columns of the statistic (the F null's denominator degrees).
+pub const MIN_EXTRA_BATCHES: usize = 6;
+/// Rows per batch at the most batches (the smallest n the route accepts is this x max_batches).
+pub const MIN_ROWS_PER_BATCH: usize = 10;
+/// Relative jitter of the landmark kernel in the Nystrom normal equations.
+const LANDMARK_JITTER: f64 = 1e-8;
+/// Eigenvalues of the batch covariance below this share of the largest are dropped.
+const COVARIANCE_RTOL: f64 = 1e-9;
+
+/// Options of the residual route.
+#[derive(Debug, Clone)]
+pub struct ResidualOptions {
+    /// Nystrom landmarks per regression.
+    pub landmarks: usize,
+    /// Rows of the seeded pilot on which the GP hyperparameters are learned.
+    pub pilot_size: usize,
+    /// Most batches (the shortest batch is n / max_batches rows).
+    pub max_batches: usize,
+    /// Random Fourier features added to each side's columns.
+    pub extra_features: usize,
+    pub gp: GpOptions,
+    pub seed: u64,
+}
+
+impl ResidualOptions {
+    pub fn new(seed: u64) -> Self {
+        Self {
+            landmarks: 300,
+            pilot_size: 400,
+            max_batches: 50,
+            extra_features: 1,
+            gp: GpOptions::default(),
+            seed,
+        }
+    }
+
+    fn check(&self, n: usize) -> Result<()> {
+        if self.landmarks < 10 {
+            return Err(FocusError::InvalidOption(format!(
+                "landmarks must be >= 10, got {}",
+                self.landmarks
+            )));
+        }
+        if self.pilot_size < 20 {
+            return Err(FocusError::InvalidOption(format!(
+                "pilot_size must be >= 20, got {}",
+                self.pilot_size
+            )));
+        }
+        if self.max_batches < 10 {
+            return Err(FocusError::InvalidOption(format!(
+                "max_batches must be >= 10, got {}",
+                self.max_batches
+            )));
+        }
+        let least = MIN_ROWS_PER_BATCH * self.max_batches;
+        if n < least {
+            return Err(FocusError::InvalidOption(format!(
+                "the residual route needs at least {least} rows ({MIN_ROWS_PER_BATCH} per batch at \
+                 max_batches={}), got {n}; use the exact test",
+                self.max_batches
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The result of one residual test.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ResidualResult {
+    pub pvalue: f64,
+    /// The Hotelling T^2 of the batch means.
+    pub statistic: f64,
+    /// Estimated integrated autocorrelation time of the products (>= 1).
+    pub autocorr_time: f64,
+    pub batches: usize,
+    /// Columns of the statistic after dropping null directions of the batch covariance.
+    pub dof: usize,
+}
+
+impl ResidualResult {
+    /// A target that is constant (or has nothing to test): independent by definition.
+    pub const INDEPENDENT: ResidualResult = ResidualResult {
+        pvalue: 1.0,
+        statistic: 0.0,
+        autocorr_time: 1.0,
+        batches: 0,
+        dof: 0,
+    };
+}
+
+/// Fold of row t: chunks of ceil(n / (2 FOLD_CHUNKS)) rows alternate between folds 0 and 1.
+pub fn fold_of_rows(n: usize) -> Vec<u8> {
+    let chunk = n.div_ceil(2 * FOLD_CHUNKS).max(1);
+    (0..n).map(|t| ((t / chunk) % 2) as u8).collect()
+}
+
+/// u's columns followed by `extra` seeded random Fourier features (u already z-scored).
+pub fn side_features(u: MatRef<'_, f64>, extra: usize, seed: u64) -> Mat<f64> {
+    let (n, d) = (u.nrows(), u.ncols());
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut w = Mat::<f64>::zeros(d, extra);
+    let mut b = vec![0.0; extra];
+    for a in 0..extra {
+        for k in 0..d {
+            w[(k, a)] = StandardNormal.sample(&mut rng);
+        }
+        b[a] = rng.random::<f64>() * std::f64::consts::TAU;
+    }
+    Mat::from_fn(n, d + extra, |r, c| {
+        if c < d {
+            u[(r, c)]
+        } else {
+            let a = c - d;
+            let s: f64 = (0..d).map(|k| u[(r, k)] * w[(k, a)]).sum::<f64>() + b[a];
+            std::f64::consts::SQRT_2 * s.cos()
+        }
+    })
+}
+
+/// Learns the GP kernel of the regression of `targets` on z on the pilot rows.
+fn fit_regression(
+    z: MatRef<'_, f64>,
+    targets: MatRef<'_, f64>,
+    rows: &[usize],
+    gp_opts: &GpOptions,
+) -> Result<SideFit> {
+    let zp = take_rows(z, rows);
+    let tp = take_rows(targets, rows);
+    let index = if gp_opts.index_feature {
+        index_map(zp.as_ref(), tp.col(0))?
+    } else {
+        None
+    };
+    let shell = SideFit {
+        hyper: GpHyper {
+            lengthscales: vec![],
+            signal_variance: 1.0,
+            noise_variance: 1.0,
+        },
+        index: index.clone(),
+    };
+    let inputs = shell.kernel_inputs(zp.as_ref());
+    let hyper = gp::fit_gp_hyper(inputs.as_ref(), tp.as_ref(), gp_opts)?;
+    if !(hyper.noise_variance > 0.0 && hyper.noise_variance.is_finite()) {
+        return Err(FocusError::Numerical(format!(
+            "GP fit returned a noise variance of {}",
+            hyper.noise_variance
+        )));
+    }
+    Ok(SideFit { hyper, index })
+}
+
+/// ARD cross kernel between the rows of `a` and `b` (inputs already divided by the length scales).
+fn scaled_cross_kernel(a: MatRef<'_, f64>, b: MatRef<'_, f64>, signal: f64) -> Mat<f64> {
+    Mat::from_fn(a.nrows(), b.nrows(), |i, j| {
+        let mut d2 = 0.0;
+        for k in 0..a.ncols() {
+            let diff = a[(i, k)] - b[(j, k)];
+            d2 += diff * diff;
+        }
+        signal * (-0.5 * d2).exp()
+    })
+}
+
+/// Out-of-fold residuals of `targets` (n x q) regressed on z by Nystrom kernel ridge.
+fn cross_fit_residuals(
+    z: MatRef<'_, f64>,
+    targets: MatRef<'_, f64>,
+    fit: &SideFit,
+    folds: &[u8],
+    landmarks: usize,
+    seed: u64,
+) -> Result<Mat<f64>> {
+    let (n, q) = (targets.nrows(), targets.ncols());
+    let inputs = fit.kernel_inputs(z);
+    fit.hyper.validate(inputs.ncols())?;
+    let inv: Vec<f64> = fit.hyper.lengthscales.iter().map(|l| 1.0 / l).collect();
+    let scaled = Mat::from_fn(n, inputs.ncols(), |r, c| inputs[(r, c)] * inv[c]);
+    let signal = fit.hyper.signal_variance;
+    let per_fold: Vec<Result<(Vec<usize>, Mat<f64>)>> = (0..2u8)
+        .into_par_iter()
+        .map(|f| {
+            let train: Vec<usize> = (0..n).filter(|&t| folds[t] != f).collect();
+            let test: Vec<usize> = (0..n).filter(|&t| folds[t] == f).collect();
+            let m = landmarks.min(train.len() / 4);
+            let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, 0x1A4D + f as u64));
+            let mut pick = rand::seq::index::sample(&mut rng, train.len(), m).into_vec();
+            pick.sort_unstable();
+            let land_rows: Vec<usize> = pick.iter().map(|&i| train[i]).collect();
+            let land = take_rows(scaled.as_ref(), &land_rows);
+            let mut means = vec![0.0; q];
+            for &t in &train {
+                for c in 0..q {
+                    means[c] += targets[(t, c)];
+                }
+            }
+            for v in means.iter_mut() {
+                *v /= train.len() as f64;
+            }
+            // Normal equations (K_tm^T K_tm + noise K_mm) alpha = K_tm^T (y - mean), streamed.
+            let mut gram = Mat::<f64>::zeros(m, m);
+            let mut rhs = Mat::<f64>::zeros(m, q);
+            for chunk in train.chunks(STREAM_ROWS) {
+                let k = scaled_cross_kernel(
+                    take_rows(scaled.as_ref(), chunk).as_ref(),
+                    land.as_ref(),
+                    signal,
+                );
+                let y = Mat::from_fn(chunk.len(), q, |r, c| targets[(chunk[r], c)] - means[c]);
+                gram += linalg::matmul(k.transpose(), k.as_ref());
+                rhs += linalg::matmul(k.transpose(), y.as_ref());
+            }
+            let kmm = scaled_cross_kernel(land.as_ref(), land.as_ref(), signal);
+            let trace: f64 = (0..m).map(|i| gram[(i, i)]).sum::<f64>() / m as f64;
+            for i in 0..m {
+                for j in 0..m {
+                    gram[(i, j)] += fit.hyper.noise_variance * kmm[(i, j)];
+                }
+                gram[(i, i)] += LANDMARK_JITTER * trace.max(1e-300);
+            }
+            linalg::cholesky_in_place(&mut gram, "the Nystrom normal equations of a residual fit")?;
+            linalg::cholesky_solve_in_place(&gram, &mut rhs);
+            let mut resid = Mat::<f64>::zeros(test.len(), q);
+            for (ci, chunk) in test.chunks(STREAM_ROWS).enumerate() {
+                let k = scaled_cross_kernel(
+                    take_rows(scaled.as_ref(), chunk).as_ref(),
+                    land.as_ref(),
+                    signal,
+                );
+                let pred = linalg::matmul(k.as_ref(), rhs.as_ref());
+                for (r, &t) in chunk.iter().enumerate() {
+                    for c in 0..q {
+                        resid[(ci * STREAM_ROWS + r, c)] = targets[(t, c)] - means[c] - pred[(r, c)];
+                    }
+                }
+            }
+            Ok((test, resid))
+        })
+        .collect();
+    let mut out = Mat::<f64>::zeros(n, q);
+    for fold in per_fold {
+        let (test, resid) = fold?;
+        for (r, &t) in test.iter().enumerate() {
+            for c in 0..q {
+                out[(t, c)] = resid[(r, c)];
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The residuals of one side: z-scored features minus their out-of-fold fit on z (the centred
+/// features when z has no columns).
+pub struct SideResiduals {
+    pub resid: Mat<f64>,
+}
+
+/// Fits and cross-fits one side (`u` z-scored, z z-scored with no constant columns).
+pub fn side_residuals(
+    u: MatRef<'_, f64>,
+    z: MatRef<'_, f64>,
+    opts: &ResidualOptions,
+    tag: u64,
+) -> Result<SideResiduals> {
+    let n = u.nrows();
+    let feats = side_features(u, opts.extra_features, mix(opts.seed, 0xFEA7 ^ tag));
+    let (feats, _) = kernel::zscore(feats.as_ref());
+    if z.ncols() == 0 {
+        return Ok(SideResiduals { resid: feats });
+    }
+    let rows = pilot_rows(n, opts.pilot_size, mix(opts.seed, tag));
+    let gp_opts = GpOptions {
+        seed: mix(opts.seed, 0x6B ^ tag),
+        ..opts.gp.clone()
+    };
+    let fit = fit_regression(z, feats.as_ref(), &rows, &gp_opts)?;
+    let folds = fold_of_rows(n);
+    let resid = cross_fit_residuals(
+        z,
+        feats.as_ref(),
+        &fit,
+        &folds,
+        opts.landmarks,
+        mix(opts.seed, 0x1A ^ tag),
+    )?;
+    Ok(SideResiduals { resid })
+}
+
+/// Batch means of the rows of `r` over `b` contiguous batches of floor or ceil n / b rows.
+fn batch_means(r: MatRef<'_, f64>, b: usize) -> Mat<f64> {
+    let (n, p) = (r.nrows(), r.ncols());
+    let mut out = Mat::<f64>::zeros(b, p);
+    for k in 0..b {
+        let (lo, hi) = (k * n / b, (k + 1) * n / b);
+        for c in 0..p {
+            let s: f64 = (lo..hi).map(|t| r[(t, c)]).sum();
+            out[(k, c)] = s / (hi - lo) as f64;
+        }
+    }
+    out
+}
+
+/// tau(L) = L var(batch means) / var(rows), the largest over columns, for b = n / L batches.
+fn autocorr_time(r: MatRef<'_, f64>, row_var: &[f64], b: usize) -> f64 {
+    let n = r.nrows();
+    let means = batch_means(r, b);
+    let len = n as f64 / b as f64;
+    let mut tau: f64 = 0.0;
+    for c in 0..r.ncols() {
+        if !(row_var[c] > 0.0) {
+            continue;
+        }
+        let mu: f64 = (0..b).map(|k| means[(k, c)]).sum::<f64>() / b as f64;
+        let v: f64 = (0..b).map(|k| (means[(k, c)] - mu).powi(2)).sum::<f64>() / (b as f64 - 1.0);
+        tau = tau.max(len * v / row_var[c]);
+    }
+    tau.max(1.0)
+}
+
+/// Products of every x-residual column with every y-residual column (n x q_x q_y).
+fn products(rx: MatRef<'_, f64>, ry: MatRef<'_, f64>) -> Mat<f64> {
+    let qy = ry.ncols();
+    Mat::from_fn(rx.nrows(), rx.ncols() * qy, |t, c| {
+        rx[(t, c / qy)] * ry[(t, c % qy)]
+    })
+}
+
+/// The batch-means Hotelling test of E[R] = 0 (see the module documentation).
+pub fn batch_hotelling(r: MatRef<'_, f64>, max_batches: usize) -> Result<ResidualResult> {
+    let (n, p) = (r.nrows(), r.ncols());
+    let min_batches = p + MIN_EXTRA_BATCHES;
+    let mut row_var = vec![0.0; p];
+    for c in 0..p {
+        let mu: f64 = (0..n).map(|t| r[(t, c)]).sum::<f64>() / n as f64;
+        row_var[c] = (0..n).map(|t| (r[(t, c)] - mu).powi(2)).sum::<f64>() / (n as f64 - 1.0);
+    }
+    // Doubling ladder of batch lengths: stop at the first long enough for its own tau.
+    let mut b = max_batches.min(n / 2).max(min_batches);
+    let mut tau = autocorr_time(r, &row_var, b);
+    while (n as f64 / b as f64) < BATCH_AUTOCORR_TIMES * tau && b / 2 >= min_batches {
+        b /= 2;
+        tau = autocorr_time(r, &row_var, b);
+    }
+    let means = batch_means(r, b);
+    let mut mu = vec![0.0; p];
+    for c in 0..p {
+        mu[c] = (0..b).map(|k| means[(k, c)]).sum::<f64>() / b as f64;
+    }
+    let mut cov = Mat::<f64>::zeros(p, p);
+    for i in 0..p {
+        for j in 0..=i {
+            let s: f64 = (0..b)
+                .map(|k| (means[(k, i)] - mu[i]) * (means[(k, j)] - mu[j]))
+                .sum::<f64>()
+                / (b as f64 - 1.0);
+            cov[(i, j)] = s;
+            cov[(j, i)] = s;
+        }
+    }
+    let (vals, vecs) = linalg::symmetric_eigen(cov.as_ref(), true, "the batch-means covariance")?;
+    let vecs = vecs.ok_or_else(|| FocusError::Numerical("eigenvectors missing".into()))?;
+    let top = vals.iter().cloned().fold(0.0_f64, f64::max);
+    if !(top > 0.0) || !top.is_finite() {
+        return Ok(ResidualResult {
+            autocorr_time: tau,
+            batches: b,
+            ..ResidualResult::INDEPENDENT
+        });
+    }
+    let mut t2 = 0.0;
+    let mut dof = 0usize;
+    for (k, &lam) in vals.iter().enumerate() {
+        if lam > COVARIANCE_RTOL * top {
+            let proj: f64 = (0..p).map(|c| vecs[(c, k)] * mu[c]).sum();
+            t2 += proj * proj / lam;
+            dof += 1;
+        }
+    }
+    t2 *= b as f64;
+    let (d1, d2) = (dof as f64, (b - dof) as f64);
+    let f = (d2 / (d1 * (b as f64 - 1.0))) * t2;
+    let pvalue = f_survival(f, d1, d2);
+    Ok(ResidualResult {
+        pvalue,
+        statistic: t2,
+        autocorr_time: tau,
+        batches: b,
+        dof,
+    })
+}
+
+/// P(F >= f) for F ~ F(d1, d2): the regularised incomplete beta I_{d2 / (d2 + d1 f)}(d2/2, d1/2).
+pub fn f_survival(f: f64, d1: f64, d2: f64) -> f64 {
+    if !(f > 0.0) || !f.is_finite() {
+        return if f.is_infinite() { 0.0 } else { 1.0 };
+    }
+    let x = d2 / (d2 + d1 * f);
+    statrs::function::beta::checked_beta_reg(d2 / 2.0, d1 / 2.0, x)
+        .unwrap_or(1.0)
+        .clamp(0.0, 1.0)
+}
+
+/// The residual test of one x side against several targets sharing z.
+/// `x` and each target are z-scored (no constant columns); `z` z-scored, constant columns dropped.
+pub fn residual_tests(
+    x: MatRef<'_, f64>,
+    targets: &[Option<MatRef<'_, f64>>],
+    z: MatRef<'_, f64>,
+    opts: &ResidualOptions,
+) -> Result<Vec<ResidualResult>> {
+    opts.check(x.nrows())?;
+    let (rx, ry) = rayon::join(
+        || side_residuals(x, z, opts, 0),
+        || {
+            targets
+                .par_iter()
+                .enumerate()
+                .map(|(j, t)| match t {
+                    None => Ok(None),
+                    Some(y) => side_residuals(*y, z, opts, 1 + j as u64).map(Some),
+                })
+                .collect::<Vec<Result<Option<SideResiduals>>>>()
+        },
+    );
+    let rx = rx?;
+    ry.into_iter()
+        .map(|side| match side? {
+            None => Ok(ResidualResult::INDEPENDENT),
+            Some(side) => batch_hotelling(
+                products(rx.resid.as_ref(), side.resid.as_ref()).as_ref(),
+                opts.max_batches,
+            ),
+        })
+        .collect()
+}
+
+/// One residual test of x and y given z (raw inputs; rows are samples; z may have no columns).
+pub fn residual_test(
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    z: Option<MatRef<'_, f64>>,
+    opts: &ResidualOptions,
+) -> Result<ResidualResult> {
+    let n = x.nrows();
+    if y.nrows() != n || z.is_some_and(|z| z.nrows() != n) {
+        return Err(FocusError::InvalidInput(
+            "x, y and z must have the same number of rows".into(),
+        ));
+    }
+    kernel::check_finite(x, "x")?;
+    kernel::check_finite(y, "y")?;
+    if let Some(z) = z {
+        kernel::check_finite(z, "z")?;
+    }
+    opts.check(n)?;
+    let (xs, x_const) = kernel::zscore(x);
+    let (ys, y_const) = kernel::zscore(y);
+    if x_const.len() == x.ncols() || y_const.len() == y.ncols() {
+        return Ok(ResidualResult::INDEPENDENT);
+    }
+    let keep_x: Vec<usize> = (0..x.ncols()).filter(|c| !x_const.contains(c)).collect();
+    let keep_y: Vec<usize> = (0..y.ncols()).filter(|c| !y_const.contains(c)).collect();
+    let xs = kernel::select_columns(xs.as_ref(), &keep_x);
+    let ys = kernel::select_columns(ys.as_ref(), &keep_y);
+    let zs = match z {
+        Some(z) => {
+            let (zs, z_const) = kernel::zscore(z);
+            let keep: Vec<usize> = (0..z.ncols()).filter(|c| !z_const.contains(c)).collect();
+            kernel::select_columns(zs.as_ref(), &keep)
+        }
+        None => Mat::zeros(n, 0),
+    };
+    let out = residual_tests(xs.as_ref(), &[Some(ys.as_ref())], zs.as_ref(), opts)?;
+    Ok(out[0])
+}
+
+/// Residual tests of input i of a temporal sweep against every target (z = the other inputs).
+pub fn residual_sweep_input(
+    data: &super::SweepData,
+    i: usize,
+    opts: &ResidualOptions,
+) -> Result<Vec<ResidualResult>> {
+    let p = data.problem(i);
+    let x = data.xs.col(i).as_mat();
+    residual_tests(x, &p.targets, p.z.as_ref(), opts)
+}
+
+/// Bytes one residual test holds beyond the data: the streamed kernel chunk, the normal
+/// equations and the residual and product columns (per worker for the chunks and equations).
+pub fn residual_bytes(n: usize, landmarks: usize, features: usize, workers: usize) -> u64 {
+    let per_worker = (STREAM_ROWS * landmarks + 2 * landmarks * landmarks) as u64 * 8;
+    let per_test = (n * (2 * features + features * features)) as u64 * 8;
+    per_worker * workers.max(1) as u64 + per_test
+}

@@ -1,9 +1,12 @@
 //! Criterion bench of the large-n (block) route: one block KCI test on n = 20,000 rows
 //! (|z| = 3, blocks of 200 rows: 100 blocks, pilot GP fits included) and the moments of one
 //! (block, input) unit of a 7 x 6 sweep at block size 500 (the unit cost that the sweep's time
-//! is n / 500 * 7 of). `cargo bench --bench large_n`.
+//! is n / 500 * 7 of); the residual route's test on the same n = 20,000 rows (pilot GP fits and
+//! both cross-fitted Nystrom regressions included) and one sweep input of the 7 x 6 system at
+//! n = 20,000 (the unit the residual sweep's time is 7 of). `cargo bench --bench large_n`.
 use criterion::{criterion_group, criterion_main, Criterion};
 use faer::Mat;
+use focus_rs::large_n::residual::{self, ResidualOptions};
 use focus_rs::large_n::{self, BlockOptions, SweepData};
 use focus_rs::Target;
 use rand::{Rng, SeedableRng};
@@ -57,6 +60,18 @@ fn benches(c: &mut Criterion) {
                     .unwrap(),
             )
         })
+    });
+    let residual_opts = ResidualOptions::new(0);
+    g.bench_function("residual_test_n20000_dz3", |b| {
+        b.iter(|| {
+            black_box(
+                residual::residual_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &residual_opts)
+                    .unwrap(),
+            )
+        })
+    });
+    g.bench_function("residual_sweep_input_7x6_n20000", |b| {
+        b.iter(|| black_box(residual::residual_sweep_input(&data, 2, &residual_opts).unwrap()))
     });
     g.finish();
 }

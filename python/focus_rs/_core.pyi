@@ -118,6 +118,40 @@ def large_n_kci_test(
 def large_n_block_bytes(block_size: int, workers: int) -> int:
     """Memory of the block matrices for `workers` workers, in bytes."""
 
+# The large-n residual route (focus_rs.large_n): rows [pvalue, statistic, autocorrelation time,
+# batches, F numerator degrees of freedom].
+def large_n_residual_test(
+    x: npt.NDArray[np.float64],
+    y: npt.NDArray[np.float64],
+    z: npt.NDArray[np.float64] | None,
+    seed: int,
+    landmarks: int = 200,
+    pilot_size: int = 400,
+    max_batches: int = 50,
+    extra_features: int = 1,
+    gp_max_iter: int = 100,
+    n_jobs: int | None = None,
+) -> list[float]:
+    """[pvalue, statistic, autocorrelation time, batches, dof] of one residual test."""
+
+def large_n_residual_sweep(
+    states: npt.NDArray[np.float64],
+    actions: npt.NDArray[np.float64],
+    next_states: npt.NDArray[np.float64],
+    target: str,
+    subtract_own_state: bool,
+    inputs: list[int],
+    seed: int,
+    landmarks: int = 200,
+    pilot_size: int = 400,
+    max_batches: int = 50,
+    extra_features: int = 1,
+    gp_max_iter: int = 100,
+    n_jobs: int | None = None,
+    progress: Callable[[int, int], Any] | None = None,
+) -> npt.NDArray[np.float64]:
+    """Results of shape (len(inputs), n_outputs, 5) for the listed sweep inputs."""
+
 # Test hooks (not API).
 # Present only in a build with the `test-hooks` cargo feature (scripts/test.sh).
 def _panic_for_tests() -> None: ...

@@ -320,7 +320,8 @@ def discover_structure(
     )
     if backend_name == "ray" and route not in ("block", "residual"):
         raise InvalidOptionError(
-            "backend='ray' runs the large-n routes only; use large_n='residual' or 'block' (or 'auto' above max_samples)"
+            "backend='ray' runs the large-n routes only; use large_n='residual' or 'block' "
+            "(or 'auto' above max_samples)"
         )
     options["large_n"] = route
     # large-n route: end

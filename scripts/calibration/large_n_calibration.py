@@ -5,19 +5,20 @@
     python scripts/calibration/large_n_calibration.py ar    [--n 2000 20000] [--phi 0.9 0.99] [--episode 100 1000]
     python scripts/calibration/large_n_calibration.py power [--dependence 0.05] [--repeats 50]
 
---method residual (default): focus_rs.large_n.residual_test; block: kci_test(..., large_n="block").
+--method residual (default): focus_rs.large_n.residual_test; block: kci_test(..., large_n="block")
+(the exact test at n <= 5000); exact: the exact kci_test on all rows.
 null:  rejection rate at alpha on iid nulls: "nonlinear" is benches/synthetic.ci_triple (x and y
        nonlinear in a correlated z); "single-index" makes x and y the same-shaped functions of one
        oblique direction of z (the case an axis-aligned kernel misses); "heavy-tails" adds
        Student-t(3) noise and a Student-t(3) z; "discrete-z" rounds z to 5 levels per column.
 ar:    the same null laid out in time: within each episode z, and the noises of x and y, follow
-       AR(1) processes with coefficient phi (rows are consecutive time steps); n <= 5000 runs the
-       exact test on all rows (what discover_structure does at n <= max_samples), larger n the
-       block route.
-power: y += dependence * sin(2 x): the exact test at n = 2000 against the large-n route at --n.
+       AR(1) processes with coefficient phi (rows are consecutive time steps); --method exact at
+       n = 2000 is what discover_structure does at n <= max_samples.
+power: y += dependence * sin(2 x) at each --n (--method exact --n 2000 for the exact test's power).
 Every rate is printed with its Clopper-Pearson 95% interval (scipy.stats.binomtest).
 Seeds: problem r of a cell uses Generator(PCG64([seed, tag, n, dz, r])).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -106,8 +107,8 @@ METHOD = "residual"
 
 
 def pvalue(x, y, z, n: int, seed: int) -> tuple[float, float, int]:
-    """(p, autocorrelation time, batches) of the chosen route; n <= 5000 runs the exact test."""
-    if n <= 5000:
+    """(p, autocorrelation time, batches) of the chosen route (block: the exact test at n <= 5000)."""
+    if METHOD == "exact" or (METHOD == "block" and n <= 5000):
         return float(focus_rs.kci_test(x, y, z, seed=seed, large_n="subsample").pvalue), 1.0, 0
     if METHOD == "block":
         return float(focus_rs.kci_test(x, y, z, seed=seed, large_n="block", block_size=BLOCK_SIZE).pvalue), 1.0, 0
@@ -128,7 +129,7 @@ def run_cell(label: str, make, n: int, repeats: int, alpha: float) -> None:
         if (r + 1) % 10 == 0:  # partial counts, so that a cut-short run still reports
             print(f"# {label} n={n}: {rejections} of {r + 1} rejected", file=sys.stderr, flush=True)
     secs = time.perf_counter() - start
-    method = METHOD if n > 5000 else "exact"
+    method = "exact" if METHOD == "exact" or (METHOD == "block" and n <= 5000) else METHOD
     print(
         f"| {label} | {method} | {n} | {repeats} | {interval(rejections, repeats)} | "
         f"{np.median(taus):.1f} | {int(np.median(batches))} | {secs / repeats:.2f} |",
@@ -148,9 +149,12 @@ def main() -> None:
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--block-size", type=int, default=None, help="rows per block (default: the route's)")
-    parser.add_argument("--method", choices=["residual", "block"], default="residual")
+    parser.add_argument("--method", choices=["residual", "block", "exact"], default="residual")
     parser.add_argument(
-        "--scenario", nargs="+", default=["nonlinear"], choices=["nonlinear", "single-index", "heavy-tails", "discrete-z"]
+        "--scenario",
+        nargs="+",
+        default=["nonlinear"],
+        choices=["nonlinear", "single-index", "heavy-tails", "discrete-z"],
     )
     args = parser.parse_args()
     global BLOCK_SIZE, METHOD
@@ -189,6 +193,7 @@ def main() -> None:
         dz = (args.dz or [3])[0]
         for dep in args.dependence:
             for n in args.n or [2000, 20000]:
+
                 def make(r, n=n, dep=dep):
                     rng = np.random.Generator(np.random.PCG64([args.seed, 3, n, dz, r]))
                     return synthetic.ci_triple(rng, n, dz, dependence=dep)

@@ -33,7 +33,13 @@ fn sweep_data(
     target: Target,
     subtract_own_state: bool,
 ) -> Result<SweepData, CoreError> {
-    SweepData::new(s.as_ref(), a.as_ref(), ns.as_ref(), target, subtract_own_state)
+    SweepData::new(
+        s.as_ref(),
+        a.as_ref(),
+        ns.as_ref(),
+        target,
+        subtract_own_state,
+    )
 }
 
 fn block_options(
@@ -329,7 +335,7 @@ fn residual_row(r: &ResidualResult) -> [f64; 5] {
 
 /// One residual test; returns [pvalue, statistic, autocorrelation time, batches, dof].
 #[pyfunction]
-#[pyo3(signature = (x, y, z, seed, landmarks=300, pilot_size=400, max_batches=50, extra_features=1,
+#[pyo3(signature = (x, y, z, seed, landmarks=200, pilot_size=400, max_batches=50, extra_features=1,
     gp_max_iter=100, n_jobs=None))]
 #[allow(clippy::too_many_arguments)]
 fn large_n_residual_test(
@@ -345,11 +351,23 @@ fn large_n_residual_test(
     gp_max_iter: usize,
     n_jobs: Option<usize>,
 ) -> PyResult<[f64; 5]> {
-    let opts = residual_options(seed, landmarks, pilot_size, max_batches, extra_features, gp_max_iter);
+    let opts = residual_options(
+        seed,
+        landmarks,
+        pilot_size,
+        max_batches,
+        extra_features,
+        gp_max_iter,
+    );
     let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
     let r = run_guarded(py, 1, None, move |control| {
         let out = pool(n_jobs)?.install(|| {
-            residual::residual_test(x.as_ref(), y.as_ref(), z.as_ref().map(|z| z.as_ref()), &opts)
+            residual::residual_test(
+                x.as_ref(),
+                y.as_ref(),
+                z.as_ref().map(|z| z.as_ref()),
+                &opts,
+            )
         })?;
         control.report(1, 1);
         Ok(out)
@@ -361,7 +379,7 @@ fn large_n_residual_test(
 /// returns (len(inputs), n_s, 5): [pvalue, statistic, autocorrelation time, batches, dof].
 #[pyfunction]
 #[pyo3(signature = (states, actions, next_states, target, subtract_own_state, inputs, seed,
-    landmarks=300, pilot_size=400, max_batches=50, extra_features=1, gp_max_iter=100, n_jobs=None,
+    landmarks=200, pilot_size=400, max_batches=50, extra_features=1, gp_max_iter=100, n_jobs=None,
     progress=None))]
 #[allow(clippy::too_many_arguments)]
 fn large_n_residual_sweep<'py>(
@@ -382,7 +400,14 @@ fn large_n_residual_sweep<'py>(
     progress: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
     let target = parse_target(py, target)?;
-    let opts = residual_options(seed, landmarks, pilot_size, max_batches, extra_features, gp_max_iter);
+    let opts = residual_options(
+        seed,
+        landmarks,
+        pilot_size,
+        max_batches,
+        extra_features,
+        gp_max_iter,
+    );
     let (s, a, ns) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
     let n_x = s.ncols() + a.ncols();
     let mut input_list = Vec::with_capacity(inputs.len());

@@ -69,7 +69,7 @@ pub struct ResidualOptions {
 impl ResidualOptions {
     pub fn new(seed: u64) -> Self {
         Self {
-            landmarks: 300,
+            landmarks: 200,
             pilot_size: 400,
             max_batches: 50,
             extra_features: 1,
@@ -275,7 +275,8 @@ fn cross_fit_residuals(
                 let pred = linalg::matmul(k.as_ref(), rhs.as_ref());
                 for (r, &t) in chunk.iter().enumerate() {
                     for c in 0..q {
-                        resid[(ci * STREAM_ROWS + r, c)] = targets[(t, c)] - means[c] - pred[(r, c)];
+                        resid[(ci * STREAM_ROWS + r, c)] =
+                            targets[(t, c)] - means[c] - pred[(r, c)];
                     }
                 }
             }
@@ -528,12 +529,4 @@ pub fn residual_sweep_input(
     let p = data.problem(i);
     let x = data.xs.col(i).as_mat();
     residual_tests(x, &p.targets, p.z.as_ref(), opts)
-}
-
-/// Bytes one residual test holds beyond the data: the streamed kernel chunk, the normal
-/// equations and the residual and product columns (per worker for the chunks and equations).
-pub fn residual_bytes(n: usize, landmarks: usize, features: usize, workers: usize) -> u64 {
-    let per_worker = (STREAM_ROWS * landmarks + 2 * landmarks * landmarks) as u64 * 8;
-    let per_test = (n * (2 * features + features * features)) as u64 * 8;
-    per_worker * workers.max(1) as u64 + per_test
 }

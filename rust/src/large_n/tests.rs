@@ -135,7 +135,10 @@ mod residual_route {
         let (mut a, mut b) = (0.0f64, 0.0f64);
         let scale = (1.0 - phi * phi).sqrt();
         Mat::from_fn(n, 1, |_, _| {
-            let (ga, gb): (f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
+            let (ga, gb): (f64, f64) = (
+                StandardNormal.sample(&mut rng),
+                StandardNormal.sample(&mut rng),
+            );
             a = phi * a + scale * ga;
             b = phi * b + scale * gb;
             a * b
@@ -173,8 +176,13 @@ mod residual_route {
     #[test]
     fn too_few_rows_is_an_option_error() {
         let (x, y, z) = system(400, 0.0, 2);
-        let err = residual_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &ResidualOptions::new(0))
-            .unwrap_err();
+        let err = residual_test(
+            x.as_ref(),
+            y.as_ref(),
+            Some(z.as_ref()),
+            &ResidualOptions::new(0),
+        )
+        .unwrap_err();
         assert!(
             matches!(err, FocusError::InvalidOption(ref m) if m.contains("residual route")),
             "{err}"
@@ -184,9 +192,17 @@ mod residual_route {
     #[test]
     fn f_survival_matches_statrs_fisher_snedecor() {
         use statrs::distribution::{ContinuousCDF, FisherSnedecor};
-        for &(f, d1, d2) in &[(0.5, 4.0, 40.0), (2.6, 4.0, 46.0), (9.0, 1.0, 10.0), (30.0, 9.0, 11.0)] {
+        for &(f, d1, d2) in &[
+            (0.5, 4.0, 40.0),
+            (2.6, 4.0, 46.0),
+            (9.0, 1.0, 10.0),
+            (30.0, 9.0, 11.0),
+        ] {
             let want = 1.0 - FisherSnedecor::new(d1, d2).unwrap().cdf(f);
-            assert!((f_survival(f, d1, d2) - want).abs() < 1e-10, "{f} {d1} {d2}");
+            assert!(
+                (f_survival(f, d1, d2) - want).abs() < 1e-10,
+                "{f} {d1} {d2}"
+            );
         }
         assert_eq!(f_survival(0.0, 2.0, 5.0), 1.0);
         assert_eq!(f_survival(f64::NAN, 2.0, 5.0), 1.0);
@@ -201,14 +217,22 @@ mod residual_route {
         let slow = batch_hotelling(ar_products(20_000, 0.95, 5).as_ref(), 50).unwrap();
         assert!(slow.autocorr_time > 8.0, "{slow:?}");
         assert!(slow.batches < 50, "{slow:?}");
-        assert!(20_000.0 / slow.batches as f64 >= BATCH_AUTOCORR_TIMES * slow.autocorr_time || slow.batches <= 14);
+        assert!(
+            20_000.0 / slow.batches as f64 >= BATCH_AUTOCORR_TIMES * slow.autocorr_time
+                || slow.batches <= 14
+        );
     }
 
     #[test]
     fn batch_hotelling_is_calibrated_on_serially_dependent_nulls() {
         // 200 AR(1) nulls with phi = 0.95: rejections at 0.05 within the binomial 99.9% range.
         let rejected = (0..200)
-            .filter(|&s| batch_hotelling(ar_products(5_000, 0.95, 100 + s).as_ref(), 50).unwrap().pvalue <= 0.05)
+            .filter(|&s| {
+                batch_hotelling(ar_products(5_000, 0.95, 100 + s).as_ref(), 50)
+                    .unwrap()
+                    .pvalue
+                    <= 0.05
+            })
             .count();
         assert!((2..=22).contains(&rejected), "{rejected} of 200");
     }

@@ -1,7 +1,7 @@
-"""Time, peak memory and accuracy of the large-n (block) route against the subsample default.
+"""Time, peak memory and accuracy of the large-n routes against the subsample default.
 
     python benches/bench_large_n.py [--dataset focus_rs/car-random-v0] [--rows 100000] [--n-jobs 2]
-                                    [--routes block subsample] [--backend local]
+                                    [--routes residual block subsample] [--backend local]
 
 Runs the 7 x 6 car sweep of `discover_structure` on the dataset's first --rows transitions once
 per route, each in its own process (so peak RSS is that route's), and prints seconds, the ratio
@@ -59,7 +59,7 @@ def run_one(args: argparse.Namespace, route: str) -> dict:
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "accuracy": float(np.mean(st.mask == truth)),
         "edges": int(st.mask.sum()),
-        "blocks": st.options.get("blocks"),
+        "blocks": st.options.get("blocks", st.options.get("batches")),
         "block_size": st.options.get("block_size"),
         "effective_samples": getattr(st, "effective_samples", None),
         "samples_per_sweep": st.samples_per_sweep,
@@ -71,7 +71,7 @@ def main() -> None:
     parser.add_argument("--dataset", default="focus_rs/car-random-v0")
     parser.add_argument("--rows", type=int, default=100_000)
     parser.add_argument("--n-jobs", type=int, default=2)
-    parser.add_argument("--routes", nargs="+", default=["block", "subsample"])
+    parser.add_argument("--routes", nargs="+", default=["residual", "block", "subsample"])
     parser.add_argument("--backend", default="local")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -86,11 +86,12 @@ def main() -> None:
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
         results.append(json.loads(out))
     base = next((r["seconds"] for r in results if r["route"] == "subsample"), None)
-    print("| route | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges | blocks x size | min ESS |")
+    print("| route | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges | blocks/batches x rows | min ESS |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         ratio = f"{r['seconds'] / base:.2f}" if base else "-"
-        layout = f"{r['blocks']} x {r['block_size']}" if r["blocks"] else "-"
+        size = r["block_size"] if r["block_size"] else r["rows"] // r["blocks"] if r["blocks"] else 0
+        layout = f"{r['blocks']} x {size}" if r["blocks"] else "-"
         ess = f"{r['effective_samples']:.0f}" if r["effective_samples"] is not None else "-"
         print(f"| {r['route']} | {r['samples_per_sweep']} | {r['seconds']:.1f} | {ratio} | {r['peak_rss_mib']:.0f} | "
               f"{r['accuracy']:.3f} | {r['edges']} | {layout} | {ess} |")

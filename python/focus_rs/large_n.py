@@ -331,9 +331,12 @@ def residual_discover(
             subtract_own_state,
             list(range(n_inputs)),
             seed,
+            landmarks=settings["landmarks"],
+            pilot_size=settings["pilot_size"],
+            max_batches=settings["max_batches"],
+            extra_features=settings["extra_features"],
             n_jobs=n_jobs,
             progress=progress,
-            **settings,
         )
     pvalues = np.ascontiguousarray(rows[:, :, 0])
     thr = float(_core.choose_threshold(np.ascontiguousarray(pvalues.ravel()), threshold_rule, threshold_level))

@@ -106,7 +106,8 @@ def kci_test(
             fixed, so the result is bit-identical for any n_jobs.
         large_n: "auto" (the exact test; above 5000 rows the block test once
             `focus_rs.large_n.AUTO_BLOCK_ROUTE` is on, docs/LARGE_N.md), "block" (the block KCI
-            test over every row, kernel_width "auto"/"gp", Gamma null) or "subsample" (exact).
+            test over every row, kernel_width "auto"/"gp", Gamma null), "residual" (the
+            cross-fitted residual test with a batch-means F null, >= 500 rows) or "subsample" (exact).
         block_size: rows per block of the block test (None: n / 100 within [100, 500]).
 
     With `kernel_width="empirical", null="gamma"` this reproduces causal-learn 0.1.4.8's
@@ -253,7 +254,8 @@ def discover_structure(
             rule "temporal" or "all".
         large_n: "auto" (the subsample vote; the block route above max_samples once
             `focus_rs.large_n.AUTO_BLOCK_ROUTE` is on, see docs/LARGE_N.md), "block" (the block
-            KCI test over every row; an error where it does not apply) or "subsample".
+            KCI test over every row; an error where it does not apply), "residual" (the
+            residual test over every row, >= 500 rows) or "subsample".
         block_size: rows per block of the block route (None: n / 100 within [100, 500]).
         episode_starts: first row of each episode (sorted, starting at 0), when the rows are
             time steps of episodes laid end to end; checked and recorded. The block route's

@@ -71,7 +71,18 @@ def _residual_task(
 ) -> np.ndarray:
     from focus_rs import _core
 
-    return _core.large_n_residual_sweep(*arrays, target, subtract_own_state, inputs, seed, n_jobs=1, **settings)
+    return _core.large_n_residual_sweep(
+        *arrays,
+        target,
+        subtract_own_state,
+        inputs,
+        seed,
+        landmarks=settings["landmarks"],
+        pilot_size=settings["pilot_size"],
+        max_batches=settings["max_batches"],
+        extra_features=settings["extra_features"],
+        n_jobs=1,
+    )
 
 
 def run_residual_inputs(

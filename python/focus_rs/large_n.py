@@ -252,7 +252,10 @@ RESIDUAL_EXTRA_FEATURES = 1
 # Fewest rows of the residual route (10 rows per batch mean at the most batches).
 RESIDUAL_MIN_ROWS = 10 * RESIDUAL_MAX_BATCHES
 # Whether large_n="auto" takes the residual route above max_samples (kci_test: above
-# KCI_TEST_EXACT_LIMIT); set from the calibration table in docs/LARGE_N.md.
+# KCI_TEST_EXACT_LIMIT). Off: the calibration table in docs/LARGE_N.md has 10-20 repeats per
+# null at 20,000 rows (10 of 90 rejected at alpha 0.05 pooled, interval 0.055-0.195), too few
+# to show a rate within 0.02-0.08, and 11 of 50 AR(1) nulls (phi 0.9) on 2000 consecutive rows
+# were rejected. Turn it on only once the 100-repeat cells are in range.
 AUTO_RESIDUAL_ROUTE = False
 
 

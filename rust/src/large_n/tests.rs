@@ -213,9 +213,10 @@ mod residual_route {
         let iid = batch_hotelling(ar_products(20_000, 0.0, 5).as_ref(), 50).unwrap();
         assert_eq!(iid.batches, 50, "{iid:?}");
         assert!(iid.autocorr_time < 2.0, "{iid:?}");
-        // Product of two AR(1) with phi = 0.95: tau = (1 + 0.9025) / (1 - 0.9025), about 19.5.
-        let slow = batch_hotelling(ar_products(20_000, 0.95, 5).as_ref(), 50).unwrap();
-        assert!(slow.autocorr_time > 8.0, "{slow:?}");
+        // Product of two AR(1) with phi = 0.98: tau = (1 + 0.9604) / (1 - 0.9604), about 49.5, so
+        // 50 batches of 400 rows are too short and the ladder must halve them.
+        let slow = batch_hotelling(ar_products(20_000, 0.98, 5).as_ref(), 50).unwrap();
+        assert!(slow.autocorr_time > 20.0, "{slow:?}");
         assert!(slow.batches < 50, "{slow:?}");
         assert!(
             20_000.0 / slow.batches as f64 >= BATCH_AUTOCORR_TIMES * slow.autocorr_time

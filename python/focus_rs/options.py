@@ -54,10 +54,10 @@ KernelWidth = KernelWidthRuleName | float
 """A width rule, or the width sigma (theta = 1 / sigma^2) of every kernel."""
 NullName = Literal["gamma", "spectral"]
 """The null distribution of the KCI statistic."""
-LargeNRoute = Literal["auto", "block", "subsample"]
-"""How many rows the tests see above `max_samples`: the block test over every row, or subsamples."""
+LargeNRoute = Literal["auto", "block", "residual", "subsample"]
+"""How many rows the tests see above `max_samples`: the block or the residual test over every row, or subsamples."""
 BackendName = Literal["local", "ray"]
-"""Where the block route's units run: threads here, or Ray tasks."""
+"""Where the large-n routes' units run: threads here, or Ray tasks."""
 
 # The fewest rows a test accepts (z-scoring and the Gamma moments need spread) and the core's
 # upper bounds on the options.

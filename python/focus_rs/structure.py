@@ -116,7 +116,8 @@ def kci_test(
             fixed, so the result is bit-identical for any n_jobs.
         large_n: "auto" (the exact test; above 5000 rows the block test once
             `focus_rs.large_n.AUTO_BLOCK_ROUTE` is on, docs/LARGE_N.md), "block" (the block KCI
-            test over every row, kernel_width "auto"/"gp", Gamma null) or "subsample" (exact).
+            test over every row, kernel_width "auto"/"gp", Gamma null), "residual" (the
+            cross-fitted residual test with a batch-means F null, >= 500 rows) or "subsample" (exact).
         block_size: rows per block of the block test (None: n / 100 within [100, 500]).
 
     With `kernel_width="empirical", null="gamma"` this reproduces causal-learn 0.1.4.8's
@@ -146,6 +147,15 @@ def kci_test(
             "large_n='block' needs kernel_width 'auto' or 'gp', null='gamma' and exact_reference=False"
         )
     auto_block = _large_n.AUTO_BLOCK_ROUTE and n_rows > _large_n.KCI_TEST_EXACT_LIMIT
+    if route == "residual" and not block_ok:
+        raise InvalidOptionError(
+            "large_n='residual' needs kernel_width 'auto' or 'gp', null='gamma' and exact_reference=False"
+        )
+    if route == "residual" or (route == "auto" and block_ok and _large_n.auto_residual(n_rows)):
+        res = _large_n.residual_test(x_matrix, y_matrix, z_matrix, seed=options.seed, n_jobs=jobs)
+        return KCIResult(
+            pvalue=res.pvalue, statistic=res.statistic, null="F", kernel_width=options.kernel_width, n_samples=n_rows
+        )
     if route == "block" or (route == "auto" and block_ok and auto_block):
         pvalue, statistic, _, _ = _large_n.block_kci_test(
             x_matrix, y_matrix, z_matrix, block_size=block_size, seed=options.seed, n_jobs=jobs
@@ -305,9 +315,10 @@ def discover_structure(
         kernel_width=options.kernel_width,
         block_size=options.block_size,
     )
-    if options.backend == "ray" and route != "block":
+    if options.backend == "ray" and route not in ("block", "residual"):
         raise InvalidOptionError(
-            "backend='ray' runs the block route only; use large_n='block' (or 'auto' above max_samples)"
+            "backend='ray' runs the large-n routes only; use large_n='residual' or 'block' "
+            "(or 'auto' above max_samples)"
         )
     record["large_n"] = route
     # large-n route: end
@@ -348,6 +359,22 @@ def discover_structure(
                 progress=callback,
             )
             record.update(block_size=plan.block_size, pilot_size=plan.pilot_size, blocks=plan.n_blocks)
+            sweep = _Sweep.from_block_route(raw)
+        elif route == "residual":
+            raw, plan = _large_n.residual_discover(
+                state_matrix,
+                action_matrix,
+                next_matrix,
+                target=options.target,
+                subtract_own_state=options.subtract_own_state,
+                threshold_rule=threshold_rule,
+                threshold_level=threshold_level,
+                seed=options.seed,
+                n_jobs=options.n_jobs,
+                backend=options.backend,
+                progress=callback,
+            )
+            record.update(pilot_size=plan.pilot_size, batches=plan.n_blocks)
             sweep = _Sweep.from_block_route(raw)
         else:
             # large-n route: end

@@ -22,12 +22,14 @@ CASES = [(1.0, 1.0, 0.01), (2.0, -0.7, 0.1), (-1.5, 0.8, 0.5), (0.5, 2.0, 1.0)]
 
 
 def _fitted_lambdas(beta, gamma, var_spu, n):
-    return np.array([
-        check_spurious_theorem(
-            SpuriousSetting(beta=beta, gamma=gamma, var_spu=var_spu, n_train=n, n_test=1_000, seed=seed)
-        ).lambda_fitted
-        for seed in SEEDS
-    ])
+    return np.array(
+        [
+            check_spurious_theorem(
+                SpuriousSetting(beta=beta, gamma=gamma, var_spu=var_spu, n_train=n, n_test=1_000, seed=seed)
+            ).lambda_fitted
+            for seed in SEEDS
+        ]
+    )
 
 
 def _agrees(fitted, value, n):

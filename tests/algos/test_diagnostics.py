@@ -31,7 +31,9 @@ OBS_DIM, ACT_DIM = 6, 1
 
 
 def tiny_model(seed=0, mask=None):
-    cfg = WorldModelConfig(ensemble_size=3, num_elites=2, hidden_dims=(16,), weight_decays=(0.0, 0.0), per_output_hidden_dim=8)
+    cfg = WorldModelConfig(
+        ensemble_size=3, num_elites=2, hidden_dims=(16,), weight_decays=(0.0, 0.0), per_output_hidden_dim=8
+    )
     mask = np.ones((OBS_DIM + ACT_DIM, OBS_DIM), bool) if mask is None else mask
     return EnsembleDynamics(OBS_DIM, ACT_DIM, cfg, mask=mask, seed=seed)
 
@@ -137,8 +139,15 @@ def tiny_run(tmp_path_factory):
 
     ds = make_dataset("car", "random", size=1500, seed=0)
     out = tmp_path_factory.mktemp("runs") / "mopo"
-    focus_rs.train(algo="mopo", dataset=ds, seed=0, out=str(out), progress=False, world_model={"max_gradient_steps": 5},
-                   mopo={"epochs": 1, "steps_per_epoch": 20, "rollout_freq": 20, "rollout_batch_size": 100, "eval_episodes": 1})
+    focus_rs.train(
+        algo="mopo",
+        dataset=ds,
+        seed=0,
+        out=str(out),
+        progress=False,
+        world_model={"max_gradient_steps": 5},
+        mopo={"epochs": 1, "steps_per_epoch": 20, "rollout_freq": 20, "rollout_batch_size": 100, "eval_episodes": 1},
+    )
     path = out.parent / "car.npz"
     from focus_rs.data import save_dataset
 
@@ -157,9 +166,21 @@ def test_load_run_and_the_penalty_sources_script(tiny_run, tmp_path):
     # The interpreter's own path: the focus_rs under test (installed, or a checkout with its core).
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "diagnostics" / "penalty_sources.py"), str(tiny_run),
-         "--compare", str(tiny_run), "--starts", "50", "--json", str(report_path)],
-        capture_output=True, text=True, env=env, timeout=300,
+        [
+            sys.executable,
+            str(ROOT / "scripts" / "diagnostics" / "penalty_sources.py"),
+            str(tiny_run),
+            "--compare",
+            str(tiny_run),
+            "--starts",
+            "50",
+            "--json",
+            str(report_path),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
     report = json.loads(report_path.read_text())
@@ -215,16 +236,32 @@ def test_model_based_return_sums_discounted_mean_rewards_less_the_penalty_until_
     starts[1, 4:6] = -100.0  # never arrives within the horizon
     kept = starts.copy()
     gamma, lam, horizon = 0.9, 3.0, 6
-    result = model_based_return(lambda obs: np.zeros((len(obs), ACT_DIM)), MeanDriftModel(), starts,
-                                termination_fn("car"), lam, horizon=horizon, gamma=gamma)
+    result = model_based_return(
+        lambda obs: np.zeros((len(obs), ACT_DIM)),
+        MeanDriftModel(),
+        starts,
+        termination_fn("car"),
+        lam,
+        horizon=horizon,
+        gamma=gamma,
+    )
     discounts = gamma ** np.arange(horizon)
     penalty = np.sqrt(OBS_DIM + 1) * 0.1
     assert result["model_return"] == pytest.approx((2 * discounts[:2].sum() + 2 * discounts.sum()) / 2, rel=1e-6)
     assert result["model_return_penalized"] == pytest.approx(
-        ((2 - lam * penalty) * discounts[:2].sum() + (2 - lam * penalty) * discounts.sum()) / 2, rel=1e-6)
+        ((2 - lam * penalty) * discounts[:2].sum() + (2 - lam * penalty) * discounts.sum()) / 2, rel=1e-6
+    )
     assert result["model_penalty_mean"] == pytest.approx(penalty, rel=1e-6)
-    state_only = model_based_return(lambda obs: np.zeros((len(obs), ACT_DIM)), MeanDriftModel(), starts,
-                                    termination_fn("car"), lam, penalty_source="state", horizon=horizon, gamma=gamma)
+    state_only = model_based_return(
+        lambda obs: np.zeros((len(obs), ACT_DIM)),
+        MeanDriftModel(),
+        starts,
+        termination_fn("car"),
+        lam,
+        penalty_source="state",
+        horizon=horizon,
+        gamma=gamma,
+    )
     assert state_only["model_penalty_mean"] == pytest.approx(np.sqrt(OBS_DIM) * 0.1, rel=1e-6)
     np.testing.assert_array_equal(starts, kept)  # the caller's start states are not overwritten
     with pytest.raises(ValueError, match="start_observations"):
@@ -248,7 +285,12 @@ def test_the_criterion_is_in_every_metrics_row_and_leaves_training_bit_identical
 
     def run():
         return focus_rs.train(
-            algo="mopo", dataset=dataset, seed=1, out=None, preset="smoke", progress=False,
+            algo="mopo",
+            dataset=dataset,
+            seed=1,
+            out=None,
+            preset="smoke",
+            progress=False,
             world_model={"max_epochs": 2},
             mopo={"epochs": 2, "steps_per_epoch": 30, "rollout_freq": 15, "rollout_batch_size": 200},
         )

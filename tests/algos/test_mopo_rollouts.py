@@ -33,8 +33,14 @@ def _fitted_model(seed=0):
     obs = rng.normal(size=(600, OBS_DIM)).astype(np.float32) * 3
     act = rng.uniform(-1, 1, size=(600, ACT_DIM)).astype(np.float32)
     nxt = obs + 0.1 * rng.normal(size=obs.shape).astype(np.float32)
-    cfg = WorldModelConfig(ensemble_size=4, num_elites=3, hidden_dims=(16, 16), per_output_hidden_dim=8,
-                           weight_decays=(2.5e-5, 5e-5, 1e-4), max_epochs=2)
+    cfg = WorldModelConfig(
+        ensemble_size=4,
+        num_elites=3,
+        hidden_dims=(16, 16),
+        per_output_hidden_dim=8,
+        weight_decays=(2.5e-5, 5e-5, 1e-4),
+        max_epochs=2,
+    )
     model = EnsembleDynamics(OBS_DIM, ACT_DIM, cfg, mask=np.ones((OBS_DIM + ACT_DIM, OBS_DIM), bool), seed=seed)
     model.fit(obs, act, nxt, rng.normal(size=600).astype(np.float32))
     return model, obs
@@ -98,7 +104,9 @@ def make_trainer(starts, horizon=3, penalty=2.0):
     real = ReplayBuffer(OBS_DIM, ACT_DIM, len(starts), seed=0)
     n = len(starts)
     real.add_batch(starts, np.zeros((n, 1)), np.zeros(n), starts, np.zeros(n))
-    config = MOPOConfig(rollout_batch_size=1000, rollout_horizon=horizon, penalty_coef=penalty, batch_size=32, real_ratio=0.25)
+    config = MOPOConfig(
+        rollout_batch_size=1000, rollout_horizon=horizon, penalty_coef=penalty, batch_size=32, real_ratio=0.25
+    )
     return MOPOTrainer(agent, ScriptedModel(), real, termination_fn("car"), config, seed=0)
 
 
@@ -167,7 +175,10 @@ def test_rollout_settings_come_from_the_dataset_then_the_env_then_the_fallback(m
         return cfg.rollout_horizon, cfg.penalty_coef
 
     pendulum_random = DATASET_DEFAULTS[("InvertedPendulum-v5", "random")]
-    assert resolved("InvertedPendulum-v5", "random") == (pendulum_random["rollout_horizon"], pendulum_random["penalty_coef"])
+    assert resolved("InvertedPendulum-v5", "random") == (
+        pendulum_random["rollout_horizon"],
+        pendulum_random["penalty_coef"],
+    )
     # Measured on car random: H = 5, lambda = 1 (README, "Rollout horizon and penalty").
     assert resolved("focus_rs/CarDriving-v0", "random") == (5, 1.0)
     # A kind without its own entry (the mixed-X datasets are not measured) takes the env's.
@@ -211,7 +222,9 @@ def test_penalty_source_state_ignores_the_reward_heads_std():
         trainer.config.penalty_source = source
         stats = trainer.rollout()
         rewards[source] = trainer.model_buffer.ordered_arrays()["rewards"]
-        assert stats["rollout_penalty_mean"] == pytest.approx(np.sqrt(6 * 0.01 + 9.0) if source == "all" else np.sqrt(6) * 0.1)
+        assert stats["rollout_penalty_mean"] == pytest.approx(
+            np.sqrt(6 * 0.01 + 9.0) if source == "all" else np.sqrt(6) * 0.1
+        )
     np.testing.assert_allclose(rewards["all"], 2.0 - 2.0 * np.sqrt(6 * 0.01 + 9.0), rtol=1e-5)
     np.testing.assert_allclose(rewards["state"], 2.0 - 2.0 * np.sqrt(6) * 0.1, rtol=1e-5)
     std = np.zeros((2, 3, OBS_DIM + 1), np.float32)
@@ -231,7 +244,9 @@ def test_penalty_source_all_is_the_models_own_penalty_and_the_default():
     assert MOPOConfig().penalty_source == "all"
     with pytest.raises(ValueError, match="mopo.penalty_source"):
         MOPOConfig(penalty_source="reward")
-    cfg = WorldModelConfig(ensemble_size=3, num_elites=2, hidden_dims=(8,), weight_decays=(0.0, 0.0), per_output_hidden_dim=4)
+    cfg = WorldModelConfig(
+        ensemble_size=3, num_elites=2, hidden_dims=(8,), weight_decays=(0.0, 0.0), per_output_hidden_dim=4
+    )
     model = EnsembleDynamics(OBS_DIM, ACT_DIM, cfg, mask=np.ones((OBS_DIM + ACT_DIM, OBS_DIM), bool), seed=0)
     rng = np.random.default_rng(0)
     pred = model.predict(rng.normal(size=(50, OBS_DIM)), rng.uniform(-1, 1, (50, ACT_DIM)))
@@ -265,7 +280,9 @@ def test_penalty_scale_data_median_divides_lambda_by_the_models_median_penalty_o
     np.testing.assert_allclose(trainer.model_buffer.ordered_arrays()["rewards"], expected, rtol=1e-5, atol=1e-5)
     assert stats["penalty_coef_applied"] == trainer.penalty_coef
     # The default leaves lambda as given.
-    raw = MOPOTrainer(agent, model, real, termination_fn("car"), MOPOConfig(rollout_horizon=2, penalty_coef=lam), seed=0)
+    raw = MOPOTrainer(
+        agent, model, real, termination_fn("car"), MOPOConfig(rollout_horizon=2, penalty_coef=lam), seed=0
+    )
     assert raw.penalty_coef == lam and raw.data_penalty_median is None and MOPOConfig().penalty_scale == "raw"
     with pytest.raises(ValueError, match="mopo.penalty_scale"):
         MOPOConfig(penalty_scale="mean")

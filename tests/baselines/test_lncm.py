@@ -21,13 +21,16 @@ def sparse_system(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     states = rng.uniform(-2, 2, size=(n, 3))
     actions = rng.uniform(-1, 1, size=(n, 1))
     noise = 0.1 * rng.standard_normal((n, 3))
-    next_states = np.column_stack(
-        [
-            0.8 * states[:, 0] + actions[:, 0],
-            0.5 * states[:, 1] + np.sin(1.5 * states[:, 0]),
-            np.tanh(states[:, 2]),
-        ]
-    ) + noise
+    next_states = (
+        np.column_stack(
+            [
+                0.8 * states[:, 0] + actions[:, 0],
+                0.5 * states[:, 1] + np.sin(1.5 * states[:, 0]),
+                np.tanh(states[:, 2]),
+            ]
+        )
+        + noise
+    )
     truth = np.zeros((4, 3), dtype=bool)
     truth[[0, 3], 0] = True
     truth[[0, 1], 1] = True
@@ -65,7 +68,9 @@ def test_deterministic_for_a_seed() -> None:
 
 def test_no_actions_and_subsample() -> None:
     states, _, next_states, _ = sparse_system(120, seed=2)
-    config = LNCMConfig(hidden=4, warmup_steps=2, rounds=1, functional_steps=1, structural_steps=1, graph_samples=2, max_samples=50)
+    config = LNCMConfig(
+        hidden=4, warmup_steps=2, rounds=1, functional_steps=1, structural_steps=1, graph_samples=2, max_samples=50
+    )
     result = learn_structure_lncm(states, None, next_states, config, seed=0)
     assert result.edge_probability.shape == (3, 3)
     assert result.n_samples == 50
@@ -112,7 +117,9 @@ def test_bad_config_is_named(options: dict, error: type, message: str) -> None:
 def test_too_few_rows_and_bad_truth() -> None:
     states, actions, next_states, truth = sparse_system(40, seed=0)
     with pytest.raises(ValueError, match="2 training and 2 held-out rows"):
-        learn_structure_lncm(states[:12], actions[:12], next_states[:12], LNCMConfig(holdout_fraction=0.05, **_tiny_kwargs()))
+        learn_structure_lncm(
+            states[:12], actions[:12], next_states[:12], LNCMConfig(holdout_fraction=0.05, **_tiny_kwargs())
+        )
     result = learn_structure_lncm(states, actions, next_states, TINY, seed=0)
     with pytest.raises(ValueError, match=r"true_mask must have shape \(4, 3\)"):
         result.accuracy(truth[:3])
@@ -121,4 +128,11 @@ def test_too_few_rows_and_bad_truth() -> None:
 
 
 def _tiny_kwargs() -> dict:
-    return {"hidden": 4, "warmup_steps": 1, "rounds": 1, "functional_steps": 1, "structural_steps": 1, "graph_samples": 2}
+    return {
+        "hidden": 4,
+        "warmup_steps": 1,
+        "rounds": 1,
+        "functional_steps": 1,
+        "structural_steps": 1,
+        "graph_samples": 2,
+    }

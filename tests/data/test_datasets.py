@@ -20,8 +20,13 @@ from focus_rs.data.dataset import ARRAY_KEYS, METADATA_KEYS
 
 # A SAC run that reaches "medium" at its first evaluation (threshold far below any return), tiny nets.
 TINY_SOURCE = MediumSourceConfig(
-    score_threshold=-1e9, max_steps=400, eval_every=150, eval_episodes=1, start_steps=100,
-    update_after=100, sac={"hidden_sizes": (16, 16), "batch_size": 16},
+    score_threshold=-1e9,
+    max_steps=400,
+    eval_every=150,
+    eval_episodes=1,
+    start_steps=100,
+    update_after=100,
+    sac={"hidden_sizes": (16, 16), "batch_size": 16},
 )
 
 
@@ -43,9 +48,13 @@ def synthetic(n_episodes: int, length: int, offset: float = 0.0) -> TransitionDa
     timeouts = np.zeros(n, bool)
     timeouts[length - 1 :: length] = True
     return TransitionDataset(
-        observations=np.array(obs, np.float32), actions=np.zeros((n, 1), np.float32),
-        rewards=np.ones(n, np.float32), next_observations=np.array(nxt, np.float32),
-        terminals=np.zeros(n, bool), timeouts=timeouts, metadata={"kind": "synthetic"},
+        observations=np.array(obs, np.float32),
+        actions=np.zeros((n, 1), np.float32),
+        rewards=np.ones(n, np.float32),
+        next_observations=np.array(nxt, np.float32),
+        terminals=np.zeros(n, bool),
+        timeouts=timeouts,
+        metadata={"kind": "synthetic"},
     )
 
 
@@ -88,7 +97,9 @@ def test_medium_replay_and_mixed_from_one_cached_sac_run(tmp_path):
     assert len(np.unique(medium.actions)) > 100
     mixed = make_dataset("car", "mixed-20", size=120, seed=1, source_config=TINY_SOURCE, cache_dir=cache)
     assert len(mixed) == 120 + 30 and mixed.metadata["replay_size"] == 30
-    assert mixed.content_equal(make_dataset("car", "mixed-20", size=120, seed=1, source_config=TINY_SOURCE, cache_dir=cache))
+    assert mixed.content_equal(
+        make_dataset("car", "mixed-20", size=120, seed=1, source_config=TINY_SOURCE, cache_dir=cache)
+    )
     assert np.array_equal(mixed.observations[:120], medium.observations)
     # The SAC run itself is reproducible: no cache, same bytes.
     again = make_dataset("car", "medium-replay", size=10, seed=1, source_config=TINY_SOURCE)
@@ -96,8 +107,15 @@ def test_medium_replay_and_mixed_from_one_cached_sac_run(tmp_path):
 
 
 def test_medium_threshold_never_reached_is_a_clear_error():
-    never = MediumSourceConfig(score_threshold=1e9, max_steps=120, eval_every=60, eval_episodes=1,
-                               start_steps=50, update_after=50, sac={"hidden_sizes": (8,), "batch_size": 8})
+    never = MediumSourceConfig(
+        score_threshold=1e9,
+        max_steps=120,
+        eval_every=60,
+        eval_episodes=1,
+        start_steps=50,
+        update_after=50,
+        sac={"hidden_sizes": (8,), "batch_size": 8},
+    )
     with pytest.raises(ValueError, match="did not reach the medium threshold"):
         make_dataset("car", "medium", size=10, seed=0, source_config=never)
 
@@ -153,11 +171,16 @@ def test_loads_a_foreign_local_minari_dataset(minari_root):
     rng = np.random.default_rng(0)
     episodes = []
     for i, steps in enumerate((5, 7)):
-        episodes.append(EpisodeBuffer(
-            id=i, observations=rng.normal(size=(steps + 1, 6)), actions=rng.uniform(-1, 1, (steps, 1)),
-            rewards=rng.normal(size=steps), terminations=np.r_[np.zeros(steps - 1, bool), True],
-            truncations=np.zeros(steps, bool),
-        ))
+        episodes.append(
+            EpisodeBuffer(
+                id=i,
+                observations=rng.normal(size=(steps + 1, 6)),
+                actions=rng.uniform(-1, 1, (steps, 1)),
+                rewards=rng.normal(size=steps),
+                terminations=np.r_[np.zeros(steps - 1, bool), True],
+                truncations=np.zeros(steps, bool),
+            )
+        )
     minari.create_dataset_from_buffers("someone/car-test-v0", episodes, env=env)
     ds = load_dataset("someone/car-test-v0")
     assert len(ds) == 12 and ds.metadata["kind"] == "minari" and ds.terminals.sum() == 2
@@ -262,8 +285,26 @@ def test_density_plot_and_normalised_score(tmp_path):
 def test_cli_dataset_make_list_info_plot(tmp_path, capsys, minari_root):
     from focus_rs.cli import main
 
-    assert main(["dataset", "make", "--env", "car", "--kind", "random", "--size", "150", "--seed", "4",
-                 "--npz", str(tmp_path / "c.npz"), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "make",
+                "--env",
+                "car",
+                "--kind",
+                "random",
+                "--size",
+                "150",
+                "--seed",
+                "4",
+                "--npz",
+                str(tmp_path / "c.npz"),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     made = json.loads(capsys.readouterr().out)
     assert made["id"] == "focus_rs/car-random-v0" and made["transitions"] == 150
     assert main(["dataset", "list"]) == 0

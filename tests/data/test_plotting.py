@@ -18,7 +18,8 @@ def test_plot_density_keeps_the_callers_backend_and_pyplot_figures(tmp_path):
         n = 300
         obs = rng.normal(size=(n, 6)).astype(np.float32)
         ds = TransitionDataset(
-            observations=obs, actions=rng.uniform(-1, 1, size=(n, 1)).astype(np.float32), rewards=np.zeros(n, np.float32),
+            observations=obs, actions=rng.uniform(-1, 1, size=(n, 1)).astype(np.float32),
+            rewards=np.zeros(n, np.float32),
             next_observations=obs, terminals=np.zeros(n, dtype=bool), timeouts=np.ones(n, dtype=bool),
             metadata={{"env_id": "focus_rs/CarDriving-v0", "kind": "random"}},
         )

@@ -37,10 +37,25 @@ def tree(folder):
     return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
 
 
-@pytest.mark.parametrize("bad", [
-    "../../x/y-random-v0", "../y-random-v0", "focus_rs/../../y-v0", "/tmp/abs-random-v0", "~/x-v0",
-    "a//b-v0", "a/./b-v0", "", "a/b c-v0", "a/b;rm-v0", "a/b\\c-v0", "a/bé-v0", "car-random", "a/",
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "../../x/y-random-v0",
+        "../y-random-v0",
+        "focus_rs/../../y-v0",
+        "/tmp/abs-random-v0",
+        "~/x-v0",
+        "a//b-v0",
+        "a/./b-v0",
+        "",
+        "a/b c-v0",
+        "a/b;rm-v0",
+        "a/b\\c-v0",
+        "a/bé-v0",
+        "car-random",
+        "a/",
+    ],
+)
 def test_bad_ids_are_refused_before_anything_is_written(bad, small, tmp_path, minari_root):
     before = tree(tmp_path)
     with pytest.raises(ValueError, match="dataset id"):
@@ -101,8 +116,12 @@ HOLD_ID = textwrap.dedent(
 
 
 def test_concurrent_writer_of_an_id_fails_at_once_naming_the_holder(small, minari_root):
-    proc = subprocess.Popen([sys.executable, "-c", HOLD_ID, "focus_rs/car-random-v0"], stdout=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLD_ID, "focus_rs/car-random-v0"],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
+    )
     try:
         assert proc.stdout.readline().strip() == "locked"
         with pytest.raises(LockedError, match=f"pid {proc.pid}") as info:
@@ -166,8 +185,15 @@ def test_load_accepts_every_documented_form(small, tmp_path, minari_root):
     small.save(tmp_path / "d.npz")
     small.save(tmp_path / "d.h5")
     folder = minari_root / "focus_rs" / "car-random-v0"
-    for target in ("focus_rs/car-random-v0", "focus_rs/car-random", folder, folder / "data", str(folder),
-                   tmp_path / "d.npz", str(tmp_path / "d.h5")):
+    for target in (
+        "focus_rs/car-random-v0",
+        "focus_rs/car-random",
+        folder,
+        folder / "data",
+        str(folder),
+        tmp_path / "d.npz",
+        str(tmp_path / "d.h5"),
+    ):
         assert load_dataset(target).content_equal(small), target
 
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from focus_rs import discover_structure
 
 ray = pytest.importorskip("ray")

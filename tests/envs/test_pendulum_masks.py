@@ -20,7 +20,9 @@ def shipped() -> dict:
 def test_shipped_file_is_consistent(shipped: dict) -> None:
     exact, effective = shipped["exact"], shipped["effective"]
     assert exact.shape == effective.shape == (N_INPUTS, N_OUTPUTS) and exact.dtype == bool
-    assert shipped["rows"] == list(masks.PENDULUM_INPUT_NAMES) and shipped["columns"] == list(masks.PENDULUM_OUTPUT_NAMES)
+    assert shipped["rows"] == list(masks.PENDULUM_INPUT_NAMES) and shipped["columns"] == list(
+        masks.PENDULUM_OUTPUT_NAMES
+    )
     params = shipped["parameters"]
     assert params["n_states"] == masks.DEFAULT_N_STATES and params["eps"] == masks.DEFAULT_EPS
     assert params["rel_threshold"] == masks.DEFAULT_REL_THRESHOLD and params["seed"] == masks.DEFAULT_SEED

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from focus_rs.envs import check_dataset_matches_env, make_env, resolve_any_env
 from focus_rs.envs import car_driving as car
+from focus_rs.envs import check_dataset_matches_env, make_env, resolve_any_env
 from focus_rs.envs.termination import car_termination, pendulum_termination
 
 
@@ -51,10 +51,19 @@ def _rollout_with_kicks(env_id: str, steps: int, seed: int):
     return np.array(obs_l), np.array(act_l), np.array(next_l), np.array(done_l)
 
 
-@pytest.mark.parametrize("env_id", [
-    "Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "InvertedDoublePendulum-v5", "MountainCarContinuous-v0",
-    "Hopper-v4", "Walker2d-v4",
-])
+@pytest.mark.parametrize(
+    "env_id",
+    [
+        "Hopper-v5",
+        "Walker2d-v5",
+        "Ant-v5",
+        "Humanoid-v5",
+        "InvertedDoublePendulum-v5",
+        "MountainCarContinuous-v0",
+        "Hopper-v4",
+        "Walker2d-v4",
+    ],
+)
 def test_locomotion_rules_agree_with_the_real_env(env_id):
     resolved = resolve_any_env(env_id)
     assert resolved.termination == "known"

@@ -36,7 +36,15 @@ def _car_transitions(n_episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray
     for _ in range(2000):
         angle, radius = rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.4)
         heading = rng.uniform(-np.pi, np.pi)
-        state = np.array([heading, 0.3, 0.3 * np.cos(heading), 0.3 * np.sin(heading), *(car.GOAL + radius * np.array([np.cos(angle), np.sin(angle)]))])
+        state = np.array(
+            [
+                heading,
+                0.3,
+                0.3 * np.cos(heading),
+                0.3 * np.sin(heading),
+                *(car.GOAL + radius * np.array([np.cos(angle), np.sin(angle)])),
+            ]
+        )
         e.state = state
         record(state, rng.uniform(-1, 1, 1))
     return np.array(obs_l), np.array(act_l), np.array(next_l), np.array(done_l)
@@ -82,7 +90,7 @@ def _pendulum_transitions(n_episodes: int, seed: int) -> tuple[np.ndarray, np.nd
     obs_l, act_l, next_l, done_l = [], [], [], []
     for k in range(n_episodes):
         obs, _ = e.reset(seed=seed + k)
-        for t in range(60):
+        for _t in range(60):
             # Alternate random pushes with a balancing controller so long and short episodes mix.
             pd = float(np.clip(np.array([1.0, 10.0, 1.0, 1.0]) @ obs, -3, 3))
             act = np.array([rng.uniform(-3, 3) if k % 2 else pd + rng.normal(0, 0.5)], dtype=np.float32)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomllib
+
 from focus_rs.experiments import SpecError, load_spec, parse_spec
 from focus_rs.experiments.cells import Cell, DatasetInfo, cell_plan, expand_cells, fingerprint
 

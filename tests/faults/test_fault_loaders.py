@@ -37,7 +37,7 @@ def corruptions(data: bytes, seed: int, flips: int = 6):
     yield "empty", b""
     for frac in (0.01, 0.25, 0.5, 0.9, 0.999):
         yield f"truncated-{frac}", data[: int(len(data) * frac)]
-    for k in range(flips):
+    for _k in range(flips):
         pos = int(rng.integers(len(data)))
         flipped = bytearray(data)
         flipped[pos] ^= 1 << int(rng.integers(8))
@@ -92,10 +92,19 @@ def test_crafted_npz_files(small, tmp_path, fault_log):
         "metadata-a-list": {**arrays, "focus_rs_metadata": np.array("[1, 2]")},
         "metadata-an-array": {**arrays, "focus_rs_metadata": np.arange(3)},
     }
-    expected_word = {"object-array": "rewards", "missing-array": "terminals", "string-dtype": "actions",
-                     "complex-dtype": "rewards", "short-array": "next_observations", "3d-observations": "observations",
-                     "flags-not-01": "terminals", "nan-reward": "rewards", "metadata-not-json": "JSON",
-                     "metadata-a-list": "object", "metadata-an-array": "JSON string"}
+    expected_word = {
+        "object-array": "rewards",
+        "missing-array": "terminals",
+        "string-dtype": "actions",
+        "complex-dtype": "rewards",
+        "short-array": "next_observations",
+        "3d-observations": "observations",
+        "flags-not-01": "terminals",
+        "nan-reward": "rewards",
+        "metadata-not-json": "JSON",
+        "metadata-a-list": "object",
+        "metadata-an-array": "JSON string",
+    }
     for name, content in cases.items():
         path = tmp_path / f"{name}.npz"
         with open(path, "wb") as handle:
@@ -142,14 +151,22 @@ def test_crafted_hdf5_files(small, tmp_path, fault_log):
 
     cases = {
         "group-not-array": (lambda h: (full(h, skip=("rewards",)), h.create_group("rewards")), "rewards"),
-        "metadata-not-utf8": (lambda h: (full(h), h.attrs.__setitem__("focus_rs_metadata", np.void(b"\xff\xfe"))),
-                              "metadata"),
-        "metadata-bytes-not-utf8": (lambda h: (full(h), h.attrs.__setitem__("focus_rs_metadata",
-                                                                             np.bytes_(b"\xff\xfe{"))), "UTF-8"),
+        "metadata-not-utf8": (
+            lambda h: (full(h), h.attrs.__setitem__("focus_rs_metadata", np.void(b"\xff\xfe"))),
+            "metadata",
+        ),
+        "metadata-bytes-not-utf8": (
+            lambda h: (full(h), h.attrs.__setitem__("focus_rs_metadata", np.bytes_(b"\xff\xfe{"))),
+            "UTF-8",
+        ),
         "metadata-bad-json": (lambda h: (full(h), h.attrs.__setitem__("focus_rs_metadata", "{oops")), "JSON"),
-        "vlen-strings": (lambda h: (full(h, skip=("actions",)),
-                                    h.create_dataset("actions", data=np.array(["a"] * len(small), dtype=object),
-                                                     dtype=h5py.string_dtype())), "actions"),
+        "vlen-strings": (
+            lambda h: (
+                full(h, skip=("actions",)),
+                h.create_dataset("actions", data=np.array(["a"] * len(small), dtype=object), dtype=h5py.string_dtype()),
+            ),
+            "actions",
+        ),
         "missing": (lambda h: full(h, skip=("timeouts",)), "timeouts"),
     }
     for name, (build, word) in cases.items():
@@ -165,9 +182,13 @@ def test_corrupt_minari_folders(small, minari_root, fault_log):
     folder = minari_root / "focus_rs" / "car-random-v0"
     files = {"metadata.json": folder / "data" / "metadata.json", "main_data.hdf5": folder / "data" / "main_data.hdf5"}
     originals = {k: p.read_bytes() for k, p in files.items()}
-    extra = {"metadata.json": [("not-an-object", b"[1, 2, 3]"), ("missing-fields", b"{}"),
-                               ("wrong-types", json.dumps({**json.loads(originals["metadata.json"]),
-                                                           "observation_space": 7}).encode())]}
+    extra = {
+        "metadata.json": [
+            ("not-an-object", b"[1, 2, 3]"),
+            ("missing-fields", b"{}"),
+            ("wrong-types", json.dumps({**json.loads(originals["metadata.json"]), "observation_space": 7}).encode()),
+        ]
+    }
     for key, path in files.items():
         for name, data in [*corruptions(originals[key], SEED, flips=3), *extra.get(key, [])]:
             path.write_bytes(data)
@@ -189,19 +210,34 @@ def test_corrupt_minari_folders(small, minari_root, fault_log):
 def make_structure():
     pvalues = np.random.default_rng(0).uniform(size=(4, 3)) ** 3
     return CausalStructure(
-        pvalues=pvalues, mask=pvalues <= 0.05, threshold=0.05, edge_frequency=(pvalues <= 0.05).astype(float),
-        statistics=np.ones((4, 3)), repeat_pvalues=pvalues[None], repeat_thresholds=[0.05],
-        input_names=["s0", "s1", "s2", "a0"], target_names=["s0'", "s1'", "s2'"], n_states=3, n_actions=1,
-        n_samples=500, samples_per_sweep=500, sweeps=1, options={"test": "kci"}, version="0.1.0",
+        pvalues=pvalues,
+        mask=pvalues <= 0.05,
+        threshold=0.05,
+        edge_frequency=(pvalues <= 0.05).astype(float),
+        statistics=np.ones((4, 3)),
+        repeat_pvalues=pvalues[None],
+        repeat_thresholds=[0.05],
+        input_names=["s0", "s1", "s2", "a0"],
+        target_names=["s0'", "s1'", "s2'"],
+        n_states=3,
+        n_actions=1,
+        n_samples=500,
+        samples_per_sweep=500,
+        sweeps=1,
+        options={"test": "kci"},
+        version="0.1.0",
     )
 
 
 def test_corrupt_structure_files(tmp_path, fault_log):
     good = Path(make_structure().save(tmp_path / "structure.json"))
     data = good.read_bytes()
-    crafted = [("a-list", b"[]"), ("wrong-format", json.dumps({"format": "x"}).encode()),
-               ("nan", data.replace(b"0.05", b"NaN", 1)), ("huge-int", data.replace(b'"n_samples": 500',
-                                                                                     b'"n_samples": 1e999'))]
+    crafted = [
+        ("a-list", b"[]"),
+        ("wrong-format", json.dumps({"format": "x"}).encode()),
+        ("nan", data.replace(b"0.05", b"NaN", 1)),
+        ("huge-int", data.replace(b'"n_samples": 500', b'"n_samples": 1e999')),
+    ]
     for name, content in [*corruptions(data, SEED), *crafted]:
         bad = tmp_path / f"{name}.json"
         bad.write_bytes(content)
@@ -231,8 +267,11 @@ def test_corrupt_world_model_dirs(tmp_path, fault_log):
         original = (good / file_name).read_bytes()
         evil = tmp_path / "evil.pt"
         torch.save({"w": Evil()}, evil)
-        crafted = [("pickle", evil.read_bytes())] if file_name == "weights.pt" else [("not-object", b"[]"),
-                                                                                       ("missing", b"{}")]
+        crafted = (
+            [("pickle", evil.read_bytes())]
+            if file_name == "weights.pt"
+            else [("not-object", b"[]"), ("missing", b"{}")]
+        )
         for name, data in [*corruptions(original, SEED, flips=3), *crafted]:
             bad = tmp_path / f"{file_name}-{name}"
             if bad.exists():
@@ -292,8 +331,10 @@ def test_arrays_declaring_impossible_sizes_are_refused_before_allocation(small, 
     header = io.BytesIO()
     npy_format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (10**12, 6)})
     member = header.getvalue() + b"\0" * 64
-    for compression, word in ((zipfile.ZIP_STORED, "only 192 bytes are stored"),
-                              (zipfile.ZIP_DEFLATED, "memory available")):
+    for compression, word in (
+        (zipfile.ZIP_STORED, "only 192 bytes are stored"),
+        (zipfile.ZIP_DEFLATED, "memory available"),
+    ):
         path = tmp_path / f"huge-{compression}.npz"
         with zipfile.ZipFile(path, "w", compression=compression) as archive:
             for key, value in small.arrays().items():
@@ -319,7 +360,9 @@ def test_arrays_declaring_impossible_sizes_are_refused_before_allocation(small, 
 
 
 MASK_CRAFTED = [
-    ("a-string", b'"all"'), ("no-mask-key", b'{"edges": []}'), ("wrong-shape", b'{"mask": [[1, 0]]}'),
+    ("a-string", b'"all"'),
+    ("no-mask-key", b'{"edges": []}'),
+    ("wrong-shape", b'{"mask": [[1, 0]]}'),
     ("strings", json.dumps({"mask": [["yes"] * 6] * 7}).encode()),
     ("halves", json.dumps({"mask": [[0.5] * 6] * 7}).encode()),
     ("twos", json.dumps({"mask": [[2] * 6] * 7}).encode()),
@@ -369,8 +412,9 @@ def test_corrupt_mask_files_given_to_the_pipeline(small, tmp_path, fault_log, mo
     for name, data in [*corruptions(good, SEED, flips=4), *MASK_CRAFTED]:
         path = tmp_path / f"mask-{name}.json"
         path.write_bytes(data)
-        config = pipeline.TrainConfig(algo="focus", out=None, progress=False,
-                                      structure=pipeline.StructureSettings(mask=str(path)))
+        config = pipeline.TrainConfig(
+            algo="focus", out=None, progress=False, structure=pipeline.StructureSettings(mask=str(path))
+        )
         try:
             pipeline.run_pipeline(config, small)
         except ReachedModelStage:

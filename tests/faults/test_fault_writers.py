@@ -124,8 +124,12 @@ def kill_at_random_moments(root, references, fault_log, kills: int, seed: int) -
             import shutil
 
             shutil.rmtree(root / "focus_rs" / "car-random-v0")
-        proc = subprocess.Popen(make_cmd(0, *(["--overwrite"] if overwrite else [])), env=ENV,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            make_cmd(0, *(["--overwrite"] if overwrite else [])),
+            env=ENV,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         time.sleep(float(rng.uniform(0.2, duration * 1.1)))
         proc.send_signal(signal.SIGKILL)
         proc.wait()
@@ -150,9 +154,11 @@ def test_kill_make_at_random_moments_many(root, references, fault_log):
 
 
 def test_two_concurrent_makes_of_one_id(root, references, fault_log):
-    for attempt in range(2):
-        procs = [subprocess.Popen(make_cmd(seed), env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  text=True) for seed in (0, 1)]
+    for _attempt in range(2):
+        procs = [
+            subprocess.Popen(make_cmd(seed), env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for seed in (0, 1)
+        ]
         outs = [p.communicate(timeout=120) for p in procs]
         codes = [p.returncode for p in procs]
         assert sorted(codes)[0] == 0 and codes.count(0) == 1, (codes, [o[1][-300:] for o in outs])
@@ -180,8 +186,9 @@ SAVE_AND_DIE = textwrap.dedent(
 
 
 def test_killed_and_failed_structure_saves_leave_nothing_harmful(tmp_path, fault_log, monkeypatch):
-    from focus_rs import CausalStructure
     from test_fault_loaders import make_structure
+
+    from focus_rs import CausalStructure
 
     target = tmp_path / "structure.json"
     make_structure().save(target)

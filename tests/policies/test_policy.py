@@ -19,7 +19,6 @@ OBS_DIM, ACT_DIM = 5, 2
 LOW, HIGH = np.array([-1.0, -3.0]), np.array([2.0, 3.0])
 
 
-
 def mypy_env(python_dir):
     """mypy finds an installed focus_rs by its py.typed marker, and refuses site-packages on MYPYPATH;
     a source checkout (the package beside rust/) is put on MYPYPATH instead."""
@@ -27,6 +26,7 @@ def mypy_env(python_dir):
     if "site-packages" not in python_dir:
         env["MYPYPATH"] = python_dir
     return env
+
 
 def _trained_agent(seed=3, updates=5):
     """An agent whose actor has moved away from its initialisation (a few SAC updates)."""
@@ -174,28 +174,42 @@ def test_a_user_script_type_checks_with_mypy(tmp_path):
     """focus_rs.load_policy and Policy.predict have real types for mypy (the lazy names included)."""
     pytest.importorskip("mypy")
     good = tmp_path / "good.py"
-    good.write_text(textwrap.dedent("""
+    good.write_text(
+        textwrap.dedent("""
         import numpy as np
         import focus_rs
 
         policy = focus_rs.load_policy("runs/car")
         action: np.ndarray = policy.predict(np.zeros(policy.obs_dim), deterministic=True)
-    """))
+    """)
+    )
     bad = tmp_path / "bad.py"
-    bad.write_text(textwrap.dedent("""
+    bad.write_text(
+        textwrap.dedent("""
         import focus_rs
 
         policy = focus_rs.load_policy("runs/car")
         policy.predict([0.0], determinstic=True)
         count: str = policy.obs_dim
-    """))
+    """)
+    )
     python_dir = str(Path(focus_rs.__file__).resolve().parent.parent)
     # torch's own sources are skipped (their analysis takes minutes); focus-rs's annotations are what is checked.
     config = tmp_path / "mypy.ini"
     config.write_text("[mypy]\nignore_missing_imports = True\n[mypy-torch.*]\nfollow_imports = skip\n")
     env = mypy_env(python_dir)
-    command = [sys.executable, "-m", "mypy", "--config-file", str(config), "--no-incremental",
-               "--follow-imports=silent", "--cache-dir", str(tmp_path / "cache"), "--no-error-summary"]
+    command = [
+        sys.executable,
+        "-m",
+        "mypy",
+        "--config-file",
+        str(config),
+        "--no-incremental",
+        "--follow-imports=silent",
+        "--cache-dir",
+        str(tmp_path / "cache"),
+        "--no-error-summary",
+    ]
     result = subprocess.run([*command, str(good), str(bad)], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert result.returncode == 1, result.stdout + result.stderr
     errors = [line for line in result.stdout.splitlines() if ": error:" in line]

@@ -21,7 +21,9 @@ def make_batch(n: int, obs_dim: int, act_dim: int, seed: int) -> dict[str, torch
 
 
 def params(agent: SACAgent) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for m in (agent.actor, agent.critic, agent.critic_target) for p in m.parameters()])
+    return torch.cat(
+        [p.detach().flatten() for m in (agent.actor, agent.critic, agent.critic_target) for p in m.parameters()]
+    )
 
 
 def test_act_shapes_and_bounds():

@@ -116,8 +116,14 @@ def _trainer(agent: SACAgent, seed: int) -> MOPOTrainer:
     act = rng.uniform(-1, 1, size=(n, ACT_DIM)).astype(np.float32)
     nxt = obs + 0.1 * rng.normal(size=obs.shape).astype(np.float32)
     rew = rng.normal(size=n).astype(np.float32)
-    cfg = WorldModelConfig(ensemble_size=3, num_elites=2, hidden_dims=(16, 16), per_output_hidden_dim=8,
-                           weight_decays=(2.5e-5, 5e-5, 1e-4), max_gradient_steps=6)
+    cfg = WorldModelConfig(
+        ensemble_size=3,
+        num_elites=2,
+        hidden_dims=(16, 16),
+        per_output_hidden_dim=8,
+        weight_decays=(2.5e-5, 5e-5, 1e-4),
+        max_gradient_steps=6,
+    )
     model = EnsembleDynamics(OBS_DIM, ACT_DIM, cfg, mask=np.ones((OBS_DIM + ACT_DIM, OBS_DIM), bool), seed=seed)
     model.fit(obs, act, nxt, rew)
     real = ReplayBuffer(OBS_DIM, ACT_DIM, n, seed=seed)
@@ -158,8 +164,14 @@ def test_a_shortened_run_with_the_fast_paths_equals_the_reference_run_bitwise(mo
 
     def run():
         return focus_rs.train(
-            algo="focus", dataset=dataset, seed=3, out=None, preset="smoke", progress=False,
-            structure={"mask": mask}, world_model={"max_epochs": 2},
+            algo="focus",
+            dataset=dataset,
+            seed=3,
+            out=None,
+            preset="smoke",
+            progress=False,
+            structure={"mask": mask},
+            world_model={"max_epochs": 2},
             mopo={"epochs": 2, "steps_per_epoch": 30, "rollout_freq": 15, "rollout_batch_size": 200},
         )
 

@@ -36,9 +36,18 @@ if ENV_ID not in gym.registry:
 
 
 def tiny_config(steps: int, **kw) -> SACTrainConfig:
-    base = dict(env=ENV_ID, steps=steps, seed=3, eval_every=100, eval_episodes=2, start_steps=50,
-                update_after=50, checkpoint_every=100, progress=False,
-                sac=SACConfig(hidden_sizes=(32, 32), batch_size=32))
+    base = dict(
+        env=ENV_ID,
+        steps=steps,
+        seed=3,
+        eval_every=100,
+        eval_episodes=2,
+        start_steps=50,
+        update_after=50,
+        checkpoint_every=100,
+        progress=False,
+        sac=SACConfig(hidden_sizes=(32, 32), batch_size=32),
+    )
     base.update(kw)
     return SACTrainConfig(**base)
 
@@ -67,7 +76,9 @@ def test_resume_from_a_checkpoint_matches_an_uninterrupted_run(tmp_path):
     resumed = train_sac(tiny_config(400), tmp_path / "resumed", resume=True)
     assert torch.equal(actor_params(straight), actor_params(resumed))
     assert [r["eval_return_mean"] for r in straight.curve] == [r["eval_return_mean"] for r in resumed.curve]
-    assert np.array_equal(straight.buffer.ordered_arrays()["observations"], resumed.buffer.ordered_arrays()["observations"])
+    assert np.array_equal(
+        straight.buffer.ordered_arrays()["observations"], resumed.buffer.ordered_arrays()["observations"]
+    )
 
 
 def test_same_seed_same_run(tmp_path):
@@ -104,8 +115,26 @@ def test_cli_sac_runs_and_resumes(tmp_path, capsys):
     from focus_rs.cli import main
 
     out = tmp_path / "run"
-    args = ["sac", "--env", ENV_ID, "--steps", "120", "--seed", "1", "--out", str(out), "--eval-every", "60",
-            "--eval-episodes", "1", "--start-steps", "40", "--update-after", "40", "--no-progress"]
+    args = [
+        "sac",
+        "--env",
+        ENV_ID,
+        "--steps",
+        "120",
+        "--seed",
+        "1",
+        "--out",
+        str(out),
+        "--eval-every",
+        "60",
+        "--eval-episodes",
+        "1",
+        "--start-steps",
+        "40",
+        "--update-after",
+        "40",
+        "--no-progress",
+    ]
     assert main(args) == 0
     assert '"steps": 120' in capsys.readouterr().out
     assert main([*args[:4], "180", *args[5:], "--resume"]) == 0

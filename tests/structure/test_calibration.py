@@ -8,9 +8,8 @@ its own seeded data, so the count of rejections is a fixed number for the code u
 
 import numpy as np
 import pytest
-from scipy import stats
-
 from causallearn.utils.cit import CIT
+from scipy import stats
 
 from focus_rs import fisher_z_test, kci_test
 

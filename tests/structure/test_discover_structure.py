@@ -107,7 +107,9 @@ def test_other_conditioning_rules_match_single_tests(system, rule):
 
 def test_delta_target_and_subtract_own_state(system):
     states, actions, next_states = system
-    delta = discover_structure(states, actions, next_states, target="delta", kernel_width="empirical", threshold="alpha")
+    delta = discover_structure(
+        states, actions, next_states, target="delta", kernel_width="empirical", threshold="alpha"
+    )
     inputs = np.column_stack([states, actions])
     single = kci_test(inputs[:, 3], next_states[:, 0] - states[:, 0], inputs[:, :3], kernel_width="empirical")
     assert abs(delta.pvalues[3, 0] - single.pvalue) < 1e-3

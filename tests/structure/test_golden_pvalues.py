@@ -76,9 +76,7 @@ def _cases():
             kci_test(x, y, z, null="spectral", null_samples=300, **kw)
         )
     cases["kci_cond_constant_z_empirical"] = lambda: _single(kci_test(x, y, z_const, kernel_width="empirical"))
-    cases["kci_multicolumn_empirical"] = lambda: _single(
-        kci_test(np.hstack([x, y_ind]), z, kernel_width="empirical")
-    )
+    cases["kci_multicolumn_empirical"] = lambda: _single(kci_test(np.hstack([x, y_ind]), z, kernel_width="empirical"))
     cases["fisherz_uncond"] = lambda: _single(fisher_z_test(x, y))
     cases["fisherz_cond"] = lambda: _single(fisher_z_test(x, y, z))
     cases["fisherz_cond_ind"] = lambda: _single(fisher_z_test(x3, y3, z3))

@@ -17,7 +17,6 @@ from focus_rs.graph import env_variable_names, mark_mask_errors
 CAR_NAMES = ["d", "v", "v_x", "v_y", "p_x", "p_y", "a"]
 
 
-
 def mypy_env(python_dir):
     """mypy finds an installed focus_rs by its py.typed marker, and refuses site-packages on MYPYPATH;
     a source checkout (the package beside rust/) is put on MYPYPATH instead."""
@@ -25,6 +24,7 @@ def mypy_env(python_dir):
     if "site-packages" not in python_dir:
         env["MYPYPATH"] = python_dir
     return env
+
 
 def _structure(names=None, sweeps=1):
     """A 3-state, 1-action structure with known p-values (edges where p <= 0.01)."""
@@ -227,20 +227,35 @@ def test_missing_optional_library_gives_an_install_hint(monkeypatch):
 def test_mypy_catches_a_mistyped_option(tmp_path):
     pytest.importorskip("mypy")
     script = tmp_path / "user.py"
-    script.write_text(textwrap.dedent("""
+    script.write_text(
+        textwrap.dedent("""
         import focus_rs
 
         def show(structure: focus_rs.CausalStructure) -> None:
             print(structure.format_matrix(values="edge_frequency"))
             print(structure.to_pandas("pvalue"))
-    """))
+    """)
+    )
     python_dir = str(Path(focus_rs.__file__).resolve().parent.parent)
     config = tmp_path / "mypy.ini"
     config.write_text("[mypy]\nignore_missing_imports = True\n[mypy-torch.*]\nfollow_imports = skip\n")
     result = subprocess.run(
-        [sys.executable, "-m", "mypy", "--config-file", str(config), "--no-incremental", "--follow-imports=silent",
-         "--cache-dir", str(tmp_path / "cache"), str(script)],
-        capture_output=True, text=True, env=mypy_env(python_dir), cwd=tmp_path,
+        [
+            sys.executable,
+            "-m",
+            "mypy",
+            "--config-file",
+            str(config),
+            "--no-incremental",
+            "--follow-imports=silent",
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            str(script),
+        ],
+        capture_output=True,
+        text=True,
+        env=mypy_env(python_dir),
+        cwd=tmp_path,
     )
     errors = [line for line in result.stdout.splitlines() if ": error:" in line]
     assert len(errors) == 1 and "user.py:6:" in errors[0] and "Literal['pvalue']" in errors[0], result.stdout

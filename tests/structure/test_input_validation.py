@@ -130,7 +130,9 @@ def test_too_large_says_so_and_suggests_max_samples(monkeypatch):
     monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", str(64 << 20))
     rng = np.random.default_rng(0)
     states = rng.normal(size=(3000, 2))
-    with pytest.raises(TooLargeError, match=r"max_samples=\d+ or fewer.*FOCUS_RS_MEMORY_BYTES|FOCUS_RS_MEMORY_BYTES.*max_samples"):
+    with pytest.raises(
+        TooLargeError, match=r"max_samples=\d+ or fewer.*FOCUS_RS_MEMORY_BYTES|FOCUS_RS_MEMORY_BYTES.*max_samples"
+    ):
         discover_structure(states, None, states, max_samples=3000, **FAST)
     with pytest.raises(TooLargeError, match="memory"):
         kci_test(states[:2000, 0], states[:2000, 1], kernel_width="empirical")
@@ -156,8 +158,11 @@ def test_an_address_space_limit_gives_too_large_instead_of_an_abort():
     )
     env = {k: v for k, v in os.environ.items() if k != "FOCUS_RS_MEMORY_BYTES"}
     done = subprocess.run(
-        ["bash", "-c", f"ulimit -v 500000 && exec {sys.executable} -c \"$0\"", script],
-        capture_output=True, text=True, env=env, timeout=300,
+        ["bash", "-c", f'ulimit -v 500000 && exec {sys.executable} -c "$0"', script],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
     assert "TooLargeError" in done.stdout and "ulimit -v" in done.stdout, done.stdout

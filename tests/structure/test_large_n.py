@@ -1,12 +1,13 @@
 """The large-n (block KCI) route: route choice, determinism across threads, calibration smoke
 test, power floor, episode_starts validation."""
 
-import focus_rs
 import numpy as np
 import pytest
+from scipy.stats import binom
+
+import focus_rs
 from focus_rs import discover_structure, kci_test, large_n
 from focus_rs._core import InvalidInputError, InvalidOptionError
-from scipy.stats import binom
 
 # Rows = inputs (s0, s1, a0), columns = s0', s1'.
 TRUE_MASK = np.array([[True, False], [True, True], [True, False]])

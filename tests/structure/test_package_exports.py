@@ -8,8 +8,16 @@ import focus_rs
 
 def test_public_names():
     for name in (
-        "kci_test", "discover_structure", "CausalStructure", "KCIResult", "FocusError", "InvalidInputError",
-        "InvalidOptionError", "TooLargeError", "NumericalError", "__version__",
+        "kci_test",
+        "discover_structure",
+        "CausalStructure",
+        "KCIResult",
+        "FocusError",
+        "InvalidInputError",
+        "InvalidOptionError",
+        "TooLargeError",
+        "NumericalError",
+        "__version__",
     ):
         assert hasattr(focus_rs, name), name
     assert set(focus_rs.__all__) <= set(dir(focus_rs)) | {"train"}

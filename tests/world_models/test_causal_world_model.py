@@ -11,7 +11,9 @@ IN_DIM = OBS_DIM + ACT_DIM
 
 
 def small_config(**kw):
-    base = dict(ensemble_size=3, num_elites=2, hidden_dims=(16, 16), per_output_hidden_dim=8, weight_decays=(1e-5, 1e-5, 1e-5))
+    base = dict(
+        ensemble_size=3, num_elites=2, hidden_dims=(16, 16), per_output_hidden_dim=8, weight_decays=(1e-5, 1e-5, 1e-5)
+    )
     base.update(kw)
     return WorldModelConfig(**base)
 

@@ -18,8 +18,14 @@ def _data(n=900, seed=0):
 
 
 def _fit(mask):
-    cfg = WorldModelConfig(ensemble_size=4, num_elites=2, hidden_dims=(24, 24), per_output_hidden_dim=12,
-                           weight_decays=(2.5e-5, 5e-5, 1e-4), max_epochs=6)
+    cfg = WorldModelConfig(
+        ensemble_size=4,
+        num_elites=2,
+        hidden_dims=(24, 24),
+        per_output_hidden_dim=12,
+        weight_decays=(2.5e-5, 5e-5, 1e-4),
+        max_epochs=6,
+    )
     model = EnsembleDynamics(OBS_DIM, ACT_DIM, cfg, mask=mask, seed=4)
     report = model.fit(*_data())
     return model, report
@@ -32,7 +38,9 @@ def test_fit_equals_the_per_tensor_adam_fit_bitwise(monkeypatch):
         fast_model, fast_report = _fit(use_mask)
         per_tensor = torch.optim.Adam
         with monkeypatch.context() as patch:
-            patch.setattr(torch.optim, "Adam", lambda params, **kw: per_tensor(params, **{**kw, "foreach": False}))
+            patch.setattr(
+                torch.optim, "Adam", lambda params, adam=per_tensor, **kw: adam(params, **{**kw, "foreach": False})
+            )
             slow_model, slow_report = _fit(use_mask)
         assert fast_report.elites == slow_report.elites
         assert fast_report.holdout_mse == slow_report.holdout_mse

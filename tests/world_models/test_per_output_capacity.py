@@ -12,18 +12,26 @@ def _count(model):
     return sum(p.numel() for p in model.network.parameters())
 
 
-@pytest.mark.parametrize("obs_dim, act_dim, hidden", [(6, 1, (200, 200, 200, 200)), (4, 1, (200, 200, 200, 200)), (3, 2, (32, 32))])
+@pytest.mark.parametrize(
+    "obs_dim, act_dim, hidden", [(6, 1, (200, 200, 200, 200)), (4, 1, (200, 200, 200, 200)), (3, 2, (32, 32))]
+)
 def test_matched_width_is_the_widest_within_the_shared_models_parameters(obs_dim, act_dim, hidden):
     n_layers = len(hidden)
     decays = (0.0,) * (n_layers + 1)
     mask = np.ones((obs_dim + act_dim, obs_dim), dtype=bool)
-    shared = EnsembleDynamics(obs_dim, act_dim, WorldModelConfig(ensemble_size=2, num_elites=1, hidden_dims=hidden, weight_decays=decays))
+    shared = EnsembleDynamics(
+        obs_dim, act_dim, WorldModelConfig(ensemble_size=2, num_elites=1, hidden_dims=hidden, weight_decays=decays)
+    )
     width = matched_per_output_width(obs_dim + act_dim, obs_dim + 1, hidden)
-    cfg = WorldModelConfig(ensemble_size=2, num_elites=1, hidden_dims=hidden, weight_decays=decays, per_output_capacity="match_shared")
+    cfg = WorldModelConfig(
+        ensemble_size=2, num_elites=1, hidden_dims=hidden, weight_decays=decays, per_output_capacity="match_shared"
+    )
     matched = EnsembleDynamics(obs_dim, act_dim, cfg, mask=mask)
     assert matched.per_output_width == width
     assert _count(matched) <= _count(shared)
-    wider = WorldModelConfig(ensemble_size=2, num_elites=1, hidden_dims=hidden, weight_decays=decays, per_output_hidden_dim=width + 1)
+    wider = WorldModelConfig(
+        ensemble_size=2, num_elites=1, hidden_dims=hidden, weight_decays=decays, per_output_hidden_dim=width + 1
+    )
     assert _count(EnsembleDynamics(obs_dim, act_dim, wider, mask=mask)) > _count(shared)
 
 
@@ -38,7 +46,13 @@ def test_car_matched_width_and_defaults():
 
 
 def test_matched_model_round_trips(tmp_path):
-    cfg = WorldModelConfig(ensemble_size=2, num_elites=1, hidden_dims=(16, 16), weight_decays=(0.0,) * 3, per_output_capacity="match_shared")
+    cfg = WorldModelConfig(
+        ensemble_size=2,
+        num_elites=1,
+        hidden_dims=(16, 16),
+        weight_decays=(0.0,) * 3,
+        per_output_capacity="match_shared",
+    )
     model = EnsembleDynamics(3, 1, cfg, mask=np.ones((4, 3), bool), seed=1)
     model.save(tmp_path)
     assert json.loads((tmp_path / "model.json").read_text())["config"]["per_output_capacity"] == "match_shared"

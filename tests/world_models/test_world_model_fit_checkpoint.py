@@ -44,8 +44,16 @@ def _data(seed=0):
 
 
 def _model(seed=7, **overrides):
-    values = dict(ensemble_size=3, num_elites=2, hidden_dims=(16, 16), per_output_hidden_dim=8,
-                  weight_decays=(2.5e-5, 5e-5, 1e-4), batch_size=32, max_epochs=EPOCHS, max_epochs_since_update=1000)
+    values = dict(
+        ensemble_size=3,
+        num_elites=2,
+        hidden_dims=(16, 16),
+        per_output_hidden_dim=8,
+        weight_decays=(2.5e-5, 5e-5, 1e-4),
+        batch_size=32,
+        max_epochs=EPOCHS,
+        max_epochs_since_update=1000,
+    )
     values.update(overrides)
     mask = np.ones((OBS_DIM + ACT_DIM, OBS_DIM), dtype=bool)
     mask[3, 0] = False

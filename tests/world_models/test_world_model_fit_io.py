@@ -24,7 +24,14 @@ def synthetic(n=1200, seed=0):
 
 
 def config(**kw):
-    base = dict(ensemble_size=4, num_elites=3, hidden_dims=(32, 32), per_output_hidden_dim=16, weight_decays=(2.5e-5, 5e-5, 1e-4), max_epochs=15)
+    base = dict(
+        ensemble_size=4,
+        num_elites=3,
+        hidden_dims=(32, 32),
+        per_output_hidden_dim=16,
+        weight_decays=(2.5e-5, 5e-5, 1e-4),
+        max_epochs=15,
+    )
     base.update(kw)
     return WorldModelConfig(**base)
 
@@ -57,7 +64,9 @@ def test_fit_learns_and_picks_elites_on_holdout(fitted):
 
 def test_early_stopping_stops_without_improvement():
     obs, act, nxt, rew = synthetic(n=400, seed=1)
-    model = EnsembleDynamics(OBS_DIM, ACT_DIM, config(max_epochs=500, improvement_threshold=0.9, max_epochs_since_update=2), seed=1)
+    model = EnsembleDynamics(
+        OBS_DIM, ACT_DIM, config(max_epochs=500, improvement_threshold=0.9, max_epochs_since_update=2), seed=1
+    )
     report = model.fit(obs, act, nxt, rew)
     # A 90% relative improvement per epoch cannot last: training stops long before 500 epochs.
     assert report.epochs < 30

@@ -212,3 +212,40 @@ def test_shipped_results_of_a_clean_commit_are_rehashed():
     result = results.read_result(shipped[0])
     rehashed, how = recorded_hash(result)
     assert rehashed is not None and how.startswith("rehashed from commit"), how
+
+
+_LOADED = """
+import json, sys
+import focus_rs, focus_rs.structure, focus_rs.large_n, focus_rs.data, focus_rs.envs
+structure = sorted(m for m in sys.modules if m.startswith("focus_rs"))
+import focus_rs.algos.pipeline, focus_rs.experiments.worker
+policy = sorted(m for m in sys.modules if m.startswith("focus_rs"))
+print(json.dumps({"structure": structure, "policy": policy}))
+"""
+
+
+def test_each_scope_covers_every_package_module_its_cells_import():
+    # A module the structure step or a train run imports but the scope leaves out would let its
+    # edits leave stale results looking fresh.
+    import json
+    import sys
+
+    from focus_rs.experiments import code_hash
+
+    package = Path(code_hash.__file__).resolve().parents[1]
+    loaded = json.loads(
+        subprocess.run([sys.executable, "-c", _LOADED], capture_output=True, text=True, check=True).stdout
+    )
+    listing = [f"python/focus_rs/{p.relative_to(package).as_posix()}" for p in package.rglob("*.py")]
+    # Whole files only: a module hashed for one function (the worker, stages) counts as covered.
+    runner_side = ("focus_rs._core", "focus_rs.experiments", "focus_rs.commands", "focus_rs.cli")
+    for scope, modules in loaded.items():
+        files = {path for path, _ in code_hash.scope_files(scope, listing)}
+        for module in modules:
+            if module.startswith(runner_side) and module not in ("focus_rs.experiments.worker",):
+                continue
+            parts = module.split(".")[1:]
+            candidates = [f"python/focus_rs/{'/'.join(parts)}.py", f"python/focus_rs/{'/'.join(parts)}/__init__.py"]
+            if not parts:
+                candidates = ["python/focus_rs/__init__.py"]
+            assert any(c in files for c in candidates), f"scope {scope!r} does not cover {module}"

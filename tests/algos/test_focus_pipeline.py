@@ -413,6 +413,10 @@ def test_a_dataset_that_names_no_env_needs_env_and_runs_with_it(tmp_path):
     # No env anywhere: refused before any work, naming the flag.
     with pytest.raises(ValueError, match=r"names no env.*--env"):
         run_pipeline(config)
+    refused = tmp_path / "refused"
+    with pytest.raises(ValueError, match=r"names no env"):
+        run_pipeline(build_config("cpu", {**TINY, "dataset": str(path), "out": str(refused)}))
+    assert not refused.exists()  # nothing recorded, so no run directory left behind
     # A contradicting env is refused too (the car has other widths as well).
     pendulum_path = tmp_path / "pendulum.npz"
     save_dataset(pendulum, pendulum_path)

@@ -113,6 +113,7 @@ def test_a_mistyped_command_or_env_names_the_close_match(tmp_path, capsys):
     assert main(["sac", "--env", "Pendulm-v1", "--out", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "did you mean 'Pendulum-v1'" in err
+    assert not (tmp_path / "s").exists()  # refused before it recorded anything: no stray run directory
     assert main(["dataset", "make", "--env", "carr", "--size", "10"]) == 2
     assert "did you mean 'car'" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()

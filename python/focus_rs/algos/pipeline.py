@@ -54,7 +54,8 @@ from focus_rs.algos.stages import (
     world_model_dir,
 )
 from focus_rs.utils.curves import plot_learning_curves
-from focus_rs.utils.logs import get_logger, run_log
+from focus_rs.utils.io import discarded_if_nothing_recorded
+from focus_rs.utils.logs import RUN_LOG, get_logger, run_log
 from focus_rs.utils.scores import normalized_score as normalized
 from focus_rs.utils.threads import pinned_torch_threads
 
@@ -165,7 +166,12 @@ def run_pipeline(config: TrainConfig, dataset_obj: Any = None, resume: bool = Fa
     run = RunDirectory(config.out)
     if resume and not run.enabled:
         raise ValueError("resume needs out (the run directory to continue)")
-    with pinned_torch_threads(config.torch_threads), run.locked(), run_log(config.out):
+    with (
+        discarded_if_nothing_recorded(config.out, keep=(RUN_LOG,)),
+        pinned_torch_threads(config.torch_threads),
+        run.locked(),
+        run_log(config.out),
+    ):
         return _run_stages(config, dataset_obj, resume, run)
 
 

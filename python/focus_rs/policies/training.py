@@ -31,7 +31,7 @@ from focus_rs.utils.gym_helpers import (
     reference_returns_or_none,
     resolve_any_env_id,
 )
-from focus_rs.utils.logs import get_logger, progress_bar, run_log
+from focus_rs.utils.logs import RUN_LOG, get_logger, progress_bar, run_log
 from focus_rs.utils.seeding import derive_seed, numpy_generator
 from focus_rs.utils.threads import pinned_torch_threads
 
@@ -212,10 +212,22 @@ def run_sac(
     if out_dir is None:
         with pinned_torch_threads(config.torch_threads):
             return _run_sac(config, None, resume, stop_when)
+    from focus_rs.utils.io import discarded_if_nothing_recorded
+
+    with discarded_if_nothing_recorded(out_dir, keep=(RUN_LOG,)):
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        return _locked_sac(config, out_dir, resume, stop_when)
+
+
+def _locked_sac(
+    config: SACTrainConfig,
+    out_dir: str | os.PathLike[str],
+    resume: bool,
+    stop_when: Callable[[dict[str, float]], bool] | None,
+) -> SACRunResult:
     from focus_rs.utils.io import remove_abandoned_temporaries
     from focus_rs.utils.locking import exclusive_lock
 
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
     with exclusive_lock(out_dir, "run directory"), pinned_torch_threads(config.torch_threads), run_log(out_dir):
         # A run killed mid-write left its temporary file; under the lock none is live.
         remove_abandoned_temporaries(out_dir)
@@ -380,5 +392,4 @@ def _run_sac(
 
 def train_sac(config: SACTrainConfig, out_dir: str | os.PathLike[str], resume: bool = False) -> SACRunResult:
     """Train SAC online into `out_dir` (checkpoint.pt, learning_curve.csv/png); `resume` continues."""
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
     return run_sac(config, out_dir, resume=resume)

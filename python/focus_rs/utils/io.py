@@ -10,11 +10,13 @@ writer holds its exclusive lock again.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
+import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -48,6 +50,23 @@ def atomic_write_with(path: str | os.PathLike[str], write: Callable[[IO[bytes]],
 # The names `atomic_write_with` gives its temporary files: "." + target name + "." + mkstemp's 8
 # random characters + ".tmp".
 _TEMPORARY_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
+
+
+@contextlib.contextmanager
+def discarded_if_nothing_recorded(folder: str | os.PathLike[str] | None, keep: tuple[str, ...] = ()) -> Iterator[None]:
+    """Meanwhile, if ``folder`` did not exist and the body fails before writing anything there but
+    the files named in ``keep`` (e.g. the text log), remove it: a run refused at its first checks
+    leaves no directory that a rerun would mistake for a started run."""
+    if folder is None or Path(folder).exists():
+        yield
+        return
+    try:
+        yield
+    except BaseException:
+        path = Path(folder)
+        if path.is_dir() and all(entry.name in keep for entry in path.iterdir()):
+            shutil.rmtree(path, ignore_errors=True)
+        raise
 
 
 def remove_abandoned_temporaries(folder: str | os.PathLike[str]) -> list[Path]:

@@ -341,8 +341,8 @@ def discover_structure(
         callback = report
     try:
         # large-n route: begin
+        threshold_rule, threshold_level = options.threshold_rule
         if route == "block":
-            threshold_rule, threshold_level = options.threshold_rule
             raw, plan = _large_n.block_discover(
                 state_matrix,
                 action_matrix,

@@ -210,7 +210,8 @@ def test_shipped_results_of_a_clean_commit_are_rehashed():
     if not shipped:
         pytest.skip("no stored Table 1 results")
     result = results.read_result(shipped[0])
-    rehashed, how = recorded_hash(result)
+    # The repository holding the results, which need not be where the package is installed.
+    rehashed, how = recorded_hash(result, root=REPO)
     assert rehashed is not None and how.startswith("rehashed from commit"), how
 
 

@@ -73,17 +73,18 @@ def result_scope(result: dict[str, Any]) -> str:
     return scope_for(str(result.get("kind", "policy")), str(result["method"]))
 
 
-def recorded_hash(result: dict[str, Any]) -> tuple[str | None, str]:
+def recorded_hash(result: dict[str, Any], root: Path | None = None) -> tuple[str | None, str]:
     """The code hash of a result under today's scheme, and how it was found.
 
     A result of this scheme carries it; an older one is rehashed from the commit it names, when
-    that commit was clean and this checkout has it (None, with the reason, otherwise)."""
+    that commit was clean and the repository at ``root`` (default: the checkout the package runs
+    from) has it (None, with the reason, otherwise)."""
     code = result["code_version"]
     if code.get("source_hash_scheme") == SCHEME:
         if code.get("source_hash_scope", result_scope(result)) != result_scope(result):
             return None, f"code hash of scope {code.get('source_hash_scope')!r}, not {result_scope(result)!r}"
         return code.get("source_hash"), "recorded"
-    commit, root = code.get("git_commit"), _repo_root()
+    commit, root = code.get("git_commit"), root if root is not None else _repo_root()
     if not commit or code.get("git_dirty") is not False:
         return None, "code hash of an older scheme, without a clean commit to rehash"
     if root is None:

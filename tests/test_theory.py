@@ -148,7 +148,7 @@ def test_spurious_density_counts_the_non_parents_over_all_cells():
 
 
 def test_car_policy_evaluation_error_over_a_nested_mask_family():
-    pytest.importorskip("torch")
+    pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
     from focus_rs.envs import true_mask
     from focus_rs.theory import car_policy_evaluation_error
 

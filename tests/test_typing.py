@@ -12,7 +12,7 @@ import pytest
 
 import focus_rs
 
-mypy_api = pytest.importorskip("mypy.api")
+mypy_api = pytest.importorskip("mypy.api", reason="needs mypy.api (the `test` extra), which scripts/test.sh installs")
 
 PREAMBLE = """\
 import numpy as np

@@ -5,7 +5,7 @@ import pytest
 
 from focus_rs import discover_structure
 
-ray = pytest.importorskip("ray")
+ray = pytest.importorskip("ray", reason="needs ray (the `distributed` extra), which scripts/test.sh installs")
 
 
 def test_ray_backend_equals_local_backend():

@@ -21,7 +21,7 @@ def tiny_spec_path() -> Path:
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """The tiny spec run once on the local backend with 2 workers: (workdir, summary, results folder)."""
-    pytest.importorskip("torch")
+    pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
     from focus_rs.experiments import load_spec, run_experiment
 
     workdir = tmp_path_factory.mktemp("tiny")

@@ -7,7 +7,7 @@ import csv
 import numpy as np
 import pytest
 
-pytest.importorskip("rliable")
+pytest.importorskip("rliable", reason="needs rliable (the `experiments` extra), which scripts/test.sh installs")
 
 from focus_rs.experiments.code_hash import scope_for
 from focus_rs.experiments.report import iqm_interval, probability_of_improvement, write_report

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
 
 from focus_rs.experiments import load_spec, parse_spec, plan_cells, run_experiment
 from focus_rs.experiments.results import VOLATILE_FIELDS, read_result, result_status, write_result

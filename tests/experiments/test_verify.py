@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("torch")
+pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
 
 from focus_rs.experiments import load_spec
 from focus_rs.experiments.results import EQUIVALENCES, read_result, result_status, write_result

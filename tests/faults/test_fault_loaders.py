@@ -249,7 +249,7 @@ def test_corrupt_structure_files(tmp_path, fault_log):
 
 
 def test_corrupt_world_model_dirs(tmp_path, fault_log):
-    torch = pytest.importorskip("torch")
+    torch = pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
     from focus_rs.world_models import EnsembleDynamics, WorldModelConfig
 
     config = WorldModelConfig(ensemble_size=2, num_elites=1, hidden_dims=(8, 8), weight_decays=(0.0, 0.0, 0.0))
@@ -291,7 +291,7 @@ def test_corrupt_world_model_dirs(tmp_path, fault_log):
 
 
 def test_crafted_checkpoints_run_nothing(tmp_path, fault_log):
-    torch = pytest.importorskip("torch")
+    torch = pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
     from focus_rs.utils.checkpoint import CheckpointError, atomic_save, load_checkpoint
 
     marker = tmp_path / "ran"
@@ -397,7 +397,7 @@ def test_corrupt_mask_files(tmp_path, fault_log):
 def test_corrupt_mask_files_given_to_the_pipeline(small, tmp_path, fault_log, monkeypatch):
     """A mask file (`structure.mask`, the format of a run's mask.json) that is corrupt or not a
     boolean (7, 6) matrix must be refused with an error naming the file, before the model stage."""
-    pytest.importorskip("torch")
+    pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
     from focus_rs.algos import pipeline, stages
 
     class ReachedModelStage(Exception):

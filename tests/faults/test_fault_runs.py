@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
 
 from focus_rs.data import make_dataset, save_dataset  # noqa: E402
 from focus_rs.experiments.results import VOLATILE_FIELDS  # noqa: E402

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
 
 import focus_rs  # noqa: E402
 from focus_rs.policies import Policy, PolicyFileError, SACAgent, SACConfig, load_policy  # noqa: E402
@@ -172,7 +172,7 @@ def test_clear_errors(tmp_path):
 
 def test_a_user_script_type_checks_with_mypy(tmp_path):
     """focus_rs.load_policy and Policy.predict have real types for mypy (the lazy names included)."""
-    pytest.importorskip("mypy")
+    pytest.importorskip("mypy", reason="needs mypy (the `test` extra), which scripts/test.sh installs")
     good = tmp_path / "good.py"
     good.write_text(
         textwrap.dedent("""

@@ -143,8 +143,8 @@ def test_every_option_is_a_flag_with_its_default():
 
 @pytest.mark.parametrize("kind", ["hdf5", "minari-id"])
 def test_discover_reads_every_dataset_format_and_names_the_env_variables(tmp_path, monkeypatch, capsys, kind):
-    pytest.importorskip("h5py")
-    pytest.importorskip("minari")
+    pytest.importorskip("h5py", reason="needs h5py (the `rl` extra), which scripts/test.sh installs")
+    pytest.importorskip("minari", reason="needs minari (the `rl` extra), which scripts/test.sh installs")
     from focus_rs.data import make_dataset
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
@@ -160,7 +160,7 @@ def test_discover_reads_every_dataset_format_and_names_the_env_variables(tmp_pat
 
 
 def test_discover_names_a_mistyped_dataset_id(tmp_path, monkeypatch, capsys):
-    pytest.importorskip("minari")
+    pytest.importorskip("minari", reason="needs minari (the `rl` extra), which scripts/test.sh installs")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     assert main(["discover", "focus_rs/car-randm-v0", "--no-progress"]) == 2
     error = capsys.readouterr().err

@@ -58,7 +58,7 @@ def _structure(names=None, sweeps=1):
 
 
 def test_to_pandas_matrices_and_edge_table():
-    pd = pytest.importorskip("pandas")
+    pd = pytest.importorskip("pandas", reason="needs pandas (the `graph` extra), which scripts/test.sh installs")
     structure = _structure()
     frame = structure.to_pandas()
     assert list(frame.index) == ["s0", "s1", "s2", "a0"]
@@ -82,7 +82,7 @@ def test_to_pandas_matrices_and_edge_table():
 
 
 def test_to_networkx_edges_and_attributes():
-    nx = pytest.importorskip("networkx")
+    nx = pytest.importorskip("networkx", reason="needs networkx (the `graph` extra), which scripts/test.sh installs")
     structure = _structure(sweeps=3)
     graph = structure.to_networkx()
     assert isinstance(graph, nx.DiGraph)
@@ -153,7 +153,7 @@ def test_format_matrix_columns_align_for_any_name_length(names):
 
 
 def test_env_variable_names_of_the_shipped_envs():
-    pytest.importorskip("gymnasium")
+    pytest.importorskip("gymnasium", reason="needs gymnasium (the `rl` extra), which scripts/test.sh installs")
     assert env_variable_names("car") == CAR_NAMES
     assert env_variable_names("focus_rs/CarDriving-v0") == CAR_NAMES
     assert env_variable_names("pendulum") == ["x", "theta", "x_dot", "theta_dot", "a"]
@@ -177,7 +177,7 @@ def test_with_names_renames_a_copy():
 
 def test_discovered_car_structure_shown_with_the_env_names():
     """The path a run takes: discover on car-shaped data, then name it after the env."""
-    pytest.importorskip("gymnasium")
+    pytest.importorskip("gymnasium", reason="needs gymnasium (the `rl` extra), which scripts/test.sh installs")
     rng = np.random.default_rng(0)
     states = rng.normal(size=(300, 6))
     actions = rng.normal(size=(300, 1))
@@ -192,7 +192,7 @@ def test_discovered_car_structure_shown_with_the_env_names():
 
 
 def test_plot_marks_false_and_missing_edges(tmp_path):
-    pytest.importorskip("matplotlib")
+    pytest.importorskip("matplotlib", reason="needs matplotlib (a core dependency), which scripts/test.sh installs")
     from matplotlib.figure import Figure
     from matplotlib.patches import Rectangle
 
@@ -225,7 +225,7 @@ def test_missing_optional_library_gives_an_install_hint(monkeypatch):
 
 
 def test_mypy_catches_a_mistyped_option(tmp_path):
-    pytest.importorskip("mypy")
+    pytest.importorskip("mypy", reason="needs mypy (the `test` extra), which scripts/test.sh installs")
     script = tmp_path / "user.py"
     script.write_text(
         textwrap.dedent("""

@@ -50,7 +50,7 @@ def tensorboard_scalars(folder) -> dict[str, list[tuple[int, float]]]:
 
 
 def test_a_run_logs_to_wandb_the_scalars_it_logs_to_tensorboard(tmp_path, monkeypatch):
-    pytest.importorskip("tensorboard")
+    pytest.importorskip("tensorboard", reason="needs tensorboard (the `rl` extra), which scripts/test.sh installs")
     wandb = stand_in_wandb()
     monkeypatch.setitem(sys.modules, "wandb", wandb)
     ds = make_dataset("car", "random", size=400, seed=0)

@@ -46,7 +46,8 @@ SCHEME = 2
 
 # Python entries are relative to the package folder: a folder (every .py below it), a file, or
 # ``file::name`` for one top-level function or class of a file.
-_STRUCTURE = (
+# What every cell runs: the package facade, the structure step and the data and env layers.
+_SHARED = (
     "__init__.py",
     "_validation.py",
     "errors.py",
@@ -58,28 +59,20 @@ _STRUCTURE = (
     "envs/",
     "data/",
     "utils/",
-    "algos/stages.py::training_arrays",
-    "experiments/worker.py::_structure_cell",
     "experiments/worker.py::_accuracies",
 )
+_STRUCTURE = (
+    *_SHARED,
+    "algos/stages.py::training_arrays",
+    "experiments/worker.py::_structure_cell",
+)
 _POLICY = (
-    "__init__.py",
-    "_validation.py",
-    "errors.py",
-    "options.py",
-    "structure.py",
-    "large_n.py",
-    "graph.py",
-    "distributed/",
-    "envs/",
-    "data/",
-    "utils/",
+    *_SHARED,
     "algos/",
     "policies/",
     "world_models/",
     "experiments/worker.py::_policy_cell",
     "experiments/worker.py::_model_errors",
-    "experiments/worker.py::_accuracies",
 )
 _LNCM = ("baselines/", "experiments/worker.py::_lncm_mask")
 

@@ -37,9 +37,9 @@ def test_the_script_names_every_command_and_nested_action(shell, capsys):
     assert "focus-rs" in script
     for name in COMMAND_MODULES:
         assert f"'{name}'" in script, name
-    for action in ("make", "list", "info", "plot", "run", "report"):
+    for action in ("make", "list", "info", "plot", "run", "report", "verify"):
         assert f"'{action}'" in script, action
-    for flag in ("--mopo.epochs", "--sac.batch-size", "--kernel-width", "--overwrite"):
+    for flag in ("--mopo.epochs", "--sac.batch-size", "--kernel-width", "--overwrite", "--only-stale", "--reps"):
         assert f"'{flag}'" in script, flag
 
 
@@ -50,8 +50,10 @@ def test_bash_completes_commands_actions_flags_and_choices(bash_script):
     assert _bash_complete(bash_script, ["focus-rs", "dataset", "m"]) == ["make"]
     assert _bash_complete(bash_script, ["focus-rs", "train", "--mopo.ep"]) == ["--mopo.epochs"]
     assert _bash_complete(bash_script, ["focus-rs", "train", "--algo", ""]) == ["focus", "mopo"]
-    # Hand-written (argparse) commands are read off their parsers: their flags and choices complete too.
     assert sorted(_bash_complete(bash_script, ["focus-rs", "experiment", "r"])) == ["report", "run"]
+    assert _bash_complete(bash_script, ["focus-rs", "experiment", "run", "--back"]) == ["--backend"]
+    assert _bash_complete(bash_script, ["focus-rs", "experiment", "run", "--backend", ""]) == ["local", "ray"]
+    assert _bash_complete(bash_script, ["focus-rs", "experiment", "verify", "--ce"]) == ["--cells"]
     assert _bash_complete(bash_script, ["focus-rs", "discover", "--large-n", "b"]) == ["block"]
 
 
@@ -74,3 +76,19 @@ def test_a_tyro_that_cannot_write_completions_is_a_user_error_naming_the_fix(mon
 
     with pytest.raises(UsageError, match=r"tyro>=1\.0"):
         execute(CompletionConfig(shell="bash"))
+
+
+def test_a_command_without_a_generated_config_is_refused_naming_its_module(monkeypatch):
+    import types
+
+    import focus_rs.commands.completion as completion
+
+    monkeypatch.setattr(completion, "COMMAND_MODULES", ("demo", "handwritten"))
+    real = completion.load_command_module
+    monkeypatch.setattr(
+        completion,
+        "load_command_module",
+        lambda name: types.ModuleType(name) if name == "handwritten" else real(name),
+    )
+    with pytest.raises(TypeError, match=r"focus_rs\.commands\.handwritten defines no GeneratedCommand"):
+        completion.command_tree()

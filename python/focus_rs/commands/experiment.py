@@ -9,42 +9,57 @@ git). Rerunning skips fresh cells and resumes interrupted ones from their last e
 the mask, p-values and per-epoch evaluations match bit for bit, records the running code's hash
 as equivalent to the stored one (results/<experiment>/equivalences.json), so those results count
 as fresh.
+
+`focus-rs experiment ACTION --help` lists an action's flags; bad counts and flag combinations are
+refused before the spec is read.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+import tyro
+
+from focus_rs.cli import GeneratedCommand, UsageError
 
 
 @dataclass
 class ExperimentRunConfig:
-    """Options of `focus-rs experiment run`.
+    """Run the missing and stale cells of SPEC.toml (resumable; local worker processes or Ray).
 
     Attributes:
         spec: the experiment spec (TOML), e.g. experiments/table2.toml.
         workers: cells run at once on local worker processes (each pinned to one BLAS/torch thread).
-        backend: "local" (worker processes on this machine) or "ray" (one Ray task per cell).
-        address: the Ray cluster to connect to (ray backend; None starts a local Ray instance).
+        backend: where cells run: "local" (worker processes on this machine) or "ray" (one Ray task a cell).
+        address: the Ray cluster to connect to (--backend ray; None: a local Ray instance).
         only_stale: rerun only the cells whose result is stale (other settings or code); missing
             cells are left alone.
         results: the results root; files go to <results>/<experiment>/<cell>.json.
         runs: the run directories' root; a cell runs in <runs>/<experiment>/<cell>.
     """
 
-    spec: str
+    spec: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="SPEC.toml")]
     workers: int = 1
-    backend: str = "local"
-    address: str | None = None
+    backend: Literal["local", "ray"] = "local"
+    address: Annotated[str | None, tyro.conf.arg(metavar="ADDR")] = None
     only_stale: bool = False
-    results: str = "results"
-    runs: str = "runs/experiments"
+    results: Annotated[str, tyro.conf.arg(metavar="DIR")] = "results"
+    runs: Annotated[str, tyro.conf.arg(metavar="DIR")] = "runs/experiments"
+
+    def check(self) -> None:
+        """Refuse bad flags, naming them, before the spec is read."""
+        require_counts(self, {"workers": 1})
+        if self.backend not in ("local", "ray"):
+            raise UsageError(f"--backend must be local or ray, got {self.backend!r}")
+        if self.address is not None and self.backend != "ray":
+            raise UsageError("--address applies to --backend ray only (the local backend has no cluster)")
 
 
 @dataclass
 class ExperimentReportConfig:
-    """Options of `focus-rs experiment report`.
+    """Tables (markdown, CSV) with rliable intervals, and figures, from a results folder alone.
 
     Attributes:
         results_dir: one experiment's results folder (results/table2) or a folder of them (results).
@@ -53,15 +68,20 @@ class ExperimentReportConfig:
         seed: seed of the bootstrap.
     """
 
-    results_dir: str
-    out: str | None = None
+    results_dir: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="RESULTS_DIR")]
+    out: Annotated[str | None, tyro.conf.arg(metavar="DIR")] = None
     reps: int = 2000
     seed: int = 0
+
+    def check(self) -> None:
+        """Refuse bad flags, naming them, before any result is read."""
+        # Fewer replications than this give intervals from a handful of resamples.
+        require_counts(self, {"reps": 10})
 
 
 @dataclass
 class ExperimentVerifyConfig:
-    """Options of `focus-rs experiment verify`.
+    """Rerun a few cells stale by code alone; link the code hashes when they reproduce bit for bit.
 
     Attributes:
         spec: the experiment spec (TOML) whose stale results are checked.
@@ -72,68 +92,88 @@ class ExperimentVerifyConfig:
         runs: the run directories' root; reruns go to <runs>/verify/<experiment>/<cell>.
     """
 
-    spec: str
+    spec: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="SPEC.toml")]
     cells: int = 2
     epochs: int = 2
     workers: int = 1
-    results: str = "results"
-    runs: str = "runs/experiments"
+    results: Annotated[str, tyro.conf.arg(metavar="DIR")] = "results"
+    runs: Annotated[str, tyro.conf.arg(metavar="DIR")] = "runs/experiments"
+
+    def check(self) -> None:
+        """Refuse bad flags, naming them, before the spec is read."""
+        require_counts(self, {"cells": 1, "epochs": 1, "workers": 1})
+
+
+ACTIONS: dict[str, type] = {
+    "run": ExperimentRunConfig,
+    "report": ExperimentReportConfig,
+    "verify": ExperimentVerifyConfig,
+}
+
+
+def require_counts(config: Any, least: Mapping[str, int]) -> None:
+    """A UsageError naming the first flag whose value is not an int of at least its bound."""
+    for name, bound in least.items():
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < bound:
+            raise UsageError(f"--{name.replace('_', '-')} must be an int >= {bound}, got {value!r}")
+
+
+def _print_line(line: str) -> None:
+    # Flushed at once: a long run's progress must reach a log file or a pipe as it happens.
+    print(line, flush=True)
 
 
 def run_command(config: ExperimentRunConfig) -> int:
-    """Run a spec; exit code 0 when every selected cell finished, 1 when some failed, 2 on a bad spec."""
-    from focus_rs.experiments import SpecError, load_spec, run_experiment
+    """Run a spec; exit code 0 when every selected cell finished, 1 when some failed.
 
-    try:
-        spec = load_spec(config.spec)
-        summary = run_experiment(
-            spec,
-            workers=config.workers,
-            backend=config.backend,
-            address=config.address,
-            only_stale=config.only_stale,
-            results_dir=config.results,
-            runs_dir=config.runs,
-            log=lambda line: print(line, flush=True),
-        )
-    except (SpecError, ValueError, FileNotFoundError) as exc:
-        print(f"focus-rs experiment run: error: {exc}", file=sys.stderr)
-        return 2
+    A bad flag raises UsageError, a bad spec SpecError (`focus-rs` turns both into one line, exit code 2).
+    """
+    from focus_rs.experiments import load_spec, run_experiment
+
+    config.check()
+    spec = load_spec(config.spec)
+    summary = run_experiment(
+        spec,
+        workers=config.workers,
+        backend=config.backend,
+        address=config.address,
+        only_stale=config.only_stale,
+        results_dir=config.results,
+        runs_dir=config.runs,
+        log=_print_line,
+    )
     print(f"{spec.name}: {len(summary.ran)} ran, {len(summary.skipped)} skipped, {len(summary.failed)} failed")
     return 1 if summary.failed else 0
 
 
 def verify_command(config: ExperimentVerifyConfig) -> int:
     """Verify; exit code 0 when every group was linked (or none needed it), 1 when a rerun
-    differed or failed, 2 on bad options or a bad spec."""
-    from focus_rs.experiments import SpecError, load_spec
+    differed or failed. A bad flag raises UsageError, a bad spec SpecError."""
+    from focus_rs.experiments import load_spec
     from focus_rs.experiments.verify import verify_experiment
 
-    try:
-        groups = verify_experiment(
-            load_spec(config.spec),
-            cells=config.cells,
-            epochs=config.epochs,
-            workers=config.workers,
-            results_dir=config.results,
-            runs_dir=config.runs,
-            log=lambda line: print(line, flush=True),
-        )
-    except (SpecError, ValueError, FileNotFoundError) as exc:
-        print(f"focus-rs experiment verify: error: {exc}", file=sys.stderr)
-        return 2
+    config.check()
+    groups = verify_experiment(
+        load_spec(config.spec),
+        cells=config.cells,
+        epochs=config.epochs,
+        workers=config.workers,
+        results_dir=config.results,
+        runs_dir=config.runs,
+        log=_print_line,
+    )
     return 0 if all(group.linked for group in groups) else 1
 
 
 def report_command(config: ExperimentReportConfig) -> int:
     """Write the report; flags (mixed code versions or settings) are printed to stderr."""
+    import sys
+
     from focus_rs.experiments import write_report
 
-    try:
-        files = write_report(config.results_dir, config.out, reps=config.reps, seed=config.seed)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"focus-rs experiment report: error: {exc}", file=sys.stderr)
-        return 2
+    config.check()
+    files = write_report(config.results_dir, config.out, reps=config.reps, seed=config.seed)
     for path in [*files.markdown, *files.csv, *files.figures]:
         print(f"wrote {path}")
     for flag in files.flags:
@@ -141,105 +181,21 @@ def report_command(config: ExperimentReportConfig) -> int:
     return 0
 
 
-def _run(args: argparse.Namespace) -> int:
-    return run_command(
-        ExperimentRunConfig(
-            spec=args.spec,
-            workers=args.workers,
-            backend=args.backend,
-            address=args.address,
-            only_stale=args.only_stale,
-            results=args.results,
-            runs=args.runs,
-        )
-    )
+def execute(config: Any) -> int:
+    """Entry point of `focus-rs experiment ACTION ...`: the action of the parsed config."""
+    if isinstance(config, ExperimentRunConfig):
+        return run_command(config)
+    if isinstance(config, ExperimentVerifyConfig):
+        return verify_command(config)
+    if isinstance(config, ExperimentReportConfig):
+        return report_command(config)
+    raise TypeError(f"experiment: no action takes a {type(config).__name__}; expected one of {', '.join(ACTIONS)}")
 
 
-def _verify(args: argparse.Namespace) -> int:
-    return verify_command(
-        ExperimentVerifyConfig(
-            spec=args.spec,
-            cells=args.cells,
-            epochs=args.epochs,
-            workers=args.workers,
-            results=args.results,
-            runs=args.runs,
-        )
-    )
-
-
-def _report(args: argparse.Namespace) -> int:
-    return report_command(
-        ExperimentReportConfig(results_dir=args.results_dir, out=args.out, reps=args.reps, seed=args.seed)
-    )
-
-
-def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    """Register `experiment run` and `experiment report`."""
-    run_defaults = ExperimentRunConfig(spec="")
-    report_defaults = ExperimentReportConfig(results_dir="")
-    parser = subparsers.add_parser(
-        "experiment",
-        help="run a paper table's spec (resumable, local or Ray) and report its results",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    actions = parser.add_subparsers(dest="experiment_action", metavar="ACTION")
-
-    run = actions.add_parser("run", help="run the missing and stale cells of SPEC.toml")
-    run.add_argument("spec", metavar="SPEC.toml", help="the experiment spec")
-    run.add_argument(
-        "--workers", type=int, default=run_defaults.workers, help="local worker processes (default: %(default)s)"
-    )
-    run.add_argument(
-        "--backend",
-        choices=("local", "ray"),
-        default=run_defaults.backend,
-        help="where cells run (default: %(default)s)",
-    )
-    run.add_argument(
-        "--address", default=None, metavar="ADDR", help="Ray cluster address (ray backend; default: a local Ray)"
-    )
-    run.add_argument("--only-stale", action="store_true", help="rerun only cells whose result is stale")
-    run.add_argument(
-        "--results", default=run_defaults.results, metavar="DIR", help="results root (default: %(default)s)"
-    )
-    run.add_argument(
-        "--runs", default=run_defaults.runs, metavar="DIR", help="run directories' root (default: %(default)s)"
-    )
-    run.set_defaults(func=_run)
-
-    verify_defaults = ExperimentVerifyConfig(spec="")
-    verify = actions.add_parser(
-        "verify", help="rerun a few cells stale by code alone; link the code hashes when they reproduce bit for bit"
-    )
-    verify.add_argument("spec", metavar="SPEC.toml", help="the experiment spec")
-    verify.add_argument(
-        "--cells",
-        type=int,
-        default=verify_defaults.cells,
-        help="cells rerun per (scope, stored code hash) group (default: %(default)s)",
-    )
-    verify.add_argument(
-        "--epochs", type=int, default=verify_defaults.epochs, help="epochs of each policy rerun (default: %(default)s)"
-    )
-    verify.add_argument(
-        "--workers", type=int, default=verify_defaults.workers, help="local worker processes (default: %(default)s)"
-    )
-    verify.add_argument(
-        "--results", default=verify_defaults.results, metavar="DIR", help="results root (default: %(default)s)"
-    )
-    verify.add_argument(
-        "--runs", default=verify_defaults.runs, metavar="DIR", help="run directories' root (default: %(default)s)"
-    )
-    verify.set_defaults(func=_verify)
-
-    report = actions.add_parser("report", help="tables (markdown, CSV) and figures from a results folder")
-    report.add_argument("results_dir", metavar="RESULTS_DIR", help="results/<experiment> or results")
-    report.add_argument("--out", default=None, metavar="DIR", help="output folder (default: RESULTS_DIR/report)")
-    report.add_argument(
-        "--reps", type=int, default=report_defaults.reps, help="bootstrap replications (default: %(default)s)"
-    )
-    report.add_argument("--seed", type=int, default=report_defaults.seed, help="bootstrap seed (default: %(default)s)")
-    report.set_defaults(func=_report)
-    parser.set_defaults(func=lambda _args: (parser.print_help(), 2)[1])
+COMMAND = GeneratedCommand(
+    name="experiment",
+    help="run a paper table's spec (resumable, local or Ray) and report its results",
+    configs=ACTIONS,
+    execute=execute,
+    description=__doc__,
+)

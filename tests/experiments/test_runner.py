@@ -293,6 +293,37 @@ def test_ray_backend_gives_the_local_result_files(tiny_run, tiny_spec_path, tmp_
         assert set(on_ray) == set(local)
 
 
+def test_the_command_line_runs_the_missing_cell_then_reports_both(
+    tiny_run, tiny_spec_path, tmp_path, monkeypatch, capsys
+):
+    """`focus-rs experiment run` with every flag it passes on, then `report` on what it wrote."""
+    from focus_rs.cli import main
+
+    workdir, _, folder = tiny_run
+    monkeypatch.chdir(workdir)  # the spec's dataset path is relative to the current directory
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    (results / "tiny").mkdir(parents=True)
+    (results / "tiny" / f"{CELLS[0]}.json").write_bytes((folder / f"{CELLS[0]}.json").read_bytes())
+    argv = ["experiment", "run", str(tiny_spec_path), "--workers", "1", "--results", str(results), "--runs", str(runs)]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "running 1 on local with 1 worker(s)" in out and "tiny: 1 ran, 1 skipped, 0 failed" in out
+    assert (runs / "tiny" / CELLS[1] / "checkpoints" / "last.pt").is_file()
+    assert stable(read_result(results / "tiny" / f"{CELLS[1]}.json")) == stable(
+        read_result(folder / f"{CELLS[1]}.json")
+    )
+    assert main(["experiment", "report", str(results / "tiny"), "--reps", "100", "--seed", "3"]) == 0
+    assert "wrote " + str(results / "tiny" / "report" / "tiny.md") in capsys.readouterr().out
+    text = (results / "tiny" / "report" / "tiny.md").read_text()
+    assert "| car-random-1000 | focus | 1 (0) |" in text and "| car-random-1000 | mopo | 1 (0) |" in text
+
+    # --only-stale leaves a missing cell missing.
+    (results / "tiny" / f"{CELLS[0]}.json").unlink()
+    assert main([*argv, "--only-stale"]) == 0
+    assert "tiny: 0 ran, 2 skipped, 0 failed" in capsys.readouterr().out
+    assert not (results / "tiny" / f"{CELLS[0]}.json").exists()
+
+
 def test_a_failing_cell_is_reported_and_the_command_exits_1(tiny_run, tmp_path, monkeypatch, capsys):
     from focus_rs.cli import main
 

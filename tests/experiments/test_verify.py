@@ -28,6 +28,21 @@ def _copy_results(folder, root, cells, source_hash):
     return root / "tiny"
 
 
+def _verify_two_epochs(spec_path, tmp_path, cells):
+    """verify_experiment on ``tmp_path``'s results, reruns of 2 epochs under ``tmp_path / "runs"``:
+    (groups, the lines it logged)."""
+    lines: list[str] = []
+    groups = verify_experiment(
+        load_spec(spec_path),
+        cells=cells,
+        epochs=2,
+        results_dir=tmp_path / "results",
+        runs_dir=tmp_path / "runs",
+        log=lines.append,
+    )
+    return groups, lines
+
+
 def test_a_shortened_rerun_reproduces_the_first_epochs_and_links_the_hashes(
     tiny_run, tiny_spec_path, tmp_path, monkeypatch
 ):
@@ -38,15 +53,7 @@ def test_a_shortened_rerun_reproduces_the_first_epochs_and_links_the_hashes(
     assert all(result_status(results / f"{c}.json", fingerprints[c])[0] == "stale" for c in CELLS)
 
     # The tiny spec trains 3 epochs; the reruns train 2, and must equal the stored first 2.
-    lines: list[str] = []
-    groups = verify_experiment(
-        load_spec(tiny_spec_path),
-        cells=2,
-        epochs=2,
-        results_dir=tmp_path / "results",
-        runs_dir=tmp_path / "runs",
-        log=lines.append,
-    )
+    groups, lines = _verify_two_epochs(tiny_spec_path, tmp_path, cells=2)
     assert len(groups) == 1, lines
     group = groups[0]
     assert group.scope == "policy" and sorted(group.rerun) == sorted(CELLS)
@@ -71,15 +78,7 @@ def test_a_result_the_code_does_not_reproduce_is_not_linked(tiny_run, tiny_spec_
     result = read_result(path)
     result["curve"][1]["return_mean"] = result["curve"][1]["return_mean"] + 1e-9  # one ulp-scale change
     write_result(result, path)
-    lines: list[str] = []
-    groups = verify_experiment(
-        load_spec(tiny_spec_path),
-        cells=1,
-        epochs=2,
-        results_dir=tmp_path / "results",
-        runs_dir=tmp_path / "runs",
-        log=lines.append,
-    )
+    groups, lines = _verify_two_epochs(tiny_spec_path, tmp_path, cells=1)
     assert len(groups) == 1 and not groups[0].linked
     assert any("curve epoch 2: return_mean" in d for d in groups[0].differences[CELLS[1]])
     assert not (results / EQUIVALENCES).exists()

@@ -16,11 +16,11 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
-import textwrap
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
@@ -31,35 +31,8 @@ from focus_rs.data import make_dataset, save_dataset  # noqa: E402
 from focus_rs.experiments.results import VOLATILE_FIELDS  # noqa: E402
 from focus_rs.utils.checkpoint import load_checkpoint  # noqa: E402
 
-ENV = {
-    **os.environ,
-    "PYTHONPATH": os.pathsep.join(sys.path),
-    "OMP_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-}
-
-# The CLI, SIGKILLed by itself at its k-th os.rename/os.replace (0: never); with a count file it
-# writes how many renames it made, so a test can aim at any commit point of a clean run.
-KILLABLE_CLI = textwrap.dedent(
-    """
-    import atexit, os, signal, sys
-    kill_at, count_file = int(sys.argv[1]), sys.argv[2]
-    calls = [0]
-    def dying(real):
-        def wrapper(*args, **kwargs):
-            calls[0] += 1
-            if calls[0] == kill_at:
-                os.kill(os.getpid(), signal.SIGKILL)
-            return real(*args, **kwargs)
-        return wrapper
-    os.rename, os.replace = dying(os.rename), dying(os.replace)
-    if count_file:
-        atexit.register(lambda: open(count_file, "w").write(str(calls[0])))
-    from focus_rs.cli import main
-    sys.exit(main(sys.argv[3:]))
-    """
-)
+if TYPE_CHECKING:
+    from conftest import KillableCli
 
 # Wall-clock and location fields: they differ between any two runs, interrupted or not.
 CLOCK_FIELDS = {"wall_s", "wall_seconds", "wall_time_s", "seconds"}
@@ -98,18 +71,6 @@ SAC_FLAGS = [
     "--start-steps", "100", "--update-after", "100", "--checkpoint-every", "50",
     "--sac.hidden-sizes", "16", "16", "--sac.batch-size", "32", "--no-progress",
 ]  # fmt: skip
-
-
-def cli(args: list[str], kill_at: int = 0, count_file: Path | None = None, cwd: Path | None = None):
-    cmd = [sys.executable, "-c", KILLABLE_CLI, str(kill_at), str(count_file or ""), *args]
-    return subprocess.run(cmd, env=ENV, cwd=cwd, capture_output=True, text=True, timeout=600)
-
-
-def popen_cli(args: list[str], cwd: Path | None = None) -> subprocess.Popen:
-    cmd = [sys.executable, "-c", KILLABLE_CLI, "0", "", *args]
-    return subprocess.Popen(
-        cmd, env=ENV, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
-    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -179,56 +140,94 @@ def assert_same_run(reference: Path, continued: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# focus-rs train
+# focus-rs train and focus-rs sac: killed, then continued with --resume
+@dataclass(frozen=True)
+class CleanRun:
+    """A command run once uninterrupted: the reference every killed and continued run must reproduce."""
+
+    cli: KillableCli
+    folder: Path
+    args: list[str]
+    reference: Path
+    renames: int
+    seconds: float
+    # A file the command writes once, at its very end (None: it writes none).
+    final_file: str | None
+
+    @property
+    def run(self) -> Path:
+        """Where every faulted run writes (the path its config records, so the same as the reference's)."""
+        return self.folder / "run"
+
+
+def clean_run(cli: KillableCli, folder: Path, args: list[str], final_file: str | None) -> CleanRun:
+    started = time.monotonic()
+    clean = cli.run(args, count_file=folder / "renames")
+    seconds = time.monotonic() - started
+    assert clean.returncode == 0, clean.stderr[-2000:]
+    # The reference is moved aside; every faulted run then writes the same path.
+    (folder / "run").rename(folder / "reference")
+    renames = int((folder / "renames").read_text())
+    return CleanRun(cli, folder, args, folder / "reference", renames, seconds, final_file)
+
+
+def continue_train(setup: CleanRun) -> subprocess.CompletedProcess:
+    done = setup.cli.run([*setup.args, "--resume"])
+    if done.returncode != 0 and "config.json not found" in done.stderr:
+        done = setup.cli.run(setup.args)  # killed before the run recorded itself: nothing to resume, start it again
+    return done
+
+
+def continue_sac(setup: CleanRun) -> subprocess.CompletedProcess:
+    done = setup.cli.run([*setup.args, "--resume"])
+    if done.returncode != 0 and not (setup.run / "checkpoint.pt").exists():
+        assert "checkpoint.pt" in done.stderr and "does not exist" in done.stderr, done.stderr[-2000:]
+        done = setup.cli.run(setup.args)  # killed before the first checkpoint: nothing to resume, start it again
+    return done
+
+
+def kill_and_continue(
+    setup: CleanRun,
+    continue_run: Callable[[CleanRun], subprocess.CompletedProcess],
+    fault_log,
+    kill_at: int = 0,
+    after_s: float | None = None,
+) -> None:
+    """Kill the command at its ``kill_at``-th commit point or ``after_s`` seconds in, continue it, and
+    compare the result with the clean run."""
+    shutil.rmtree(setup.run, ignore_errors=True)
+    if kill_at:
+        killed = setup.cli.run(setup.args, kill_at=kill_at)
+        assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+        if setup.final_file is not None:  # a commit-point kill stops the run before its end
+            assert not (setup.run / setup.final_file).exists()
+    else:
+        proc = setup.cli.popen(setup.args, start_new_session=True)
+        time.sleep(after_s or 0.0)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    done = continue_run(setup)
+    if done.returncode != 0:
+        fault_log.lost(f"{setup.args[0]} killed at {kill_at or f'{after_s:.1f} s'}: the continued run failed")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert_same_run(setup.reference, setup.run)
+    fault_log.probe()
+
+
 @pytest.fixture(scope="module")
-def train_setup(tmp_path_factory):
-    """(folder, train args, reference run directory, renames of a clean run, its wall seconds)."""
+def train_setup(tmp_path_factory, killable_cli) -> CleanRun:
     folder = tmp_path_factory.mktemp("train-faults")
     save_dataset(make_dataset("car", "random", size=800, seed=0), folder / "car.npz")
     (folder / "tiny.toml").write_text(f'dataset = "{folder / "car.npz"}"\n' + TRAIN_TOML)
     args = ["train", "--config", str(folder / "tiny.toml"), "--seed", "1", "--out", str(folder / "run")]
-    started = time.monotonic()
-    clean = cli(args, count_file=folder / "renames")
-    seconds = time.monotonic() - started
-    assert clean.returncode == 0, clean.stderr[-2000:]
-    # The reference is moved aside; every faulted run then writes the same path (config.json holds it).
-    (folder / "run").rename(folder / "reference")
-    return folder, args, folder / "reference", int((folder / "renames").read_text()), seconds
-
-
-def continue_train(args: list[str]) -> subprocess.CompletedProcess:
-    done = cli([*args, "--resume"])
-    if done.returncode != 0 and "config.json not found" in done.stderr:
-        done = cli(args)  # killed before the run recorded itself: nothing to resume, start it again
-    return done
-
-
-def kill_train_and_continue(train_setup, fault_log, kill_at: int = 0, after_s: float | None = None) -> None:
-    folder, args, reference, _, _ = train_setup
-    run = folder / "run"
-    shutil.rmtree(run, ignore_errors=True)
-    if kill_at:
-        killed = cli(args, kill_at=kill_at)
-        assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
-    else:
-        proc = popen_cli(args)
-        time.sleep(after_s or 0.0)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    assert not (run / "result.json").exists() or kill_at == 0  # a commit-point kill stops the run
-    done = continue_train(args)
-    if done.returncode != 0:
-        fault_log.lost(f"train killed at {kill_at or f'{after_s:.1f} s'}: the continued run failed")
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert_same_run(reference, run)
-    fault_log.probe()
+    return clean_run(killable_cli, folder, args, final_file="result.json")
 
 
 def test_train_killed_at_a_checkpoint_commit_then_resumed(train_setup, fault_log):
-    _, _, reference, renames, _ = train_setup
-    assert renames >= 8, renames  # records, mask, model, four epochs' checkpoints, policy, result
+    # Records, mask, model, four epochs' checkpoints, policy, result.
+    assert train_setup.renames >= 8, train_setup.renames
     # The middle commit point falls in the MOPO epochs: the run has a checkpoint to resume from.
-    kill_train_and_continue(train_setup, fault_log, kill_at=renames // 2 + 1)
+    kill_and_continue(train_setup, continue_train, fault_log, kill_at=train_setup.renames // 2 + 1)
 
 
 # Commit points of the clean train run (18 when written: records, mask, structure, model, four
@@ -237,81 +236,43 @@ MAX_TRAIN_COMMITS = 24
 
 
 def test_train_commit_points_are_all_covered(train_setup):
-    assert train_setup[3] <= MAX_TRAIN_COMMITS, "raise MAX_TRAIN_COMMITS: the run has more commit points now"
+    assert train_setup.renames <= MAX_TRAIN_COMMITS, "raise MAX_TRAIN_COMMITS: the run has more commit points now"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kill_at", range(1, MAX_TRAIN_COMMITS + 1))
 def test_train_killed_at_every_commit_point_then_resumed(train_setup, fault_log, kill_at):
-    if kill_at > train_setup[3]:
-        pytest.skip(f"the run has {train_setup[3]} commit points")
-    kill_train_and_continue(train_setup, fault_log, kill_at=kill_at)
+    if kill_at > train_setup.renames:
+        pytest.skip(f"the run has {train_setup.renames} commit points")
+    kill_and_continue(train_setup, continue_train, fault_log, kill_at=kill_at)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(3600)  # six kill-and-resume cycles: 15 min at load 12 on 2 cores, more when busier
 def test_train_killed_at_random_moments_then_resumed(train_setup, fault_log):
-    seconds = train_setup[4]
     rng = np.random.default_rng(20261216)
-    for after_s in rng.uniform(0.5, seconds, size=6):
-        kill_train_and_continue(train_setup, fault_log, after_s=float(after_s))
+    for after_s in rng.uniform(0.5, train_setup.seconds, size=6):
+        kill_and_continue(train_setup, continue_train, fault_log, after_s=float(after_s))
 
 
-# ---------------------------------------------------------------------------------------------
-# focus-rs sac
 @pytest.fixture(scope="module")
-def sac_setup(tmp_path_factory):
+def sac_setup(tmp_path_factory, killable_cli) -> CleanRun:
     folder = tmp_path_factory.mktemp("sac-faults")
-    args = ["sac", *SAC_FLAGS, "--out", str(folder / "run")]
-    started = time.monotonic()
-    clean = cli(args, count_file=folder / "renames")
-    seconds = time.monotonic() - started
-    assert clean.returncode == 0, clean.stderr[-2000:]
-    (folder / "run").rename(folder / "reference")
-    return folder, args, folder / "reference", int((folder / "renames").read_text()), seconds
-
-
-def continue_sac(args: list[str], run: Path) -> subprocess.CompletedProcess:
-    done = cli([*args, "--resume"])
-    if done.returncode != 0 and not (run / "checkpoint.pt").exists():
-        assert "checkpoint.pt" in done.stderr and "does not exist" in done.stderr, done.stderr[-2000:]
-        done = cli(args)  # killed before the first checkpoint: nothing to resume, start it again
-    return done
-
-
-def kill_sac_and_continue(sac_setup, fault_log, kill_at: int = 0, after_s: float | None = None) -> None:
-    folder, args, reference, _, _ = sac_setup
-    run = folder / "run"
-    shutil.rmtree(run, ignore_errors=True)
-    if kill_at:
-        killed = cli(args, kill_at=kill_at)
-        assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
-    else:
-        proc = popen_cli(args)
-        time.sleep(after_s or 0.0)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    done = continue_sac(args, run)
-    if done.returncode != 0:
-        fault_log.lost(f"sac killed at {kill_at or f'{after_s:.1f} s'}: the continued run failed")
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert_same_run(reference, run)
-    fault_log.probe()
+    return clean_run(killable_cli, folder, ["sac", *SAC_FLAGS, "--out", str(folder / "run")], final_file=None)
 
 
 def test_sac_killed_at_a_checkpoint_commit_then_resumed(sac_setup, fault_log):
-    renames = sac_setup[3]
-    assert renames >= 6, renames  # several episode-end checkpoints, curves, the final checkpoint
-    kill_sac_and_continue(sac_setup, fault_log, kill_at=renames // 2 + 1)
+    # Several episode-end checkpoints, curves, the final checkpoint.
+    assert sac_setup.renames >= 6, sac_setup.renames
+    kill_and_continue(sac_setup, continue_sac, fault_log, kill_at=sac_setup.renames // 2 + 1)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(3600)  # six kill-and-resume cycles: 15 min at load 12 on 2 cores, more when busier
 def test_sac_killed_at_random_moments_then_resumed(sac_setup, fault_log):
-    seconds = sac_setup[4]
     rng = np.random.default_rng(20261217)
-    for after_s in rng.uniform(0.5, seconds, size=6):
-        kill_sac_and_continue(sac_setup, fault_log, after_s=float(after_s))
+    for after_s in rng.uniform(0.5, sac_setup.seconds, size=6):
+        kill_and_continue(sac_setup, continue_sac, fault_log, after_s=float(after_s))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -327,15 +288,14 @@ def stable_results(folder: Path) -> dict[str, dict[str, Any]]:
     }
 
 
-def run_experiment_cli(workdir: Path) -> subprocess.CompletedProcess:
-    return cli(["experiment", "run", str(TINY_SPEC), "--workers", "1"], cwd=workdir)
+EXPERIMENT_RUN = ["experiment", "run", str(TINY_SPEC), "--workers", "1"]
 
 
 @pytest.fixture(scope="module")
-def experiment_reference(tmp_path_factory):
+def experiment_reference(tmp_path_factory, killable_cli):
     workdir = tmp_path_factory.mktemp("experiment-faults")
     started = time.monotonic()
-    clean = run_experiment_cli(workdir)
+    clean = killable_cli.run(EXPERIMENT_RUN, cwd=workdir)
     assert clean.returncode == 0, clean.stderr[-2000:]
     seconds = time.monotonic() - started
     results = stable_results(workdir / "results" / "tiny")
@@ -358,20 +318,20 @@ def wait_for_group_exit(pgid: int, timeout: float = 60.0) -> None:
 
 @pytest.mark.slow
 @pytest.mark.timeout(3600)  # six kill-and-resume cycles: 15 min at load 12 on 2 cores, more when busier
-def test_experiment_run_killed_at_random_moments_then_rerun(experiment_reference, fault_log):
+def test_experiment_run_killed_at_random_moments_then_rerun(experiment_reference, killable_cli, fault_log):
     workdir, reference, seconds = experiment_reference
     rng = np.random.default_rng(20261218)
     for after_s in rng.uniform(1.0, seconds, size=2):
         shutil.rmtree(workdir, ignore_errors=True)
         workdir.mkdir()
-        runner = popen_cli(["experiment", "run", str(TINY_SPEC), "--workers", "1"], cwd=workdir)
+        runner = killable_cli.popen(EXPERIMENT_RUN, cwd=workdir, start_new_session=True)
         time.sleep(float(after_s))
         runner.send_signal(signal.SIGKILL)  # the runner only, as `kill -9 PID` does
         runner.wait()
         wait_for_group_exit(runner.pid)
         folder = workdir / "results" / "tiny"
         finished = {p.name: p.read_bytes() for p in folder.glob("*.json")} if folder.is_dir() else {}
-        rerun = run_experiment_cli(workdir)
+        rerun = killable_cli.run(EXPERIMENT_RUN, cwd=workdir)
         if rerun.returncode != 0:
             fault_log.lost(f"experiment run killed at {after_s:.1f} s: the rerun failed")
         assert rerun.returncode == 0, rerun.stderr[-2000:]

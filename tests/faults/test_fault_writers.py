@@ -5,7 +5,6 @@ succeeds with the expected bytes."""
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -20,39 +19,24 @@ from focus_rs.data import dataset_fingerprint, load_dataset, make_dataset
 
 DATASET_ID = "focus_rs/car-random-v0"
 SIZE = 1500
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "OMP_NUM_THREADS": "1"}
-
-# `dataset make`, optionally SIGKILLed at its k-th rename/replace (the commit points of every write).
-MAKE = textwrap.dedent(
-    """
-    import os, signal, sys
-    kill_at = int(sys.argv[1])
-    if kill_at:
-        calls = [0]
-        def dying(real):
-            def wrapper(*args, **kwargs):
-                calls[0] += 1
-                if calls[0] == kill_at:
-                    os.kill(os.getpid(), signal.SIGKILL)
-                return real(*args, **kwargs)
-            return wrapper
-        os.rename, os.replace = dying(os.rename), dying(os.replace)
-    from focus_rs.cli import main
-    sys.exit(main(["dataset", "make", "--env", "car", "--size", sys.argv[2], "--seed", sys.argv[3],
-                   "--id", sys.argv[4], "--no-progress", *sys.argv[5:]]))
-    """
-)
+MAKE_TIMEOUT_S = 120
+MAKE = ["dataset", "make", "--env", "car", "--size", str(SIZE), "--id", DATASET_ID, "--no-progress"]
 
 
-def make_cmd(seed: int, *extra: str, kill_at: int = 0) -> list[str]:
-    return [sys.executable, "-c", MAKE, str(kill_at), str(SIZE), str(seed), DATASET_ID, *extra]
+def make_args(seed: int, *extra: str) -> list[str]:
+    """`focus-rs dataset make` of the test's id with root seed ``seed``."""
+    return [*MAKE, "--seed", str(seed), *extra]
+
+
+def make(cli, seed: int, *extra: str, kill_at: int = 0) -> subprocess.CompletedProcess:
+    """That command run to its end, or SIGKILLed at its ``kill_at``-th commit point."""
+    return cli.run(make_args(seed, *extra), kill_at=kill_at, timeout=MAKE_TIMEOUT_S)
 
 
 @pytest.fixture
 def root(tmp_path, monkeypatch):
     root = tmp_path / "minari"
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
-    ENV["MINARI_DATASETS_PATH"] = str(root)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))  # the child commands' environment too
     return root
 
 
@@ -77,18 +61,14 @@ def no_leftovers_after_rerun(root: Path) -> None:
     assert not hidden, hidden
 
 
-def run(cmd, **kwargs) -> subprocess.CompletedProcess:
-    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=120, **kwargs)
-
-
-def test_kill_at_every_commit_point_of_make_then_rerun(root, references, fault_log, tmp_path):
+def test_kill_at_every_commit_point_of_make_then_rerun(root, references, fault_log, killable_cli, tmp_path):
     # Count the renames of a clean overwrite (so every commit point, including the swap, is hit).
-    assert run(make_cmd(1)).returncode == 0
+    assert make(killable_cli, 1).returncode == 0
     k = 1
     while True:
         old = state_of(root, {"1": references[1], "0": references[0]})
         extra = ("--overwrite", "--npz", str(tmp_path / "d.npz"))
-        proc = run(make_cmd(0, *extra, kill_at=k))
+        proc = make(killable_cli, 0, *extra, kill_at=k)
         if proc.returncode == 0:
             break  # k is past the last commit point
         assert proc.returncode == -signal.SIGKILL, proc.stderr
@@ -96,7 +76,7 @@ def test_kill_at_every_commit_point_of_make_then_rerun(root, references, fault_l
         if after is None:
             fault_log.lost(f"kill at rename {k}: id empty after the kill (before {old})")
         assert after is not None, f"killed at rename {k}: the id lost its dataset"
-        rerun = run(make_cmd(0, *extra))
+        rerun = make(killable_cli, 0, *extra)
         assert rerun.returncode == 0, rerun.stderr
         assert state_of(root, {"0": references[0]}) == "0"
         npz = load_dataset(tmp_path / "d.npz")
@@ -104,32 +84,27 @@ def test_kill_at_every_commit_point_of_make_then_rerun(root, references, fault_l
         no_leftovers_after_rerun(root)
         assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
         # Back to the old dataset for the next kill point.
-        assert run(make_cmd(1, "--overwrite")).returncode == 0
+        assert make(killable_cli, 1, "--overwrite").returncode == 0
         fault_log.probe()
         k += 1
     assert k >= 3  # the temp-root move, the swap and the npz commit were all reached
 
 
-def kill_at_random_moments(root, references, fault_log, kills: int, seed: int) -> None:
+def kill_at_random_moments(root, references, fault_log, killable_cli, kills: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     start = time.monotonic()
-    assert run(make_cmd(0)).returncode == 0
+    assert make(killable_cli, 0).returncode == 0
     duration = time.monotonic() - start
     for i in range(kills):
         overwrite = bool(i % 2)
         if overwrite:
-            assert run(make_cmd(1, "--overwrite")).returncode == 0
+            assert make(killable_cli, 1, "--overwrite").returncode == 0
         else:
             load_dataset(DATASET_ID)  # exists
             import shutil
 
             shutil.rmtree(root / "focus_rs" / "car-random-v0")
-        proc = subprocess.Popen(
-            make_cmd(0, *(["--overwrite"] if overwrite else [])),
-            env=ENV,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+        proc = killable_cli.popen(make_args(0, *(["--overwrite"] if overwrite else [])))
         time.sleep(float(rng.uniform(0.2, duration * 1.1)))
         proc.send_signal(signal.SIGKILL)
         proc.wait()
@@ -137,26 +112,26 @@ def kill_at_random_moments(root, references, fault_log, kills: int, seed: int) -
         if overwrite and after is None:
             fault_log.lost(f"random kill {i}: overwrite lost the old dataset")
         assert not (overwrite and after is None)
-        rerun = run(make_cmd(0, "--overwrite"))
+        rerun = make(killable_cli, 0, "--overwrite")
         assert rerun.returncode == 0, rerun.stderr
         assert state_of(root, {"0": references[0]}) == "0"
         no_leftovers_after_rerun(root)
         fault_log.probe()
 
 
-def test_kill_make_at_random_moments_quick(root, references, fault_log):
-    kill_at_random_moments(root, references, fault_log, kills=2, seed=1)
+def test_kill_make_at_random_moments_quick(root, references, fault_log, killable_cli):
+    kill_at_random_moments(root, references, fault_log, killable_cli, kills=2, seed=1)
 
 
 @pytest.mark.slow
-def test_kill_make_at_random_moments_many(root, references, fault_log):
-    kill_at_random_moments(root, references, fault_log, kills=12, seed=2)
+def test_kill_make_at_random_moments_many(root, references, fault_log, killable_cli):
+    kill_at_random_moments(root, references, fault_log, killable_cli, kills=12, seed=2)
 
 
-def test_two_concurrent_makes_of_one_id(root, references, fault_log):
+def test_two_concurrent_makes_of_one_id(root, references, fault_log, killable_cli):
     for _attempt in range(2):
         procs = [
-            subprocess.Popen(make_cmd(seed), env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            killable_cli.popen(make_args(seed), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             for seed in (0, 1)
         ]
         outs = [p.communicate(timeout=120) for p in procs]
@@ -185,7 +160,7 @@ SAVE_AND_DIE = textwrap.dedent(
 )
 
 
-def test_killed_and_failed_structure_saves_leave_nothing_harmful(tmp_path, fault_log, monkeypatch):
+def test_killed_and_failed_structure_saves_leave_nothing_harmful(tmp_path, fault_log, killable_cli, monkeypatch):
     from test_fault_loaders import make_structure
 
     from focus_rs import CausalStructure
@@ -193,7 +168,8 @@ def test_killed_and_failed_structure_saves_leave_nothing_harmful(tmp_path, fault
     target = tmp_path / "structure.json"
     make_structure().save(target)
     before = target.read_bytes()
-    proc = run([sys.executable, "-c", SAVE_AND_DIE, str(target), str(Path(__file__).parent)])
+    script = [sys.executable, "-c", SAVE_AND_DIE, str(target), str(Path(__file__).parent)]
+    proc = subprocess.run(script, env=killable_cli.env(), capture_output=True, text=True, timeout=MAKE_TIMEOUT_S)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     assert target.read_bytes() == before  # the old structure is intact
     leftovers = [p.name for p in tmp_path.iterdir() if p.name != "structure.json"]

@@ -124,6 +124,12 @@ def _print_line(line: str) -> None:
     print(line, flush=True)
 
 
+def _cell_places(config: ExperimentRunConfig | ExperimentVerifyConfig) -> dict[str, Any]:
+    """What `run_experiment` and `verify_experiment` share: the worker count, the results and run
+    directories' roots, and the progress log."""
+    return {"workers": config.workers, "results_dir": config.results, "runs_dir": config.runs, "log": _print_line}
+
+
 def run_command(config: ExperimentRunConfig) -> int:
     """Run a spec; exit code 0 when every selected cell finished, 1 when some failed.
 
@@ -134,14 +140,7 @@ def run_command(config: ExperimentRunConfig) -> int:
     config.check()
     spec = load_spec(config.spec)
     summary = run_experiment(
-        spec,
-        workers=config.workers,
-        backend=config.backend,
-        address=config.address,
-        only_stale=config.only_stale,
-        results_dir=config.results,
-        runs_dir=config.runs,
-        log=_print_line,
+        spec, backend=config.backend, address=config.address, only_stale=config.only_stale, **_cell_places(config)
     )
     print(f"{spec.name}: {len(summary.ran)} ran, {len(summary.skipped)} skipped, {len(summary.failed)} failed")
     return 1 if summary.failed else 0
@@ -154,15 +153,7 @@ def verify_command(config: ExperimentVerifyConfig) -> int:
     from focus_rs.experiments.verify import verify_experiment
 
     config.check()
-    groups = verify_experiment(
-        load_spec(config.spec),
-        cells=config.cells,
-        epochs=config.epochs,
-        workers=config.workers,
-        results_dir=config.results,
-        runs_dir=config.runs,
-        log=_print_line,
-    )
+    groups = verify_experiment(load_spec(config.spec), cells=config.cells, epochs=config.epochs, **_cell_places(config))
     return 0 if all(group.linked for group in groups) else 1
 
 

@@ -153,6 +153,8 @@ class CleanRun:
     seconds: float
     # A file the command writes once, at its very end (None: it writes none).
     final_file: str | None
+    # Continues a killed run (--resume, or a fresh start when the kill left nothing to resume).
+    continue_run: Callable[[CleanRun], subprocess.CompletedProcess]
 
     @property
     def run(self) -> Path:
@@ -160,7 +162,13 @@ class CleanRun:
         return self.folder / "run"
 
 
-def clean_run(cli: KillableCli, folder: Path, args: list[str], final_file: str | None) -> CleanRun:
+def clean_run(
+    cli: KillableCli,
+    folder: Path,
+    args: list[str],
+    final_file: str | None,
+    continue_run: Callable[[CleanRun], subprocess.CompletedProcess],
+) -> CleanRun:
     started = time.monotonic()
     clean = cli.run(args, count_file=folder / "renames")
     seconds = time.monotonic() - started
@@ -168,7 +176,7 @@ def clean_run(cli: KillableCli, folder: Path, args: list[str], final_file: str |
     # The reference is moved aside; every faulted run then writes the same path.
     (folder / "run").rename(folder / "reference")
     renames = int((folder / "renames").read_text())
-    return CleanRun(cli, folder, args, folder / "reference", renames, seconds, final_file)
+    return CleanRun(cli, folder, args, folder / "reference", renames, seconds, final_file, continue_run)
 
 
 def continue_train(setup: CleanRun) -> subprocess.CompletedProcess:
@@ -186,13 +194,7 @@ def continue_sac(setup: CleanRun) -> subprocess.CompletedProcess:
     return done
 
 
-def kill_and_continue(
-    setup: CleanRun,
-    continue_run: Callable[[CleanRun], subprocess.CompletedProcess],
-    fault_log,
-    kill_at: int = 0,
-    after_s: float | None = None,
-) -> None:
+def kill_and_continue(setup: CleanRun, fault_log, kill_at: int = 0, after_s: float | None = None) -> None:
     """Kill the command at its ``kill_at``-th commit point or ``after_s`` seconds in, continue it, and
     compare the result with the clean run."""
     shutil.rmtree(setup.run, ignore_errors=True)
@@ -206,7 +208,7 @@ def kill_and_continue(
         time.sleep(after_s or 0.0)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    done = continue_run(setup)
+    done = setup.continue_run(setup)
     if done.returncode != 0:
         fault_log.lost(f"{setup.args[0]} killed at {kill_at or f'{after_s:.1f} s'}: the continued run failed")
     assert done.returncode == 0, done.stderr[-2000:]
@@ -220,14 +222,14 @@ def train_setup(tmp_path_factory, killable_cli) -> CleanRun:
     save_dataset(make_dataset("car", "random", size=800, seed=0), folder / "car.npz")
     (folder / "tiny.toml").write_text(f'dataset = "{folder / "car.npz"}"\n' + TRAIN_TOML)
     args = ["train", "--config", str(folder / "tiny.toml"), "--seed", "1", "--out", str(folder / "run")]
-    return clean_run(killable_cli, folder, args, final_file="result.json")
+    return clean_run(killable_cli, folder, args, final_file="result.json", continue_run=continue_train)
 
 
 def test_train_killed_at_a_checkpoint_commit_then_resumed(train_setup, fault_log):
     # Records, mask, model, four epochs' checkpoints, policy, result.
     assert train_setup.renames >= 8, train_setup.renames
     # The middle commit point falls in the MOPO epochs: the run has a checkpoint to resume from.
-    kill_and_continue(train_setup, continue_train, fault_log, kill_at=train_setup.renames // 2 + 1)
+    kill_and_continue(train_setup, fault_log, kill_at=train_setup.renames // 2 + 1)
 
 
 # Commit points of the clean train run (18 when written: records, mask, structure, model, four
@@ -244,35 +246,30 @@ def test_train_commit_points_are_all_covered(train_setup):
 def test_train_killed_at_every_commit_point_then_resumed(train_setup, fault_log, kill_at):
     if kill_at > train_setup.renames:
         pytest.skip(f"the run has {train_setup.renames} commit points")
-    kill_and_continue(train_setup, continue_train, fault_log, kill_at=kill_at)
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(3600)  # six kill-and-resume cycles: 15 min at load 12 on 2 cores, more when busier
-def test_train_killed_at_random_moments_then_resumed(train_setup, fault_log):
-    rng = np.random.default_rng(20261216)
-    for after_s in rng.uniform(0.5, train_setup.seconds, size=6):
-        kill_and_continue(train_setup, continue_train, fault_log, after_s=float(after_s))
+    kill_and_continue(train_setup, fault_log, kill_at=kill_at)
 
 
 @pytest.fixture(scope="module")
 def sac_setup(tmp_path_factory, killable_cli) -> CleanRun:
     folder = tmp_path_factory.mktemp("sac-faults")
-    return clean_run(killable_cli, folder, ["sac", *SAC_FLAGS, "--out", str(folder / "run")], final_file=None)
+    args = ["sac", *SAC_FLAGS, "--out", str(folder / "run")]
+    return clean_run(killable_cli, folder, args, final_file=None, continue_run=continue_sac)
 
 
 def test_sac_killed_at_a_checkpoint_commit_then_resumed(sac_setup, fault_log):
     # Several episode-end checkpoints, curves, the final checkpoint.
     assert sac_setup.renames >= 6, sac_setup.renames
-    kill_and_continue(sac_setup, continue_sac, fault_log, kill_at=sac_setup.renames // 2 + 1)
+    kill_and_continue(sac_setup, fault_log, kill_at=sac_setup.renames // 2 + 1)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(3600)  # six kill-and-resume cycles: 15 min at load 12 on 2 cores, more when busier
-def test_sac_killed_at_random_moments_then_resumed(sac_setup, fault_log):
-    rng = np.random.default_rng(20261217)
-    for after_s in rng.uniform(0.5, sac_setup.seconds, size=6):
-        kill_and_continue(sac_setup, continue_sac, fault_log, after_s=float(after_s))
+@pytest.mark.parametrize("command, seed", [("train", 20261216), ("sac", 20261217)])
+def test_killed_at_random_moments_then_resumed(command, seed, request, fault_log):
+    setup = request.getfixturevalue(f"{command}_setup")
+    rng = np.random.default_rng(seed)
+    for after_s in rng.uniform(0.5, setup.seconds, size=6):
+        kill_and_continue(setup, fault_log, after_s=float(after_s))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,19 +1,15 @@
 """The `focus-rs` command line: one sub-command per module in `focus_rs.commands`.
 
-A command module takes one of two forms:
-
-- generated (preferred): it defines ``COMMAND = GeneratedCommand(name, help, configs, execute)``.
-  ``configs`` is the command's config dataclass, or a dict of one dataclass per sub-command
-  (``{"run": RunConfig, "report": ReportConfig}`` gives ``focus-rs NAME run ...`` and
-  ``focus-rs NAME report ...``); tyro turns every field into a flag, nested dataclasses into
-  ``--section.field`` flags, and the class docstrings into the help, so names, defaults and help are
-  written once, in the dataclass. ``execute(config)`` runs the parsed config and returns the exit
-  code. ``configs`` may also be a function returning them, so that listing the commands imports no
-  torch (`train`'s dataclasses import it). An optional ``defaults(argv)`` builds the default
-  instance from the raw arguments (``train`` layers its preset and ``--config`` file under the
-  flags this way).
-- hand-written: it defines ``add_parser(subparsers)`` (argparse; the parser sets ``func``). Its
-  user mistakes are reported by `main` like those of generated commands (raise, do not print).
+Every command module defines ``COMMAND = GeneratedCommand(name, help, configs, execute)``.
+``configs`` is the command's config dataclass, or a dict of one dataclass per sub-command
+(``{"run": RunConfig, "report": ReportConfig}`` gives ``focus-rs NAME run ...`` and
+``focus-rs NAME report ...``); tyro turns every field into a flag, nested dataclasses into
+``--section.field`` flags, and the class docstrings into the help, so names, defaults and help are
+written once, in the dataclass. ``execute(config)`` runs the parsed config and returns the exit
+code. ``configs`` may also be a function returning them, so that listing the commands imports no
+torch (`train`'s dataclasses import it). An optional ``defaults(argv)`` builds the default
+instance from the raw arguments (``train`` layers its preset and ``--config`` file under the
+flags this way).
 
 Modules are imported only when the command line is built, so `focus-rs discover` never imports
 torch. A user mistake (a bad value, a missing file, a run that exists) ends in one line on stderr
@@ -88,12 +84,11 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     for name in COMMAND_MODULES if only is None else (only,):
         module = load_command_module(name)
         command = getattr(module, "COMMAND", None)
-        if isinstance(command, GeneratedCommand):
-            sub = subparsers.add_parser(command.name, help=command.help, add_help=False)
-            sub.add_argument("arguments", nargs=argparse.REMAINDER)
-            sub.set_defaults(func=lambda args, command=command: run_generated(command, list(args.arguments)))
-        else:
-            module.add_parser(subparsers)
+        if not isinstance(command, GeneratedCommand):
+            raise TypeError(f"focus_rs.commands.{name} defines no COMMAND = GeneratedCommand(...)")
+        sub = subparsers.add_parser(command.name, help=command.help, add_help=False)
+        sub.add_argument("arguments", nargs=argparse.REMAINDER)
+        sub.set_defaults(func=lambda args, command=command: run_generated(command, list(args.arguments)))
     return parser
 
 

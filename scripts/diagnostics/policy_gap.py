@@ -1,0 +1,488 @@
+"""Why a run's policy is worse than its world model suggests: a side-by-side of finished runs.
+
+For every run directory given (``focus-rs train --out RUN``, or an experiment's cells), with one
+torch thread and fixed seeds, nothing trained:
+
+* ``curve``: the learning curve from ``metrics.csv`` (peak, when it was first reached, the final
+  epoch, the critic's mean Q per epoch): a late drop or never learned.
+* ``episodes``: the final policy in the real env (deterministic, reset seeds ``seed``, ``seed +
+  1``, ...): returns, arrivals and, for the car, where it ends and how far its heading winds.
+* ``model_error``: the run's world model against the env's noise-free dynamics, one step and
+  ``--steps`` steps open loop (the trajectory's own actions), on the episodes' states and on
+  dataset trajectories; and how far the episodes' states lie from the data.
+* ``penalty``: MOPO's penalty (state heads, reward head) of every model of the same dataset and
+  seed on the SAME episode states, and on dataset states.
+* ``value``: the critics' Q on the episodes' states against the discounted real return.
+* ``rollouts``: the policy's rollouts in its own model as MOPO makes them (horizon H):
+  terminations, and model rewards above the arrival bonus threshold with no termination.
+* ``criterion``: `model_based_return` (plain and penalised) of the final policy, its model-based
+  return in every other model of its group, and the world model's elite validation error; the
+  rank agreement of each with the real final return across the runs (Spearman, Kendall).
+
+Usage:
+    python scripts/diagnostics/policy_gap.py /tmp/exp/runs/table2/*car-medium-replay* \
+        --episodes 10 --seed 0 --json policy_gap.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy import stats
+from scipy.spatial import cKDTree
+
+from focus_rs.algos.diagnostics import (
+    SavedRun,
+    load_run,
+    model_based_return,
+    penalty_breakdown,
+    policy_rollouts,
+    selection_start_rows,
+    true_next_observations,
+    value_overestimation,
+)
+from focus_rs.data import TransitionDataset, load_dataset
+from focus_rs.envs import make_env, termination_fn
+from focus_rs.world_models import EnsembleDynamics
+
+CAR = "focus_rs/CarDriving-v0"
+# A car reward above this is the arrival bonus (50) less at most a step's progress term.
+BONUS_THRESHOLD = 25.0
+DATASET_ROWS = 1000
+
+
+# ------------------------------------------------------------------------------------------------
+# (a) the learning curve
+def learning_curve(run_dir: Path) -> dict[str, Any]:
+    """Per-epoch normalised return and mean Q, with the peak and where the run ends."""
+    path = run_dir / "metrics.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found; is {run_dir} a finished focus-rs train run?")
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{path} has no epoch rows")
+
+    def column(name: str) -> list[float]:
+        return [float(r[name]) for r in rows] if name in rows[0] else []
+
+    score = column("eval_normalized_mean")
+    peak = int(np.argmax(score))
+    first_near_peak = next(i for i, s in enumerate(score) if s >= score[peak] - 5.0)
+    return {
+        "normalized": score,
+        "q_mean": column("q_mean"),
+        "rollout_penalty_mean": column("rollout_penalty_mean"),
+        "peak": score[peak],
+        "peak_epoch": peak + 1,
+        "first_epoch_within_5_of_peak": first_near_peak + 1,
+        "final": score[-1],
+        "last5_mean": float(np.mean(score[-5:])),
+        "epochs": len(score),
+    }
+
+
+# ------------------------------------------------------------------------------------------------
+# (b), (e) the policy in the real env
+def real_episodes(run: SavedRun, episodes: int, seed: int) -> list[dict[str, Any]]:
+    """Deterministic episodes of the final policy: states (T + 1, n_s), actions, rewards, arrival."""
+    env = make_env(run.env_id)
+    out = []
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            states, actions, rewards, terminated, done = [np.asarray(obs, np.float64)], [], [], False, False
+            while not done:
+                act = run.agent.act(np.asarray(obs, np.float32), deterministic=True)
+                obs, reward, terminated, truncated, _ = env.step(act)
+                states.append(np.asarray(obs, np.float64))
+                actions.append(np.asarray(act, np.float64).reshape(-1))
+                rewards.append(float(reward))
+                done = bool(terminated or truncated)
+            out.append(
+                {
+                    "states": np.stack(states),
+                    "actions": np.stack(actions),
+                    "rewards": np.asarray(rewards),
+                    "terminated": bool(terminated),
+                }
+            )
+    finally:
+        env.close()
+    return out
+
+
+def behaviour(run: SavedRun, eps: list[dict[str, Any]], data: TransitionDataset) -> dict[str, Any]:
+    returns = np.array([e["rewards"].sum() for e in eps])
+    out: dict[str, Any] = {
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "terminated_fraction": float(np.mean([e["terminated"] for e in eps])),
+        "length_mean": float(np.mean([len(e["rewards"]) for e in eps])),
+    }
+    if run.env_id == CAR:
+        from focus_rs.envs.car_driving import goal_distance
+
+        final = np.stack([e["states"][-1] for e in eps])
+        heading = np.concatenate([e["states"][:, 0] for e in eps])
+        lo, hi = float(data.observations[:, 0].min()), float(data.observations[:, 0].max())
+        out.update(
+            {
+                "final_position_mean": final[:, 4:6].mean(axis=0).tolist(),
+                "final_position_std": final[:, 4:6].std(axis=0).tolist(),
+                "final_goal_distance": goal_distance(final).tolist(),
+                "heading_range": [float(heading.min()), float(heading.max())],
+                "dataset_heading_range": [lo, hi],
+                "heading_outside_dataset": float(((heading < lo) | (heading > hi)).mean()),
+                "mean_speed": float(np.concatenate([e["states"][1:, 1] for e in eps]).mean()),
+            }
+        )
+    return out
+
+
+def episode_rows(eps: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """Every (state, action) an episode visited."""
+    return (
+        np.concatenate([e["states"][:-1] for e in eps]),
+        np.concatenate([e["actions"] for e in eps]),
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# (b) model error, one step and k steps open loop
+@torch.inference_mode()
+def open_loop_error(model: EnsembleDynamics, env_id: str, starts: np.ndarray, actions: np.ndarray) -> dict[str, Any]:
+    """The elites' mean prediction chained over ``actions`` (N, k, n_a) against the env's noise-free one.
+
+    Returns the state MSE (mean over dimensions and rows) after each step, the per-dimension MSE
+    after one step and the first step's reward MSE and bias (model minus env: > 0 is optimism).
+    """
+    model.eval()
+    pred = np.asarray(starts, np.float64).copy()
+    true = pred.copy()
+    state_mse, per_dim, reward_mse, reward_bias = [], None, None, None
+    for h in range(actions.shape[1]):
+        act = actions[:, h]
+        mean, _ = model(
+            torch.as_tensor(pred, dtype=torch.float32), torch.as_tensor(act, dtype=torch.float32), model.elites
+        )
+        avg = mean.mean(0).numpy().astype(np.float64)
+        true_next, true_reward = true_next_observations(env_id, true, act)
+        if h == 0:
+            reward_mse = float(((avg[:, -1] - true_reward) ** 2).mean())
+            reward_bias = float((avg[:, -1] - true_reward).mean())
+        pred = pred + avg[:, : model.obs_dim]
+        true = true_next
+        squared = (pred - true) ** 2
+        if h == 0:
+            per_dim = squared.mean(axis=0).tolist()
+        state_mse.append(float(squared.mean()))
+    return {
+        "state_mse_per_step": state_mse,
+        "state_mse_step1_per_dim": per_dim,
+        "reward_mse_step1": reward_mse,
+        "reward_bias_step1": reward_bias,
+    }
+
+
+def episode_segments(eps: list[dict[str, Any]], k: int) -> tuple[np.ndarray, np.ndarray]:
+    starts, acts = [], []
+    for e in eps:
+        for t in range(len(e["actions"]) - k + 1):
+            starts.append(e["states"][t])
+            acts.append(e["actions"][t : t + k])
+    return np.asarray(starts), np.asarray(acts)
+
+
+def dataset_segments(data: TransitionDataset, k: int, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Up to ``count`` evenly spaced starts of k consecutive dataset transitions of one episode."""
+    obs, nxt = np.asarray(data.observations), np.asarray(data.next_observations)
+    act = np.asarray(data.actions).reshape(len(obs), -1)
+    ends = np.asarray(data.terminals, bool) | np.asarray(data.timeouts, bool)
+    # Row i continues into row i + 1 when its next state is that row's state and it did not end.
+    linked = np.zeros(len(obs), bool)
+    linked[:-1] = np.all(nxt[:-1] == obs[1:], axis=1) & ~ends[:-1]
+    valid = np.ones(len(obs) - k + 1, bool)
+    for j in range(k - 1):
+        valid &= linked[j : len(obs) - k + 1 + j]
+    candidates = np.flatnonzero(valid)
+    if candidates.size == 0:
+        raise ValueError(f"the dataset has no {k} consecutive transitions of one episode")
+    chosen = candidates[selection_start_rows(candidates.size, count)]
+    return obs[chosen], np.stack([act[chosen + j] for j in range(k)], axis=1)
+
+
+def coverage(states: np.ndarray, data: TransitionDataset) -> dict[str, float]:
+    """How far visited states lie from the dataset, in the dataset's standardised units."""
+    obs = np.asarray(data.observations, np.float64)
+    mean, std = obs.mean(axis=0), np.maximum(obs.std(axis=0), 1e-12)
+    tree = cKDTree((obs - mean) / std)
+    visited, _ = tree.query((states - mean) / std, k=1)
+    # Each dataset state's nearest other dataset state, for scale.
+    within, _ = tree.query((obs - mean) / std, k=2)
+    outside = ((states < obs.min(axis=0)) | (states > obs.max(axis=0))).any(axis=1)
+    return {
+        "nearest_data_distance_mean": float(visited.mean()),
+        "nearest_data_distance_p90": float(np.quantile(visited, 0.9)),
+        "dataset_nearest_neighbour_mean": float(within[:, 1].mean()),
+        "outside_dataset_box": float(outside.mean()),
+    }
+
+
+@torch.inference_mode()
+def disagreement(model: EnsembleDynamics, observations: np.ndarray, actions: np.ndarray) -> dict[str, float]:
+    """The elites' disagreement: the norm over state outputs of the std across elites of their means.
+
+    MOPO's penalty reads the stds each member predicts; disagreement reads how far the members'
+    means differ, which need not stay flat where the data ends.
+    """
+    model.eval()
+    mean, _ = model(
+        torch.as_tensor(observations, dtype=torch.float32),
+        torch.as_tensor(actions, dtype=torch.float32),
+        model.elites,
+    )
+    spread = mean.std(dim=0, unbiased=False).numpy().astype(np.float64)
+    return {
+        "state_disagreement_mean": float(np.linalg.norm(spread[:, : model.obs_dim], axis=1).mean()),
+        "reward_disagreement_mean": float(spread[:, -1].mean()),
+    }
+
+
+@torch.inference_mode()
+def heading_probe(run: SavedRun, data: TransitionDataset, models: dict[str, EnsembleDynamics]) -> dict[str, Any]:
+    """The car's dataset states with the heading d shifted by 0 and +-2 pi.
+
+    The car's dynamics and reward are periodic in d, so a shifted state is the same physical
+    state, but its d lies outside the data's range: each model's one-step error and penalty there
+    (dataset actions) and the run's critic, min(Q1, Q2)(s, pi(s)), show what happens off the
+    data along the one coordinate the policy can wind without bound.
+    """
+    rows = selection_start_rows(len(data.observations), DATASET_ROWS)
+    base = np.asarray(data.observations, np.float64)[rows]
+    act = np.asarray(data.actions, np.float64).reshape(len(data.observations), -1)[rows]
+    out: dict[str, Any] = {}
+    for name, shift in (("0", 0.0), ("+2pi", 2 * np.pi), ("-2pi", -2 * np.pi)):
+        obs = base.copy()
+        obs[:, 0] += shift
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=run.agent.device)
+        pi = torch.as_tensor(run.agent.act(obs.astype(np.float32), deterministic=True), dtype=torch.float32)
+        q1, q2 = run.agent.critic(obs_t, pi.to(run.agent.device))
+        entry: dict[str, Any] = {"q_mean": float(torch.min(q1, q2).mean())}
+        for key, model in models.items():
+            err = open_loop_error(model, run.env_id, obs, act[:, None])
+            pen = penalty_breakdown(model, obs, act).summary()
+            entry[key] = {
+                "state_mse": err["state_mse_per_step"][0],
+                "reward_bias": err["reward_bias_step1"],
+                "penalty_total_mean": pen["penalty_total_mean"],
+                "penalty_state_mean": pen["penalty_state_mean"],
+            }
+        out[name] = entry
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# (e) rollouts in the model as MOPO makes them
+def model_rollouts(run: SavedRun, data: TransitionDataset, seed: int, starts: int) -> dict[str, Any]:
+    obs = np.asarray(data.observations, np.float32)[selection_start_rows(len(data.observations), starts)]
+    trace = policy_rollouts(run.agent, run.model, obs, run.rollout_horizon, termination_fn(run.env_id), seed=seed)
+    summary = trace.summary()
+    out = {
+        "terminated_fraction": summary["terminated_fraction"],
+        "termination_rate_per_step": summary["termination_rate_per_step"],
+        "model_reward_mean": summary["model_reward_mean"],
+        "penalty_total_mean": summary["penalty_total_mean"],
+    }
+    if run.env_id == CAR:
+        bonus = trace.rewards > BONUS_THRESHOLD
+        # The env pays the bonus only on arrival, which ends the episode; a bonus without a
+        # termination is a reward the policy can collect again in the model.
+        out["bonus_rewards_per_1000"] = float(1000 * bonus.mean())
+        out["bonus_without_termination_per_1000"] = float(1000 * (bonus & ~trace.terminals).mean())
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+def analyse(
+    run_dir: Path, run: SavedRun, data: TransitionDataset, episodes: int, seed: int, steps: int
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    eps = real_episodes(run, episodes, seed)
+    visited_obs, visited_act = episode_rows(eps)
+    ep_starts, ep_acts = episode_segments(eps, steps)
+    ds_starts, ds_acts = dataset_segments(data, steps, DATASET_ROWS)
+    env = make_env(run.env_id)
+    try:
+        value = value_overestimation(run.agent, env, episodes=episodes, seed=seed)
+    finally:
+        env.close()
+    result = json.loads((run_dir / "result.json").read_text()) if (run_dir / "result.json").is_file() else {}
+    fit = json.loads((run_dir / "fit_report.json").read_text())
+    elite_mse = float(np.mean([fit["holdout_mse"][e] for e in fit["elites"]]))
+    cell_file = run_dir / "experiment_cell.json"
+    report = {
+        "run": str(run_dir),
+        # An experiment's cell name says the method (e.g. true-mask), which the config's algo does not.
+        "cell": json.loads(cell_file.read_text())["cell"] if cell_file.is_file() else run_dir.name,
+        "algo": str(run.config["algo"]),
+        "seed": int(run.config["seed"]),
+        "dataset": run.dataset,
+        "final_normalized_mean": result.get("final_normalized_mean"),
+        "curve": learning_curve(run_dir),
+        "episodes": behaviour(run, eps, data),
+        "model_error": {
+            "episodes": open_loop_error(run.model, run.env_id, ep_starts, ep_acts),
+            "dataset": open_loop_error(run.model, run.env_id, ds_starts, ds_acts),
+            "coverage": coverage(visited_obs, data),
+        },
+        "value": value,
+        "rollouts": model_rollouts(run, data, seed, 2000),
+        "elite_holdout_mse": elite_mse,
+    }
+    return report, eps
+
+
+def criterion(run: SavedRun, model: EnsembleDynamics, data: TransitionDataset) -> dict[str, float]:
+    starts = np.asarray(data.observations, np.float32)[selection_start_rows(len(data.observations))]
+    return model_based_return(
+        lambda obs: run.agent.act(obs, deterministic=True),
+        model,
+        starts,
+        termination_fn(run.env_id),
+        run.penalty_coef,
+        str(run.config["mopo"].get("penalty_source", "all")),
+    )
+
+
+def agreement(x: list[float], y: list[float]) -> dict[str, float]:
+    rho, rho_p = stats.spearmanr(x, y)
+    tau, tau_p = stats.kendalltau(x, y)
+    return {"spearman": float(rho), "spearman_p": float(rho_p), "kendall": float(tau), "kendall_p": float(tau_p)}
+
+
+def markdown(reports: list[dict[str, Any]]) -> str:
+    head = (
+        "| cell | final | peak (epoch) | Q final epoch | real return | arrived | heading out of data | "
+        "1-step MSE ep / data | 5-step MSE ep / data | penalty ep (state, reward) | penalty data | "
+        "Q - return | bonus w/o term. /1000 | model return (pen.) |"
+    )
+    lines = [head, "|" + " --- |" * (head.count("|") - 1)]
+    for r in reports:
+        me, pen, c = r["model_error"], r["penalty"]["own"], r["criterion"]
+        lines.append(
+            "| {cell} | {final:.1f} | {peak:.1f} ({pe}) | {q:.0f} | {ret:.1f} | {arr:.1f} | {hout:.2f} | "
+            "{e1:.4f} / {d1:.4f} | {e5:.4f} / {d5:.4f} | {pt:.3f} ({ps:.3f}, {pr:.3f}) | {pd:.3f} | "
+            "{qo:.1f} | {bonus:.2f} | {mr:.1f} ({mp:.1f}) |".format(
+                cell=r["cell"],
+                final=r["curve"]["final"],
+                peak=r["curve"]["peak"],
+                pe=r["curve"]["peak_epoch"],
+                q=r["curve"]["q_mean"][-1] if r["curve"]["q_mean"] else float("nan"),
+                ret=r["episodes"]["return_mean"],
+                arr=r["episodes"]["terminated_fraction"],
+                hout=r["episodes"].get("heading_outside_dataset", float("nan")),
+                e1=me["episodes"]["state_mse_per_step"][0],
+                d1=me["dataset"]["state_mse_per_step"][0],
+                e5=me["episodes"]["state_mse_per_step"][-1],
+                d5=me["dataset"]["state_mse_per_step"][-1],
+                pt=pen["penalty_total_mean"],
+                ps=pen["penalty_state_mean"],
+                pr=pen["penalty_reward_mean"],
+                pd=r["penalty"]["own_on_dataset"]["penalty_total_mean"],
+                qo=r["value"]["overestimation_mean"],
+                bonus=r["rollouts"].get("bonus_without_termination_per_1000", float("nan")),
+                mr=c["model_return"],
+                mp=c["model_return_penalized"],
+            )
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
+    parser.add_argument("runs", nargs="+", help="finished run directories (resolved.json, world_model/, policy.pt)")
+    parser.add_argument("--episodes", type=int, default=10, help="real-env episodes per run (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="first env reset seed; also seeds the model rollouts")
+    parser.add_argument("--steps", type=int, default=5, help="open-loop steps of the k-step model error")
+    parser.add_argument("--json", default=None, help="also write the full report here")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.steps < 1:
+        print("error: --episodes and --steps must be >= 1", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+
+    dirs = [Path(p) for p in args.runs]
+    for d in dirs:
+        if not (d / "resolved.json").is_file() or not (d / "fit_report.json").is_file():
+            print(f"error: {d} is not a finished run directory (resolved.json, fit_report.json)", file=sys.stderr)
+            return 2
+    runs = {d: load_run(d) for d in dirs}
+    datasets: dict[str, TransitionDataset] = {}
+    for run in runs.values():
+        if run.dataset not in datasets:
+            datasets[run.dataset] = load_dataset(run.dataset)
+
+    reports, visited, visited_eps = [], {}, {}
+    for d, run in runs.items():
+        data = datasets[run.dataset]
+        report, eps = analyse(d, run, data, args.episodes, args.seed, args.steps)
+        reports.append(report)
+        visited[d] = episode_rows(eps)
+        visited_eps[d] = eps
+        print(f"analysed {d}", file=sys.stderr)
+
+    # (c) and the criterion: every model of a run's (dataset, seed) group on that run's states.
+    for d, report in zip(dirs, reports, strict=True):
+        run, data = runs[d], datasets[runs[d].dataset]
+        group = [o for o in dirs if runs[o].dataset == run.dataset and runs[o].config["seed"] == run.config["seed"]]
+        obs, act = visited[d]
+        data_rows = selection_start_rows(len(data.observations), DATASET_ROWS)
+        data_act = np.asarray(data.actions).reshape(len(data.observations), -1)[data_rows]
+        report["penalty"] = {
+            "own": penalty_breakdown(run.model, obs, act).summary(),
+            "own_disagreement": disagreement(run.model, obs, act),
+            "own_disagreement_on_dataset": disagreement(run.model, data.observations[data_rows], data_act),
+            "own_on_dataset": penalty_breakdown(run.model, data.observations[data_rows], data_act).summary(),
+            "group_on_these_states": {
+                str(o): penalty_breakdown(runs[o].model, obs, act).summary() for o in group if o != d
+            },
+        }
+        report["model_error"]["episodes_in_group_models"] = {
+            str(o): open_loop_error(runs[o].model, run.env_id, *episode_segments(visited_eps[d], args.steps))
+            for o in group
+            if o != d
+        }
+        if run.env_id == CAR:
+            report["heading_probe"] = heading_probe(run, data, {str(o): runs[o].model for o in group})
+        report["criterion"] = criterion(run, run.model, data)
+        report["criterion_in_group_models"] = {
+            str(o): criterion(run, runs[o].model, data)["model_return"] for o in group if o != d
+        }
+
+    finals = [r["final_normalized_mean"] for r in reports]
+    summary: dict[str, Any] = {"cells": len(reports)}
+    if len(reports) >= 3 and all(f is not None for f in finals):
+        summary["agreement_with_final_normalized_return"] = {
+            "model_return": agreement([r["criterion"]["model_return"] for r in reports], finals),
+            "model_return_penalized": agreement([r["criterion"]["model_return_penalized"] for r in reports], finals),
+            # Lower validation error should mean a better return: correlate its negative.
+            "minus_elite_holdout_mse": agreement([-r["elite_holdout_mse"] for r in reports], finals),
+        }
+    out = {"episodes": args.episodes, "seed": args.seed, "steps": args.steps, "summary": summary, "runs": reports}
+    text = json.dumps(out, indent=1)
+    if args.json is not None:
+        Path(args.json).write_text(text + "\n")
+    print(markdown(reports))
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

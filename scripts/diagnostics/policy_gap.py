@@ -50,6 +50,7 @@ from focus_rs.algos.diagnostics import (
 )
 from focus_rs.data import TransitionDataset, load_dataset
 from focus_rs.envs import make_env, termination_fn
+from focus_rs.utils.threads import pinned_torch_threads
 from focus_rs.world_models import EnsembleDynamics
 
 CAR = "focus_rs/CarDriving-v0"
@@ -405,24 +406,12 @@ def markdown(reports: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
-    parser.add_argument("runs", nargs="+", help="finished run directories (resolved.json, world_model/, policy.pt)")
-    parser.add_argument("--episodes", type=int, default=10, help="real-env episodes per run (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="first env reset seed; also seeds the model rollouts")
-    parser.add_argument("--steps", type=int, default=5, help="open-loop steps of the k-step model error")
-    parser.add_argument("--json", default=None, help="also write the full report here")
-    args = parser.parse_args(argv)
-    if args.episodes < 1 or args.steps < 1:
-        print("error: --episodes and --steps must be >= 1", file=sys.stderr)
-        return 2
-    torch.set_num_threads(1)
-
-    dirs = [Path(p) for p in args.runs]
+def measure(dirs: list[Path], episodes: int, seed: int, steps: int) -> list[dict[str, Any]] | None:
+    """Every run's report (None, after an error line on stderr, when a directory is not a finished run)."""
     for d in dirs:
         if not (d / "resolved.json").is_file() or not (d / "fit_report.json").is_file():
             print(f"error: {d} is not a finished run directory (resolved.json, fit_report.json)", file=sys.stderr)
-            return 2
+            return None
     runs = {d: load_run(d) for d in dirs}
     datasets: dict[str, TransitionDataset] = {}
     for run in runs.values():
@@ -432,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     reports, visited, visited_eps = [], {}, {}
     for d, run in runs.items():
         data = datasets[run.dataset]
-        report, eps = analyse(d, run, data, args.episodes, args.seed, args.steps)
+        report, eps = analyse(d, run, data, episodes, seed, steps)
         reports.append(report)
         visited[d] = episode_rows(eps)
         visited_eps[d] = eps
@@ -455,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
             },
         }
         report["model_error"]["episodes_in_group_models"] = {
-            str(o): open_loop_error(runs[o].model, run.env_id, *episode_segments(visited_eps[d], args.steps))
+            str(o): open_loop_error(runs[o].model, run.env_id, *episode_segments(visited_eps[d], steps))
             for o in group
             if o != d
         }
@@ -466,6 +455,25 @@ def main(argv: list[str] | None = None) -> int:
             str(o): criterion(run, runs[o].model, data)["model_return"] for o in group if o != d
         }
 
+    return reports
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
+    parser.add_argument("runs", nargs="+", help="finished run directories (resolved.json, world_model/, policy.pt)")
+    parser.add_argument("--episodes", type=int, default=10, help="real-env episodes per run (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="first env reset seed; also seeds the model rollouts")
+    parser.add_argument("--steps", type=int, default=5, help="open-loop steps of the k-step model error")
+    parser.add_argument("--json", default=None, help="also write the full report here")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.steps < 1:
+        print("error: --episodes and --steps must be >= 1", file=sys.stderr)
+        return 2
+    # One torch thread, as the runs themselves use: the same floats on any machine.
+    with pinned_torch_threads(1):
+        reports = measure([Path(p) for p in args.runs], args.episodes, args.seed, args.steps)
+    if reports is None:
+        return 2
     finals = [r["final_normalized_mean"] for r in reports]
     summary: dict[str, Any] = {"cells": len(reports)}
     if len(reports) >= 3 and all(f is not None for f in finals):

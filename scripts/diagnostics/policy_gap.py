@@ -48,6 +48,7 @@ from focus_rs.algos.diagnostics import (
     true_next_observations,
     value_overestimation,
 )
+from focus_rs.algos.mopo import median_data_penalty
 from focus_rs.data import TransitionDataset, load_dataset
 from focus_rs.envs import make_env, termination_fn
 from focus_rs.utils.threads import pinned_torch_threads
@@ -126,6 +127,8 @@ def behaviour(run: SavedRun, eps: list[dict[str, Any]], data: TransitionDataset)
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
         "terminated_fraction": float(np.mean([e["terminated"] for e in eps])),
+        "terminated": int(sum(e["terminated"] for e in eps)),
+        "count": len(eps),
         "length_mean": float(np.mean([len(e["rewards"]) for e in eps])),
     }
     if run.env_id == CAR:
@@ -259,7 +262,7 @@ def disagreement(model: EnsembleDynamics, observations: np.ndarray, actions: np.
 
 @torch.inference_mode()
 def heading_probe(run: SavedRun, data: TransitionDataset, models: dict[str, EnsembleDynamics]) -> dict[str, Any]:
-    """The car's dataset states with the heading d shifted by 0 and +-2 pi.
+    """The car's dataset states with the heading d shifted by 0, +-2 pi and +-4 pi.
 
     The car's dynamics and reward are periodic in d, so a shifted state is the same physical
     state, but its d lies outside the data's range: each model's one-step error and penalty there
@@ -270,13 +273,10 @@ def heading_probe(run: SavedRun, data: TransitionDataset, models: dict[str, Ense
     base = np.asarray(data.observations, np.float64)[rows]
     act = np.asarray(data.actions, np.float64).reshape(len(data.observations), -1)[rows]
     out: dict[str, Any] = {}
-    for name, shift in (("0", 0.0), ("+2pi", 2 * np.pi), ("-2pi", -2 * np.pi)):
+    for name, turns in (("-4pi", -2), ("-2pi", -1), ("0", 0), ("+2pi", 1), ("+4pi", 2)):
         obs = base.copy()
-        obs[:, 0] += shift
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=run.agent.device)
-        pi = torch.as_tensor(run.agent.act(obs.astype(np.float32), deterministic=True), dtype=torch.float32)
-        q1, q2 = run.agent.critic(obs_t, pi.to(run.agent.device))
-        entry: dict[str, Any] = {"q_mean": float(torch.min(q1, q2).mean())}
+        obs[:, 0] += 2 * np.pi * turns
+        entry: dict[str, Any] = {"q_mean": _critic_value(run, obs)}
         for key, model in models.items():
             err = open_loop_error(model, run.env_id, obs, act[:, None])
             pen = penalty_breakdown(model, obs, act).summary()
@@ -308,7 +308,27 @@ def model_rollouts(run: SavedRun, data: TransitionDataset, seed: int, starts: in
         # termination is a reward the policy can collect again in the model.
         out["bonus_rewards_per_1000"] = float(1000 * bonus.mean())
         out["bonus_without_termination_per_1000"] = float(1000 * (bonus & ~trace.terminals).mean())
+        lo, hi = float(data.observations[:, 0].min()), float(data.observations[:, 0].max())
+        heading = trace.next_observations[:, 0]
+        outside = (heading < lo) | (heading > hi)
+        steps = int(trace.step.max()) + 1
+        out["next_heading_outside_dataset_per_step"] = [float(outside[trace.step == h].mean()) for h in range(steps)]
+    # What SAC bootstraps from: the critic at the rollouts' last next states against their starts.
+    last = trace.step == trace.step.max()
+    out["q_start_mean"] = _critic_value(run, obs)
+    out["q_last_next_mean"] = _critic_value(run, trace.next_observations[last & ~trace.terminals])
     return out
+
+
+@torch.inference_mode()
+def _critic_value(run: SavedRun, observations: np.ndarray) -> float:
+    """Mean of min(Q1, Q2)(s, pi(s)) with the deterministic policy (NaN for no rows)."""
+    if len(observations) == 0:
+        return float("nan")
+    obs = np.asarray(observations, np.float32)
+    act = torch.as_tensor(run.agent.act(obs, deterministic=True), dtype=torch.float32, device=run.agent.device)
+    q1, q2 = run.agent.critic(torch.as_tensor(obs, device=run.agent.device), act)
+    return float(torch.min(q1, q2).mean())
 
 
 # ------------------------------------------------------------------------------------------------
@@ -351,15 +371,21 @@ def analyse(
 
 
 def criterion(run: SavedRun, model: EnsembleDynamics, data: TransitionDataset) -> dict[str, float]:
+    """`model_based_return` with the run's lambda, and with lambda in units of the model's median
+    penalty on the data (``mopo.penalty_scale = "data_median"``), which compares across seeds."""
     starts = np.asarray(data.observations, np.float32)[selection_start_rows(len(data.observations))]
-    return model_based_return(
-        lambda obs: run.agent.act(obs, deterministic=True),
-        model,
-        starts,
-        termination_fn(run.env_id),
-        run.penalty_coef,
-        str(run.config["mopo"].get("penalty_source", "all")),
-    )
+    source = str(run.config["mopo"].get("penalty_source", "all"))
+
+    def returns(coef: float) -> dict[str, float]:
+        act_fn = lambda obs: run.agent.act(obs, deterministic=True)  # noqa: E731
+        return model_based_return(act_fn, model, starts, termination_fn(run.env_id), coef, source)
+
+    actions = np.asarray(data.actions).reshape(len(data.observations), -1)
+    median = median_data_penalty(model, data.observations, actions, model.obs_dim, source)
+    out = returns(run.penalty_coef)
+    out["penalty_data_median"] = median
+    out["model_return_penalized_data_median"] = returns(run.penalty_coef / median)["model_return_penalized"]
+    return out
 
 
 def agreement(x: list[float], y: list[float]) -> dict[str, float]:
@@ -368,39 +394,67 @@ def agreement(x: list[float], y: list[float]) -> dict[str, float]:
     return {"spearman": float(rho), "spearman_p": float(rho_p), "kendall": float(tau), "kendall_p": float(tau_p)}
 
 
+def _row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
 def markdown(reports: list[dict[str, Any]]) -> str:
-    head = (
-        "| cell | final | peak (epoch) | Q final epoch | real return | arrived | heading out of data | "
-        "1-step MSE ep / data | 5-step MSE ep / data | penalty ep (state, reward) | penalty data | "
-        "Q - return | bonus w/o term. /1000 | model return (pen.) |"
-    )
-    lines = [head, "|" + " --- |" * (head.count("|") - 1)]
+    """Two tables: what each run's policy does and meets, and the selection criteria."""
+    head = [
+        "cell",
+        "final (peak, epoch)",
+        "critic Q, epoch 10 / 20 / last",
+        "arrived",
+        "heading range",
+        "model 1-step / k-step state MSE, policy's states",
+        "same, dataset trajectories",
+        "penalty, policy's states (state heads, reward head)",
+        "penalty, dataset states",
+        "elites' disagreement, policy's / dataset states",
+        "Q - real discounted return",
+        "rollouts' last heading out of data; Q there / at starts",
+    ]
+    lines = [_row(head), _row(["---"] * len(head))]
     for r in reports:
-        me, pen, c = r["model_error"], r["penalty"]["own"], r["criterion"]
+        c, ep, me, pen, ro = r["curve"], r["episodes"], r["model_error"], r["penalty"], r["rollouts"]
+        q = c["q_mean"]
+        q_cells = " / ".join(f"{q[i]:.0f}" for i in (9, 19, -1)) if len(q) >= 20 else f"{q[-1]:.0f}" if q else "-"
+        heading = ep.get("heading_range")
+        out_last = ro.get("next_heading_outside_dataset_per_step", [float("nan")])[-1]
         lines.append(
-            "| {cell} | {final:.1f} | {peak:.1f} ({pe}) | {q:.0f} | {ret:.1f} | {arr:.1f} | {hout:.2f} | "
-            "{e1:.4f} / {d1:.4f} | {e5:.4f} / {d5:.4f} | {pt:.3f} ({ps:.3f}, {pr:.3f}) | {pd:.3f} | "
-            "{qo:.1f} | {bonus:.2f} | {mr:.1f} ({mp:.1f}) |".format(
-                cell=r["cell"],
-                final=r["curve"]["final"],
-                peak=r["curve"]["peak"],
-                pe=r["curve"]["peak_epoch"],
-                q=r["curve"]["q_mean"][-1] if r["curve"]["q_mean"] else float("nan"),
-                ret=r["episodes"]["return_mean"],
-                arr=r["episodes"]["terminated_fraction"],
-                hout=r["episodes"].get("heading_outside_dataset", float("nan")),
-                e1=me["episodes"]["state_mse_per_step"][0],
-                d1=me["dataset"]["state_mse_per_step"][0],
-                e5=me["episodes"]["state_mse_per_step"][-1],
-                d5=me["dataset"]["state_mse_per_step"][-1],
-                pt=pen["penalty_total_mean"],
-                ps=pen["penalty_state_mean"],
-                pr=pen["penalty_reward_mean"],
-                pd=r["penalty"]["own_on_dataset"]["penalty_total_mean"],
-                qo=r["value"]["overestimation_mean"],
-                bonus=r["rollouts"].get("bonus_without_termination_per_1000", float("nan")),
-                mr=c["model_return"],
-                mp=c["model_return_penalized"],
+            _row(
+                [
+                    r["cell"],
+                    f"{c['final']:.1f} ({c['peak']:.1f}, {c['peak_epoch']})",
+                    q_cells,
+                    f"{ep['terminated']}/{ep['count']}",
+                    f"{heading[0]:.1f}..{heading[1]:.1f}" if heading else "-",
+                    f"{me['episodes']['state_mse_per_step'][0]:.2g} / {me['episodes']['state_mse_per_step'][-1]:.2g}",
+                    f"{me['dataset']['state_mse_per_step'][0]:.2g} / {me['dataset']['state_mse_per_step'][-1]:.2g}",
+                    f"{pen['own']['penalty_total_mean']:.3f} ({pen['own']['penalty_state_mean']:.3f}, "
+                    f"{pen['own']['penalty_reward_mean']:.3f})",
+                    f"{pen['own_on_dataset']['penalty_total_mean']:.3f}",
+                    f"{pen['own_disagreement']['state_disagreement_mean']:.3f} / "
+                    f"{pen['own_disagreement_on_dataset']['state_disagreement_mean']:.3f}",
+                    f"{r['value']['overestimation_mean']:+.0f}",
+                    f"{out_last:.2f}; {ro['q_last_next_mean']:.0f} / {ro['q_start_mean']:.0f}",
+                ]
+            )
+        )
+    crit_head = ["cell", "final", "model return", "penalised", "penalised, lambda / data median", "elite val. MSE"]
+    lines += ["", _row(crit_head), _row(["---"] * len(crit_head))]
+    for r in reports:
+        k = r["criterion"]
+        lines.append(
+            _row(
+                [
+                    r["cell"],
+                    f"{r['curve']['final']:.1f}",
+                    f"{k['model_return']:.2f}",
+                    f"{k['model_return_penalized']:.2f}",
+                    f"{k['model_return_penalized_data_median']:.2f}",
+                    f"{r['elite_holdout_mse']:.4g}",
+                ]
             )
         )
     return "\n".join(lines)
@@ -480,6 +534,9 @@ def main(argv: list[str] | None = None) -> int:
         summary["agreement_with_final_normalized_return"] = {
             "model_return": agreement([r["criterion"]["model_return"] for r in reports], finals),
             "model_return_penalized": agreement([r["criterion"]["model_return_penalized"] for r in reports], finals),
+            "model_return_penalized_data_median": agreement(
+                [r["criterion"]["model_return_penalized_data_median"] for r in reports], finals
+            ),
             # Lower validation error should mean a better return: correlate its negative.
             "minus_elite_holdout_mse": agreement([-r["elite_holdout_mse"] for r in reports], finals),
         }

@@ -67,7 +67,7 @@ def test_the_script_measures_each_run_and_compares_a_seeds_models_on_the_same_st
         assert list(run["penalty"]["group_on_these_states"]) == [other["run"]]
         assert list(run["model_error"]["episodes_in_group_models"]) == [other["run"]]
         assert run["value"]["states"] == pytest.approx(2 * run["episodes"]["length_mean"])
-        assert set(run["heading_probe"]) == {"0", "+2pi", "-2pi"}
+        assert set(run["heading_probe"]) == {"-4pi", "-2pi", "0", "+2pi", "+4pi"}
     # The heading probe uses the same dataset rows in both runs, so a model scores the same in each.
     for shift in ("0", "+2pi"):
         assert mopo["heading_probe"][shift][masked["run"]] == masked["heading_probe"][shift][masked["run"]]

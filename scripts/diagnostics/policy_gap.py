@@ -331,6 +331,33 @@ def _critic_value(run: SavedRun, observations: np.ndarray) -> float:
     return float(torch.min(q1, q2).mean())
 
 
+@torch.inference_mode()
+def holdout_split(run: SavedRun, data: TransitionDataset, reported_mse: list[float]) -> dict[str, Any]:
+    """Where the dataset's terminal transitions fell in the world model's holdout split.
+
+    The split is drawn as `EnsembleDynamics.fit` draws it (a permutation from the model's seed,
+    the first ``min(N * holdout_ratio, max_holdout)`` rows held out); every member's holdout MSE
+    recomputed on these rows is checked against the fit report's, so a split that is not the
+    fit's shows as ``matches_fit_report`` False instead of as a wrong count.
+    """
+    model, n = run.model, len(data.observations)
+    holdout = min(int(n * model.config.holdout_ratio), model.config.max_holdout)
+    rows = np.random.default_rng(model.seed).permutation(n)[:holdout]
+    obs = np.asarray(data.observations)[rows]
+    act = np.asarray(data.actions).reshape(n, -1)[rows]
+    targets = np.concatenate([np.asarray(data.next_observations)[rows] - obs, np.asarray(data.rewards)[rows, None]], 1)
+    model.eval()
+    mean, _ = model(torch.as_tensor(obs), torch.as_tensor(act))
+    mse = ((mean.numpy().astype(np.float64) - targets) ** 2).mean(axis=(1, 2))
+    terminals = np.asarray(data.terminals, bool)
+    return {
+        "holdout_rows": int(holdout),
+        "terminals": int(terminals.sum()),
+        "terminals_in_holdout": int(terminals[rows].sum()),
+        "matches_fit_report": bool(np.allclose(mse, reported_mse, rtol=1e-3)),
+    }
+
+
 # ------------------------------------------------------------------------------------------------
 def analyse(
     run_dir: Path, run: SavedRun, data: TransitionDataset, episodes: int, seed: int, steps: int
@@ -366,6 +393,7 @@ def analyse(
         "value": value,
         "rollouts": model_rollouts(run, data, seed, 2000),
         "elite_holdout_mse": elite_mse,
+        "holdout_split": holdout_split(run, data, fit["holdout_mse"]),
     }
     return report, eps
 
@@ -441,7 +469,15 @@ def markdown(reports: list[dict[str, Any]]) -> str:
                 ]
             )
         )
-    crit_head = ["cell", "final", "model return", "penalised", "penalised, lambda / data median", "elite val. MSE"]
+    crit_head = [
+        "cell",
+        "final",
+        "model return",
+        "penalised",
+        "penalised, lambda / data median",
+        "elite val. MSE",
+        "terminals in holdout",
+    ]
     lines += ["", _row(crit_head), _row(["---"] * len(crit_head))]
     for r in reports:
         k = r["criterion"]
@@ -454,6 +490,8 @@ def markdown(reports: list[dict[str, Any]]) -> str:
                     f"{k['model_return_penalized']:.2f}",
                     f"{k['model_return_penalized_data_median']:.2f}",
                     f"{r['elite_holdout_mse']:.4g}",
+                    f"{r['holdout_split']['terminals_in_holdout']} of {r['holdout_split']['terminals']}"
+                    + ("" if r["holdout_split"]["matches_fit_report"] else " (split not the fit's)"),
                 ]
             )
         )

@@ -67,6 +67,8 @@ def test_the_script_measures_each_run_and_compares_a_seeds_models_on_the_same_st
         assert list(run["penalty"]["group_on_these_states"]) == [other["run"]]
         assert list(run["model_error"]["episodes_in_group_models"]) == [other["run"]]
         assert run["value"]["states"] == pytest.approx(2 * run["episodes"]["length_mean"])
+        # The recomputed holdout split reproduces the fit report's per-member validation MSE.
+        assert run["holdout_split"]["matches_fit_report"] and run["holdout_split"]["holdout_rows"] == 300
         assert set(run["heading_probe"]) == {"-4pi", "-2pi", "0", "+2pi", "+4pi"}
     # The heading probe uses the same dataset rows in both runs, so a model scores the same in each.
     for shift in ("0", "+2pi"):

@@ -432,7 +432,7 @@ def markdown(reports: list[dict[str, Any]]) -> str:
         "cell",
         "final (peak, epoch)",
         "critic Q, epoch 10 / 20 / last",
-        "arrived",
+        "terminated (car: arrived)",
         "heading range",
         "model 1-step / k-step state MSE, policy's states",
         "same, dataset trajectories",

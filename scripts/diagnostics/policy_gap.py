@@ -394,6 +394,8 @@ def analyse(
         "rollouts": model_rollouts(run, data, seed, 2000),
         "elite_holdout_mse": elite_mse,
         "holdout_split": holdout_split(run, data, fit["holdout_mse"]),
+        "fit_epochs": int(fit["epochs"]),
+        "fit_gradient_steps": int(fit["gradient_steps"]),
     }
     return report, eps
 
@@ -477,6 +479,7 @@ def markdown(reports: list[dict[str, Any]]) -> str:
         "penalised, lambda / data median",
         "elite val. MSE",
         "terminals in holdout",
+        "fit epochs (steps)",
     ]
     lines += ["", _row(crit_head), _row(["---"] * len(crit_head))]
     for r in reports:
@@ -492,6 +495,7 @@ def markdown(reports: list[dict[str, Any]]) -> str:
                     f"{r['elite_holdout_mse']:.4g}",
                     f"{r['holdout_split']['terminals_in_holdout']} of {r['holdout_split']['terminals']}"
                     + ("" if r["holdout_split"]["matches_fit_report"] else " (split not the fit's)"),
+                    f"{r['fit_epochs']} ({r['fit_gradient_steps']})",
                 ]
             )
         )

@@ -350,12 +350,20 @@ def holdout_split(run: SavedRun, data: TransitionDataset, reported_mse: list[flo
     mean, _ = model(torch.as_tensor(obs), torch.as_tensor(act))
     mse = ((mean.numpy().astype(np.float64) - targets) ** 2).mean(axis=(1, 2))
     terminals = np.asarray(data.terminals, bool)
-    return {
+    out: dict[str, Any] = {
         "holdout_rows": int(holdout),
         "terminals": int(terminals.sum()),
         "terminals_in_holdout": int(terminals[rows].sum()),
         "matches_fit_report": bool(np.allclose(mse, reported_mse, rtol=1e-3)),
     }
+    if terminals.any():
+        # What the reward head makes of the terminal transitions: their reward, and its spread there.
+        ends = np.flatnonzero(terminals)
+        pred = model.predict(np.asarray(data.observations)[ends], np.asarray(data.actions).reshape(n, -1)[ends])
+        out["terminal_reward_mean"] = float(np.asarray(data.rewards)[ends].mean())
+        out["terminal_reward_predicted_mean"] = float(pred.reward_mean.mean())
+        out["terminal_reward_std_mean"] = float(pred.member_std[:, :, -1].max(axis=0).mean())
+    return out
 
 
 # ------------------------------------------------------------------------------------------------

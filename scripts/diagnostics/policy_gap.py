@@ -356,6 +356,16 @@ def holdout_split(run: SavedRun, data: TransitionDataset, reported_mse: list[flo
         "terminals_in_holdout": int(terminals[rows].sum()),
         "matches_fit_report": bool(np.allclose(mse, reported_mse, rtol=1e-3)),
     }
+    _, logvar = model(
+        torch.as_tensor(np.asarray(data.observations)),
+        torch.as_tensor(np.asarray(data.actions).reshape(n, -1)),
+        model.elites,
+    )
+    bound = float(model.max_logvar[-1])
+    # Where the reward's log-variance sits at its learned upper bound the soft clamp is flat: the
+    # head no longer adapts that row's variance, and the penalty there is the bound's.
+    out["reward_max_logvar"] = bound
+    out["reward_logvar_at_bound_fraction"] = float((logvar[..., -1].numpy() > bound - 0.05).mean())
     if terminals.any():
         # What the reward head makes of the terminal transitions: their reward, and its spread there.
         ends = np.flatnonzero(terminals)

@@ -1,5 +1,6 @@
 """scripts/diagnostics/policy_gap.py on tiny runs it makes itself: one seed, MOPO's all-ones mask
-and the car's true mask, each policy measured in the real env and in both seeds' models."""
+and the car's true mask, each policy measured in the real env and in both runs' models; and
+scripts/diagnostics/early_stop_penalty.py, which refits one of those runs' world models."""
 
 import importlib.util
 import json
@@ -16,8 +17,8 @@ ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "diagnostics" / "policy_gap.py"
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location("policy_gap", SCRIPT)
+def load_script(path=SCRIPT):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -124,3 +125,18 @@ def test_a_directory_that_is_not_a_finished_run_is_refused_by_name(tmp_path, cap
     module = load_script()
     assert module.main([str(tmp_path)]) == 2
     assert str(tmp_path) in capsys.readouterr().err
+
+
+def test_the_early_stop_script_reproduces_the_runs_fit_and_refits_with_a_fixed_step_count(tiny_runs, tmp_path):
+    module = load_script(ROOT / "scripts" / "diagnostics" / "early_stop_penalty.py")
+    report_path = tmp_path / "early_stop.json"
+    assert module.main([str(tiny_runs[1]), "--steps", "10", "--json", str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["refit_reproduces_saved_model"] is True
+    # The tiny runs cap the fit at 5 steps (one epoch of 1200 training rows in batches of 256).
+    assert report["as_run"]["gradient_steps"] == 5 and report["fixed_steps"]["gradient_steps"] == 10
+    assert report["fixed_steps"]["epochs"] == 2
+    for fit in (report["as_run"], report["fixed_steps"]):
+        assert 0.0 <= fit["reward_logvar_at_bound_fraction"] <= 1.0
+        assert fit["penalty_on_dataset"] >= fit["penalty_reward_on_dataset"] > 0
+    assert module.main([str(tmp_path), "--steps", "10"]) == 2

@@ -137,6 +137,12 @@ class TrainConfig:
             raise ConfigError(f"seed must be a non-negative int, got {self.seed!r}")
         if isinstance(self.torch_threads, bool) or not isinstance(self.torch_threads, int) or self.torch_threads < 1:
             raise ConfigError(f"torch_threads must be a positive int, got {self.torch_threads!r}")
+        # Checked here, before any fit: with one elite the disagreement penalty is zero everywhere.
+        if self.mopo.penalty_kind == "max_pairwise_diff" and self.world_model.num_elites < 2:
+            raise ConfigError(
+                "mopo.penalty_kind 'max_pairwise_diff' needs world_model.num_elites >= 2 (one elite never "
+                f"disagrees with itself), got {self.world_model.num_elites}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -354,7 +360,11 @@ RESUME_FREE = ("progress", "out", "logging")
 #: Options added after runs were stored, each with the value that computes exactly what the code
 #: computed before the option existed (dotted names). A saved config that lacks one held that value,
 #: so a resume accepts it; experiment fingerprints leave the option out while it has that value.
-NEUTRAL_VALUES: dict[str, Any] = {"mopo.penalty_scale": "raw"}
+NEUTRAL_VALUES: dict[str, Any] = {
+    "mopo.penalty_scale": "raw",
+    "mopo.penalty_kind": "max_aleatoric",
+    "world_model.holdout_split": "random",
+}
 
 
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> list[str]:

@@ -215,6 +215,8 @@ def model_based_return(
     penalty_source: str = "all",
     horizon: int = SELECTION_HORIZON,
     gamma: float = 0.99,
+    *,
+    penalty_kind: str = "max_aleatoric",
 ) -> dict[str, float]:
     """A model-based selection criterion: the policy's return in the world model, plain and penalised.
 
@@ -222,9 +224,10 @@ def model_based_return(
     in the elites' *mean* prediction (no sampling, so neither the model's nor the agent's random
     stream moves and a training run that computes this each epoch stays bit-identical); a branch
     ends at the env's termination rule or a non-finite prediction. Returns the mean discounted sum
-    of the mean rewards (``model_return``), of the rewards less ``penalty_coef`` times MOPO's
-    uncertainty penalty (``model_return_penalized``: the objective MOPO maximises, a lower bound
-    under its assumptions) and the mean penalty along the way. Selecting runs or epochs on these
+    of the mean rewards (``model_return``), of the rewards less ``penalty_coef`` times the run's
+    uncertainty penalty (``penalty_source`` and ``penalty_kind`` as in `uncertainty_penalty`;
+    ``model_return_penalized``: the objective MOPO maximises, a lower bound under its assumptions)
+    and the mean penalty along the way. Selecting runs or epochs on these
     uses no real-environment return, unlike selecting on evaluation returns (optimistic offline).
     """
     from focus_rs.world_models.ensemble import uncertainty_penalty
@@ -244,7 +247,8 @@ def model_based_return(
         act = np.asarray(act_fn(obs[rows]), dtype=np.float32).reshape(len(rows), model.act_dim)
         mean, logvar = model(torch.from_numpy(obs[rows]), torch.from_numpy(act), model.elites)
         avg = mean.mean(0).cpu().numpy()
-        penalty = uncertainty_penalty(torch.exp(0.5 * logvar), model.obs_dim, penalty_source).cpu().numpy()
+        std = torch.exp(0.5 * logvar)
+        penalty = uncertainty_penalty(std, model.obs_dim, penalty_source, penalty_kind, mean).cpu().numpy()
         next_obs = obs[rows] + avg[:, : model.obs_dim]
         reward = avg[:, -1]
         finite = np.isfinite(next_obs).all(axis=1) & np.isfinite(reward) & np.isfinite(penalty)

@@ -5,7 +5,9 @@ gradient steps, `rollout_batch_size` states are drawn from the dataset and rolle
 `rollout_horizon` steps with the current (stochastic) policy; each model reward is penalised by
 ``penalty_coef * max over elite members of ||std||`` and episodes end where the environment's own
 vectorised termination rule says so. The model buffer keeps `model_retain_rounds` rounds.
-With ``penalty_source="state"`` the norm runs over the state outputs only (`uncertainty_penalty`).
+With ``penalty_source="state"`` the norm runs over the state outputs only, and with
+``penalty_kind="max_pairwise_diff"`` the penalty is the elites' disagreement instead of their
+predicted std (`uncertainty_penalty`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import torch
 
 from focus_rs.policies.replay_buffer import ReplayBuffer
 from focus_rs.policies.sac import SACAgent
-from focus_rs.world_models.ensemble import PENALTY_SOURCES, EnsembleDynamics, uncertainty_penalty
+from focus_rs.world_models.ensemble import PENALTY_KINDS, PENALTY_SOURCES, EnsembleDynamics, uncertainty_penalty
 
 PENALTY_SCALES = ("raw", "data_median")
 # Dataset rows the "data_median" penalty scale is measured on (evenly spaced, no RNG drawn).
@@ -50,6 +52,14 @@ class MOPOConfig:
             spaced dataset (state, action) pairs, so lambda is in units of the model's own
             uncertainty on the data: a model that is less uncertain everywhere, e.g. one that
             ignores spurious inputs, is not penalised less for it). Default "raw".
+        penalty_kind: what the uncertainty penalty measures, named as in Lu et al. 2021: the
+            elites' predicted noise, "max_aleatoric" (MOPO: max over elites of the norm of the
+            predicted std), or their disagreement, "max_pairwise_diff" (max over pairs of elites
+            of the distance between their predicted means, which grows off the data where the
+            predicted stds need not; needs world_model.num_elites >= 2). The two have different
+            scales, so a lambda tuned for one does not carry to the other; penalty_scale
+            "data_median" puts either in units of the model's own value on the data.
+            Default "max_aleatoric".
     """
 
     epochs: int = 1000
@@ -64,6 +74,7 @@ class MOPOConfig:
     eval_episodes: int = 10
     penalty_source: Literal["all", "state"] = "all"
     penalty_scale: Literal["raw", "data_median"] = "raw"
+    penalty_kind: Literal["max_aleatoric", "max_pairwise_diff"] = "max_aleatoric"
 
     def __post_init__(self) -> None:
         for name in (
@@ -87,6 +98,8 @@ class MOPOConfig:
             raise ValueError(f"mopo.penalty_source must be one of {PENALTY_SOURCES}, got {self.penalty_source!r}")
         if self.penalty_scale not in PENALTY_SCALES:
             raise ValueError(f"mopo.penalty_scale must be one of {PENALTY_SCALES}, got {self.penalty_scale!r}")
+        if self.penalty_kind not in PENALTY_KINDS:
+            raise ValueError(f"mopo.penalty_kind must be one of {PENALTY_KINDS}, got {self.penalty_kind!r}")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> MOPOConfig:
@@ -98,30 +111,41 @@ class MOPOConfig:
 
 
 def penalized_reward(
-    reward: np.ndarray, member_std: Any, penalty_coef: float, obs_dim: int, source: str = "all"
+    reward: np.ndarray,
+    member_std: Any,
+    penalty_coef: float,
+    obs_dim: int,
+    source: str = "all",
+    kind: str = "max_aleatoric",
+    member_mean: Any = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """MOPO's model reward ``r - lambda * uncertainty_penalty(member_std)`` and the penalty itself.
+    """MOPO's model reward ``r - lambda * uncertainty_penalty(...)`` and the penalty itself.
 
-    reward: (B,) sampled model rewards; member_std: (M, B, n_s + 1) the elites' predicted stds;
-    source: the outputs the penalty measures (`uncertainty_penalty`). This is what
+    reward: (B,) sampled model rewards; member_std, member_mean: (M, B, n_s + 1) the elites'
+    predicted stds and means (the means only for ``kind="max_pairwise_diff"``); source and kind:
+    the outputs the penalty measures and how (`uncertainty_penalty`). This is what
     `MOPOTrainer.rollout` writes to its model buffer.
     """
     reward = np.asarray(reward, dtype=np.float32)
-    penalty = uncertainty_penalty(np.asarray(member_std, dtype=np.float32), obs_dim, source)
+    mean = None if member_mean is None else np.asarray(member_mean, dtype=np.float32)
+    penalty = uncertainty_penalty(np.asarray(member_std, dtype=np.float32), obs_dim, source, kind, mean)
     if penalty.shape != reward.shape:
         raise ValueError(f"member_std covers {penalty.shape[0]} rows but reward has {reward.shape[0]}")
     return reward - penalty_coef * penalty, penalty
 
 
 @torch.inference_mode()
-def median_data_penalty(model: EnsembleDynamics, observations: Any, actions: Any, obs_dim: int, source: str) -> float:
-    """The model's median uncertainty penalty on dataset pairs (elites' stds; no sampling, no RNG)."""
+def median_data_penalty(
+    model: EnsembleDynamics, observations: Any, actions: Any, obs_dim: int, source: str, kind: str = "max_aleatoric"
+) -> float:
+    """The model's median uncertainty penalty (of ``kind``) on dataset pairs, from the elites' outputs
+    (no sampling, no RNG)."""
     rows = np.unique(np.linspace(0, len(observations) - 1, num=min(PENALTY_SCALE_ROWS, len(observations))).astype(int))
     obs = torch.as_tensor(np.asarray(observations, dtype=np.float32)[rows], device=model.device)
     act = torch.as_tensor(np.asarray(actions, dtype=np.float32)[rows], device=model.device)
     model.eval()
-    _, logvar = model(obs, act, model.elites)
-    median = float(torch.median(uncertainty_penalty(torch.exp(0.5 * logvar), obs_dim, source)).cpu())
+    mean, logvar = model(obs, act, model.elites)
+    median = float(torch.median(uncertainty_penalty(torch.exp(0.5 * logvar), obs_dim, source, kind, mean)).cpu())
     if not np.isfinite(median) or median <= 0:
         raise ValueError(f"mopo.penalty_scale 'data_median' needs a positive median penalty on the data, got {median}")
     return median
@@ -150,6 +174,11 @@ class MOPOTrainer:
     ):
         if config.rollout_horizon is None or config.penalty_coef is None:
             raise ValueError("MOPOTrainer needs mopo.rollout_horizon and mopo.penalty_coef resolved (not None)")
+        elites = getattr(model, "elites", None)
+        if config.penalty_kind == "max_pairwise_diff" and elites is not None and len(elites) < 2:
+            raise ValueError(
+                f"mopo.penalty_kind 'max_pairwise_diff' needs a model with at least 2 elites, got {len(elites)}"
+            )
         self.agent, self.model, self.real, self.termination, self.config = (
             agent,
             model,
@@ -173,6 +202,7 @@ class MOPOTrainer:
                 real_buffer.actions[: len(real_buffer)],
                 agent.obs_dim,
                 config.penalty_source,
+                config.penalty_kind,
             )
             self.penalty_coef = float(config.penalty_coef) / self.data_penalty_median
 
@@ -189,7 +219,13 @@ class MOPOTrainer:
             next_obs = pred.next_obs
             finite = np.isfinite(next_obs).all(axis=1) & np.isfinite(pred.reward)
             reward, penalty = penalized_reward(
-                pred.reward, pred.member_std, self.penalty_coef, self.agent.obs_dim, cfg.penalty_source
+                pred.reward,
+                pred.member_std,
+                self.penalty_coef,
+                self.agent.obs_dim,
+                cfg.penalty_source,
+                cfg.penalty_kind,
+                pred.member_mean,
             )
             done = np.asarray(self.termination(obs, act, next_obs), dtype=bool)
             keep = finite  # a non-finite prediction is never stored (it would poison SAC)

@@ -363,6 +363,7 @@ def stage_world_model(
         progress=config.progress,
         checkpoint=fit_checkpoint,
         resume=resume,
+        terminals=arrays["terminals"],
     )
     if fit_checkpoint is not None:
         model.save(run.file("world_model"))
@@ -458,6 +459,7 @@ def stage_policy(
                 data.env.termination_fn,
                 trainer.penalty_coef,
                 mopo_cfg.penalty_source,
+                penalty_kind=mopo_cfg.penalty_kind,
             )
             row = {
                 "epoch": epoch + 1,

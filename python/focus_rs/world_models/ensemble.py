@@ -34,6 +34,10 @@ from focus_rs.utils.logs import progress_bar
 from focus_rs.world_models.layers import BatchedLinear, BatchedMLP
 
 FORMAT_VERSION = 1
+HOLDOUT_SPLITS = ("random", "stratified")
+# Tukey's "far out" fences: a reward beyond Q1 - 3 IQR or Q3 + 3 IQR is a rare transition
+# (the car's arrival bonus of +50 against per-step rewards of -6..+4; a pendulum's fall, reward 0).
+FAR_OUT_FENCE = 3.0
 _WEIGHTS_FILE = "weights.pt"
 _META_FILE = "model.json"
 
@@ -58,6 +62,13 @@ class WorldModelConfig:
         batch_size: minibatch size per member.
         holdout_ratio: fraction of transitions held out for early stopping and elite choice.
         max_holdout: cap on the holdout size.
+        holdout_split: how the holdout rows are drawn. "random" (MOPO): the first rows of a seeded
+            permutation. "stratified": the same permutation taken stratum by stratum, so that each
+            stratum supplies its share of the holdout (largest remainders, so the holdout keeps its
+            size): rare transitions -- terminal ones (``terminals`` given to `fit`) and rewards
+            outside Tukey's far-out fences -- then lie on both sides of the split in proportion,
+            instead of the validation error, the early stop and the elites hanging on where a
+            handful of them fall (see `holdout_strata`). Default "random".
         max_epochs_since_update: stop after this many epochs without a relative holdout
             improvement of ``improvement_threshold`` for any member.
         improvement_threshold: relative holdout improvement that counts (0.01 = 1%).
@@ -81,6 +92,7 @@ class WorldModelConfig:
     batch_size: int = 256
     holdout_ratio: float = 0.2
     max_holdout: int = 1000
+    holdout_split: Literal["random", "stratified"] = "random"
     max_epochs_since_update: int = 5
     improvement_threshold: float = 0.01
     max_epochs: int | None = None
@@ -106,6 +118,8 @@ class WorldModelConfig:
             raise ValueError(f"holdout_ratio must be in (0, 1), got {self.holdout_ratio}")
         if self.batch_size < 1 or self.per_output_hidden_dim < 1 or min(self.hidden_dims, default=1) < 1:
             raise ValueError("batch_size, per_output_hidden_dim and hidden_dims must be positive")
+        if self.holdout_split not in HOLDOUT_SPLITS:
+            raise ValueError(f"holdout_split must be one of {HOLDOUT_SPLITS}, got {self.holdout_split!r}")
         if self.per_output_capacity not in ("fixed", "match_shared"):
             raise ValueError(f"per_output_capacity must be 'fixed' or 'match_shared', got {self.per_output_capacity!r}")
         for name in ("max_epochs", "max_gradient_steps"):
@@ -134,6 +148,9 @@ class Prediction:
         reward_mean: reward mean over elites (B,).
         member_std: predicted std of every elite member (n_elites, B, n_s + 1), last column reward.
         penalty: MOPO uncertainty, max over elites of the L2 norm of member_std (B,).
+        member_mean: predicted mean of every elite member (n_elites, B, n_s + 1): the state delta
+            s' - s, last column the reward (what `uncertainty_penalty`'s disagreement kind reads;
+            None only in a prediction built by hand without it).
     """
 
     next_obs: Any
@@ -142,6 +159,7 @@ class Prediction:
     reward_mean: Any
     member_std: Any
     penalty: Any
+    member_mean: Any = None
 
 
 @dataclass
@@ -196,6 +214,52 @@ def matched_per_output_width(in_dim: int, out_dim: int, hidden_dims: tuple[int, 
     while out_dim * _mlp_parameters(in_dim, (width + 1,) * len(hidden_dims), 2) <= budget:
         width += 1
     return width
+
+
+def holdout_strata(rewards: np.ndarray, terminals: np.ndarray | None = None) -> np.ndarray:
+    """The stratum of every transition for the "stratified" holdout split, (N,) int in 0..3.
+
+    Bit 0: terminal (``terminals`` nonzero; absent = none). Bit 1: a reward outside Tukey's
+    far-out fences [Q1 - 3 IQR, Q3 + 3 IQR] of ``rewards``. Rare rewards and episode ends are few
+    and far from the rest, so the rows that hold them dominate a validation MSE wherever they land.
+    """
+    rewards = np.asarray(rewards, dtype=np.float64).reshape(-1)
+    q1, q3 = np.percentile(rewards, [25.0, 75.0])
+    spread = FAR_OUT_FENCE * (q3 - q1)
+    strata = 2 * ((rewards < q1 - spread) | (rewards > q3 + spread)).astype(np.int64)
+    if terminals is not None:
+        strata += np.asarray(terminals).reshape(-1) != 0
+    return strata
+
+
+def split_holdout(
+    n_rows: int, holdout: int, seed: int, strata: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(training rows, holdout rows) of ``n_rows`` transitions, ``holdout`` of them held out.
+
+    Both splits walk one seeded permutation. Without ``strata`` the holdout is its first
+    ``holdout`` rows (the "random" split). With ``strata`` (one label per row) stratum s of n_s rows
+    gets holdout * n_s / n_rows holdout rows rounded by largest remainders (so they sum to
+    ``holdout``; each stratum's count is its share rounded either way), taken in permutation order.
+    A single stratum therefore gives exactly the random split.
+    """
+    perm = np.random.default_rng(seed).permutation(n_rows)
+    if strata is None:
+        return perm[holdout:], perm[:holdout]
+    labels = np.asarray(strata).reshape(-1)
+    if labels.shape[0] != n_rows:
+        raise ValueError(f"strata has {labels.shape[0]} labels for {n_rows} rows")
+    labels = labels[perm]
+    values, counts = np.unique(labels, return_counts=True)
+    share = counts * holdout / n_rows
+    take = np.floor(share).astype(np.int64)
+    # Ties in the remainder go to the stratum of the smaller label (np.unique sorts them).
+    order = np.argsort(-(share - take), kind="stable")
+    take[order[: holdout - int(take.sum())]] += 1
+    held = np.zeros(n_rows, dtype=bool)
+    for value, count in zip(values, take, strict=True):
+        held[np.flatnonzero(labels == value)[:count]] = True
+    return perm[~held], perm[held]
 
 
 class EnsembleDynamics(nn.Module):
@@ -364,11 +428,15 @@ class EnsembleDynamics(nn.Module):
         progress: bool = False,
         checkpoint: str | os.PathLike[str] | None = None,
         resume: bool = False,
+        terminals: np.ndarray | None = None,
     ) -> FitReport:
         """Train all members with early stopping on a holdout split; pick the elites.
 
         Arrays are (N, n_s), (N, n_a), (N, n_s), (N,). Non-finite values are an error (drop
         transitions without a next state before calling).
+
+        terminals: (N,) episode-end flags (0/1 or bool). Only the "stratified" holdout split reads
+            them (`holdout_strata`); the model never sees them.
 
         checkpoint: a file the fit writes atomically at the end of every epoch (weights, optimiser,
             best-member snapshot, bootstrap generator, counters), so a killed fit loses at most the
@@ -389,15 +457,20 @@ class EnsembleDynamics(nn.Module):
         for name, arr in (("observations", obs), ("actions", act), ("next_observations", nxt), ("rewards", rew)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{name} contains non-finite values; drop those transitions before fit")
+        if terminals is not None:
+            terminals = np.asarray(terminals).reshape(-1)
+            if terminals.shape[0] != n:
+                raise ValueError(f"terminals must have one flag per transition ({n}), got {terminals.shape[0]}")
+            if not np.all(np.isin(terminals, (0, 1))):
+                raise ValueError(f"terminals must be boolean or 0/1, got values {np.unique(terminals)[:5]}")
         cfg = self.config
         holdout = min(int(n * cfg.holdout_ratio), cfg.max_holdout)
         if n - holdout < 2 or holdout < 1:
             raise ValueError(f"need at least a few transitions to fit a world model, got {n}")
-        rng = np.random.default_rng(self.seed)
-        perm = rng.permutation(n)
         inputs = np.concatenate([obs, act], axis=1).astype(np.float32)
         targets = np.concatenate([nxt - obs, rew[:, None]], axis=1).astype(np.float32)
-        train_idx, hold_idx = perm[holdout:], perm[:holdout]
+        strata = holdout_strata(rew, terminals) if cfg.holdout_split == "stratified" else None
+        train_idx, hold_idx = split_holdout(n, holdout, self.seed, strata)
         x_train = torch.from_numpy(inputs[train_idx]).to(self.device)
         y_train = torch.from_numpy(targets[train_idx]).to(self.device)
         with torch.no_grad():
@@ -412,7 +485,7 @@ class EnsembleDynamics(nn.Module):
         # foreach: the same per-tensor Adam arithmetic, batched over the parameter tensors.
         optimizer = torch.optim.Adam(self.parameters(), lr=cfg.learning_rate, foreach=True)
         ens, n_train = cfg.ensemble_size, x_train.shape[0]
-        identity = self._fit_identity(inputs, targets) if checkpoint is not None else {}
+        identity = self._fit_identity(inputs, targets, strata) if checkpoint is not None else {}
         if resume and checkpoint is not None and Path(checkpoint).is_file():
             state = self._load_fit_checkpoint(Path(checkpoint), identity, optimizer)
             best, snapshot = state["best"], state["snapshot"]
@@ -506,15 +579,22 @@ class EnsembleDynamics(nn.Module):
             history=history,
         )
 
-    def _fit_identity(self, inputs: np.ndarray, targets: np.ndarray) -> dict[str, Any]:
-        """What makes two fits the same fit: settings, masks, seed and the data (a sha256)."""
+    def _fit_identity(self, inputs: np.ndarray, targets: np.ndarray, strata: np.ndarray | None) -> dict[str, Any]:
+        """What makes two fits the same fit: settings, masks, seed and the data (a sha256).
+
+        The random holdout split is left out of the settings and the strata out of the data, so a
+        checkpoint written before the split was a setting still resumes.
+        """
         import hashlib
 
         digest = hashlib.sha256()
-        for array in (inputs, targets):
+        for array in (inputs, targets) if strata is None else (inputs, targets, strata):
             digest.update(np.ascontiguousarray(array).tobytes())
+        config = json.loads(json.dumps(asdict(self.config)))
+        if config["holdout_split"] == "random":
+            del config["holdout_split"]
         return {
-            "config": json.loads(json.dumps(asdict(self.config))),
+            "config": config,
             "architecture": self.architecture,
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
@@ -573,6 +653,7 @@ class EnsembleDynamics(nn.Module):
             reward_mean=avg[:, -1],
             member_std=std,
             penalty=uncertainty_penalty(std, self.obs_dim),
+            member_mean=mean,
         )
 
     def predict(self, obs: np.ndarray | torch.Tensor, act: np.ndarray | torch.Tensor) -> Prediction:
@@ -671,25 +752,59 @@ def _dict_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> str:
 
 
 PENALTY_SOURCES = ("all", "state")
+PENALTY_KINDS = ("max_aleatoric", "max_pairwise_diff")
 
 
-def uncertainty_penalty(member_std: Any, obs_dim: int, source: str = "all") -> Any:
-    """MOPO's uncertainty: max over members of the L2 norm of the predicted std, over ``source``'s outputs.
+def uncertainty_penalty(
+    member_std: Any,
+    obs_dim: int,
+    source: str = "all",
+    kind: str = "max_aleatoric",
+    member_mean: Any = None,
+) -> Any:
+    """The MOPO uncertainty penalty of B predictions, over ``source``'s outputs, of the given ``kind``.
 
-    member_std: (M, B, n_s + 1), the last column the reward's std, a torch tensor or a numpy array
-    (numpy in gives float32 numpy out). source: "all" (every output, MOPO's penalty) or "state"
-    (the n_s state outputs only). Returns (B,). `Prediction.penalty` and the MOPO trainer's
-    penalised rewards both come from here, so what is tested is what the trainer applies.
+    member_std, member_mean: (M, B, n_s + 1) predicted stds and means of the M (elite) members, the
+    last column the reward's; torch tensors or numpy arrays (numpy in gives float32 numpy out).
+    source: "all" (every output) or "state" (the n_s state outputs only). kind (the names of Lu et
+    al. 2021, "Revisiting design choices in offline model-based RL"):
+
+    * "max_aleatoric" (MOPO's): max over members of the L2 norm of the predicted std.
+    * "max_pairwise_diff": max over member pairs (i, j) of ||mean_i - mean_j||, the members'
+      disagreement (MOReL's discrepancy); needs ``member_mean``. Each member's std measures the
+      noise it saw in the data, which need not grow off the data; where the members were never
+      fitted their means part.
+
+    Returns (B,). `Prediction.penalty` ("all", "max_aleatoric") and the MOPO trainer's penalised
+    rewards both come from here, so what is tested is what the trainer applies.
     """
     if source not in PENALTY_SOURCES:
         raise ValueError(f"penalty source must be one of {PENALTY_SOURCES}, got {source!r}")
+    if kind not in PENALTY_KINDS:
+        raise ValueError(f"penalty kind must be one of {PENALTY_KINDS}, got {kind!r}")
     as_numpy = not isinstance(member_std, torch.Tensor)
     std = torch.from_numpy(np.asarray(member_std, dtype=np.float32)) if as_numpy else member_std
     if std.ndim != 3 or std.shape[2] != obs_dim + 1:
         raise ValueError(f"member_std must be (members, B, obs_dim + 1 = {obs_dim + 1}), got {tuple(std.shape)}")
-    if source == "state":
-        std = std[:, :, :obs_dim]
-    penalty = torch.linalg.vector_norm(std, dim=2).amax(dim=0)
+    columns = obs_dim if source == "state" else obs_dim + 1
+    if kind == "max_aleatoric":
+        penalty = torch.linalg.vector_norm(std[:, :, :columns], dim=2).amax(dim=0)
+    else:
+        if member_mean is None:
+            raise ValueError("penalty kind 'max_pairwise_diff' needs member_mean (the members' predicted means)")
+        mean = (
+            member_mean
+            if isinstance(member_mean, torch.Tensor)
+            else torch.from_numpy(np.asarray(member_mean, dtype=np.float32))
+        )
+        if tuple(mean.shape) != tuple(std.shape):
+            raise ValueError(f"member_mean must have member_std's shape {tuple(std.shape)}, got {tuple(mean.shape)}")
+        first, second = torch.triu_indices(mean.shape[0], mean.shape[0], offset=1, device=mean.device)
+        if first.numel() == 0:  # one member never disagrees with itself
+            penalty = torch.zeros(mean.shape[1], dtype=mean.dtype, device=mean.device)
+        else:
+            gaps = mean[first, :, :columns] - mean[second, :, :columns]
+            penalty = torch.linalg.vector_norm(gaps, dim=2).amax(dim=0)
     return penalty.numpy() if as_numpy else penalty
 
 
@@ -699,12 +814,16 @@ def ones_mask(obs_dim: int, act_dim: int) -> np.ndarray:
 
 
 __all__ = [
+    "HOLDOUT_SPLITS",
+    "PENALTY_KINDS",
     "PENALTY_SOURCES",
     "EnsembleDynamics",
     "FitReport",
     "Prediction",
     "WorldModelConfig",
+    "holdout_strata",
     "matched_per_output_width",
     "ones_mask",
+    "split_holdout",
     "uncertainty_penalty",
 ]

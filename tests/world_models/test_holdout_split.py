@@ -132,7 +132,7 @@ def test_a_checkpoint_of_the_random_split_is_refused_by_a_stratified_fit(tmp_pat
     # The random split stays out of the fit's identity, as in checkpoints written before it was a setting.
     assert "holdout_split" not in load_checkpoint(path, ("identity",))["identity"]["config"]
     model = EnsembleDynamics(OBS_DIM, ACT_DIM, _config(max_epochs=1, holdout_split="stratified"), seed=0)
-    with pytest.raises(ValueError, match="holdout_split"):
+    with pytest.raises(ValueError, match="holdout_split 'random' -> 'stratified'"):
         model.fit(obs, act, nxt, rewards, checkpoint=path, resume=True, terminals=terminals)
 
 

@@ -618,7 +618,10 @@ class EnsembleDynamics(nn.Module):
         if differing:
             detail = ", ".join(differing)
             if "config" in differing:
-                detail += f" (world_model settings: {_dict_differences(saved['config'], identity['config'])})"
+                # The identity leaves the random split out; name it in the message all the same.
+                default = {"holdout_split": "random"}
+                changes = _dict_differences({**default, **saved["config"]}, {**default, **identity["config"]})
+                detail += f" (world_model settings: {changes})"
             raise ValueError(
                 f"world-model fit checkpoint {path} belongs to another fit: {detail} differ; delete it to fit afresh"
             )

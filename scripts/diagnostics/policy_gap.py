@@ -52,7 +52,7 @@ from focus_rs.algos.mopo import median_data_penalty
 from focus_rs.data import TransitionDataset, load_dataset
 from focus_rs.envs import make_env, termination_fn
 from focus_rs.utils.threads import pinned_torch_threads
-from focus_rs.world_models import EnsembleDynamics
+from focus_rs.world_models import EnsembleDynamics, holdout_strata, split_holdout
 
 CAR = "focus_rs/CarDriving-v0"
 # A car reward above this is the arrival bonus (50) less at most a step's progress term.
@@ -335,14 +335,18 @@ def _critic_value(run: SavedRun, observations: np.ndarray) -> float:
 def holdout_split(run: SavedRun, data: TransitionDataset, reported_mse: list[float]) -> dict[str, Any]:
     """Where the dataset's terminal transitions fell in the world model's holdout split.
 
-    The split is drawn as `EnsembleDynamics.fit` draws it (a permutation from the model's seed,
-    the first ``min(N * holdout_ratio, max_holdout)`` rows held out); every member's holdout MSE
+    The split is drawn as `EnsembleDynamics.fit` draws it (`split_holdout` with the model's seed,
+    ``min(N * holdout_ratio, max_holdout)`` rows held out, stratified when the model's config says
+    so); every member's holdout MSE
     recomputed on these rows is checked against the fit report's, so a split that is not the
     fit's shows as ``matches_fit_report`` False instead of as a wrong count.
     """
     model, n = run.model, len(data.observations)
     holdout = min(int(n * model.config.holdout_ratio), model.config.max_holdout)
-    rows = np.random.default_rng(model.seed).permutation(n)[:holdout]
+    strata = None
+    if getattr(model.config, "holdout_split", "random") == "stratified":
+        strata = holdout_strata(np.asarray(data.rewards), np.asarray(data.terminals))
+    _, rows = split_holdout(n, holdout, model.seed, strata)
     obs = np.asarray(data.observations)[rows]
     act = np.asarray(data.actions).reshape(n, -1)[rows]
     targets = np.concatenate([np.asarray(data.next_observations)[rows] - obs, np.asarray(data.rewards)[rows, None]], 1)

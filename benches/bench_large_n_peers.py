@@ -57,26 +57,15 @@ import numpy as np  # noqa: E402  (after the thread pinning above)
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, os.path.join(ROOT, "scripts", "research"))
+sys.path.insert(0, os.path.join(ROOT, "scripts", "calibration"))
 
 import synthetic  # noqa: E402
+from large_n_calibration import interval, load_average  # noqa: E402  (Clopper-Pearson rates, /proc/loadavg)
 
 METHODS = ("residual", "exact-subsample", "vote", "rcit", "rcot", "rcot-500", "fastkci")
 # Seconds-only rows at --time-n: the methods whose cost per test stays at seconds there.
 TIME_METHODS = ("residual", "exact-subsample", "rcit", "rcot", "rcot-500")
 CAUSAL_LEARN_METHODS = {"rcit": {}, "rcot": {"rcit": False}, "rcot-500": {"rcit": False, "num_f": 500}}
-
-
-def load_average() -> list[str]:
-    """The 1, 5 and 15 minute load averages (other processes share the CPU)."""
-    with open("/proc/loadavg") as handle:
-        return handle.read().split()[:3]
-
-
-def interval(k: int, r: int) -> str:
-    from scipy.stats import binomtest
-
-    ci = binomtest(k, r).proportion_ci(0.95, method="exact")
-    return f"{k / r:.3f} [{ci.low:.3f}, {ci.high:.3f}]"
 
 
 def missing_reason(method: str) -> str | None:

@@ -65,7 +65,12 @@ from large_n_calibration import interval, load_average  # noqa: E402  (Clopper-P
 METHODS = ("residual", "exact-subsample", "vote", "rcit", "rcot", "rcot-500", "fastkci")
 # Seconds-only rows at --time-n: the methods whose cost per test stays at seconds there.
 TIME_METHODS = ("residual", "exact-subsample", "rcit", "rcot", "rcot-500")
-CAUSAL_LEARN_METHODS = {"rcit": {}, "rcot": {"rcit": False}, "rcot-500": {"rcit": False, "num_f": 500}}
+# The causal-learn CIT keyword arguments of each peer (the "rcit" method name covers RCIT and RCoT).
+CAUSAL_LEARN_METHODS: dict[str, dict[str, Any]] = {
+    "rcit": {},
+    "rcot": {"rcit": False},
+    "rcot-500": {"rcit": False, "num_f": 500},
+}
 
 
 def missing_reason(method: str) -> str | None:

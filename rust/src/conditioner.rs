@@ -101,28 +101,29 @@ impl<'z> Conditioner<'z> {
             });
         }
         let (r, kx) = rayon::join(
-            || self.z_regression(),
+            || self.z_regression(cancel),
             || {
                 let mut kx = gaussian_kernel(xaug.as_ref(), self.theta_of(xaug.as_ref()));
                 center_in_place(&mut kx);
                 if self.exact {
-                    linalg::JitteredFactor::Unfactored(kx)
+                    Ok(linalg::JitteredFactor::Unfactored(kx))
                 } else {
-                    linalg::jittered_factor(kx)
+                    linalg::jittered_factor_cancellable(kx, cancel)
                 }
             },
         );
-        let r = r?;
+        let (r, kx) = (r?, kx?);
         check_cancel(cancel)?;
         let a = r.sandwich_from_factor_cancellable(kx, cancel)?;
         Ok(RegressedInput { a, shared: Some(r) })
     }
 
-    /// R = eps (K~z + eps I)^-1 under fixed widths, held as its Cholesky factor.
-    fn z_regression(&self) -> Result<RegressionOperator> {
+    /// R = eps (K~z + eps I)^-1 under fixed widths, held as its Cholesky factor (`cancel`
+    /// polled between the factorisation's panels).
+    fn z_regression(&self, cancel: &AtomicBool) -> Result<RegressionOperator> {
         let mut kz = gaussian_kernel(self.zs, self.theta_of(self.zs));
         center_in_place(&mut kz);
-        regression_operator(kz, self.epsilon)
+        RegressionOperator::new_cancellable(kz, self.epsilon, Z_KERNEL, cancel)
     }
 
     /// B = R K~y R for the target `ys` (z-scored), with the R of `input` under fixed widths.
@@ -140,7 +141,7 @@ impl<'z> Conditioner<'z> {
         let ky = self.target_kernel(ys);
         match input.and_then(RegressedInput::shared_regression) {
             Some(r) => self.regress_kernel(r, &ky, cancel),
-            None => self.regress_kernel(&self.z_regression()?, &ky, cancel),
+            None => self.regress_kernel(&self.z_regression(cancel)?, &ky, cancel),
         }
     }
 
@@ -195,9 +196,12 @@ pub(crate) fn centered_target_kernel(
     CenteredKernel::Full(k)
 }
 
+/// What the error of a failed z-kernel factorisation calls the matrix.
+const Z_KERNEL: &str = "the regularised z kernel (Kz + epsilon I)";
+
 /// The regression operator R = eps (Kz + eps I)^-1, Kz given (centred or not).
 pub(crate) fn regression_operator(kz: Mat<f64>, eps: f64) -> Result<RegressionOperator> {
-    RegressionOperator::new(kz, eps, "the regularised z kernel (Kz + epsilon I)")
+    RegressionOperator::new(kz, eps, Z_KERNEL)
 }
 
 /// R K~ R, as the full matrix, or as the factor R Q when K~ = Q Q^T (never formed then).
@@ -371,17 +375,18 @@ pub(crate) fn gp_regressed(
     match centered_target_kernel(data, theta, allow_factor) {
         // R Q by two triangular solves: no n x n inverse.
         CenteredKernel::Factor(q) => Ok(Regressed::Factor(
-            RegressionOperator::new(kz, eps, WHAT)?.apply(q.as_ref()),
+            RegressionOperator::new_cancellable(kz, eps, WHAT, cancel)?.apply(q.as_ref()),
         )),
         CenteredKernel::Full(k) => {
             // The z factor and K's jittered factor are independent rayon tasks.
             let (r, c) = rayon::join(
-                || RegressionOperator::new(kz, eps, WHAT),
-                || linalg::jittered_factor(k),
+                || RegressionOperator::new_cancellable(kz, eps, WHAT, cancel),
+                || linalg::jittered_factor_cancellable(k, cancel),
             );
             check_cancel(cancel)?;
+            let (r, c) = (r?, c?);
             Ok(Regressed::Full(
-                r?.sandwich_from_factor_cancellable(c, cancel)?,
+                r.sandwich_from_factor_cancellable(c, cancel)?,
             ))
         }
     }

@@ -31,33 +31,107 @@ pub fn clear_upper_vector_state() {
 /// Lower Cholesky factor L of a symmetric positive definite `m` (only its lower triangle is
 /// read), in place. `what` names the matrix in the error.
 pub fn cholesky_in_place(m: &mut Mat<f64>, what: &str) -> Result<()> {
-    use faer::linalg::cholesky::llt::factor;
-    let n = m.nrows();
-    let par = Par::Seq;
+    cholesky_in_place_cancellable(m, what, &AtomicBool::new(false))
+}
+
+/// [`cholesky_in_place`] that stops with [`FocusError::Interrupted`] soon after `cancel` is
+/// set: it is polled before every column panel (see [`cholesky_in_panels`]), a fraction of a
+/// second each at n = 10,000, so Ctrl-C does not wait for the whole n^3 / 3 factorisation.
+/// Once interrupted, `m` holds a partial factor and is of no use.
+pub fn cholesky_in_place_cancellable(
+    m: &mut Mat<f64>,
+    what: &str,
+    cancel: &AtomicBool,
+) -> Result<()> {
+    cholesky_in_panels(m.as_mut(), what, cancel, &mut |_| {})
+}
+
+/// faer's own LLT, bit for bit, with its top-level panel loop unrolled here so that `cancel`
+/// can be polled between panels.
+///
+/// faer 0.24's factorisation is right-looking and recursive: above the recursion threshold
+/// it takes panels of min(next_power_of_two(n) / 2, block size) columns and, for each,
+/// factors the diagonal block (recursing), solves the panel below it against that block and
+/// subtracts the panel's Gram matrix from the trailing lower triangle. The same three
+/// sequential faer calls, on the same blocks, in the same order, give the same bits; the
+/// diagonal block goes through faer's public LLT with the same parameters, which recurses
+/// exactly as faer's inner call would (a block of at most the block size splits the same
+/// way under either). `after_panel(columns_done)` runs after each panel (the tests count them).
+fn cholesky_in_panels(
+    mut a: MatMut<'_, f64>,
+    what: &str,
+    cancel: &AtomicBool,
+    after_panel: &mut dyn FnMut(usize),
+) -> Result<()> {
+    use faer::linalg::cholesky::llt::factor::{self, LltParams};
+    use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+    use faer::prelude::{Reborrow, ReborrowMut};
+    let n = a.nrows();
+    let params: faer::Spec<LltParams, f64> = Default::default();
+    let panel = if n <= params.recursion_threshold {
+        n.max(1)
+    } else {
+        (n.next_power_of_two() / 2).min(params.block_size)
+    };
     let mut buf = MemBuffer::new(factor::cholesky_in_place_scratch::<f64>(
-        n,
-        par,
+        panel,
+        Par::Seq,
         Default::default(),
     ));
-    factor::cholesky_in_place(
-        m.as_mut(),
-        Default::default(),
-        par,
-        MemStack::new(&mut buf),
-        Default::default(),
-    )
-    .map_err(|e| {
-        FocusError::Numerical(format!("Cholesky factorisation of {what} failed: {e:?}"))
-    })?;
+    let mut j = 0;
+    while j < n {
+        check_cancel(cancel)?;
+        let w = panel.min(n - j);
+        let (mut a00, _, mut a10, mut a11) = a.rb_mut().get_mut(j.., j..).split_at_mut(w, w);
+        factor::cholesky_in_place(
+            a00.rb_mut(),
+            Default::default(),
+            Par::Seq,
+            MemStack::new(&mut buf),
+            Default::default(),
+        )
+        .map_err(|factor::LltError::NonPositivePivot { index }| {
+            let e = factor::LltError::NonPositivePivot { index: j + index };
+            FocusError::Numerical(format!("Cholesky factorisation of {what} failed: {e:?}"))
+        })?;
+        solve_lower_triangular_in_place(
+            a00.rb().conjugate(),
+            a10.rb_mut().transpose_mut(),
+            Par::Seq,
+        );
+        triangular::matmul(
+            a11.rb_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            a10.rb(),
+            BlockStructure::Rectangular,
+            a10.rb().adjoint(),
+            BlockStructure::Rectangular,
+            -1.0,
+            Par::Seq,
+        );
+        j += w;
+        after_panel(j);
+    }
     Ok(())
 }
 
 /// Lower Cholesky factor of `k + eps I` (`k` consumed; only its lower triangle is read).
-pub fn regularised_cholesky(mut k: Mat<f64>, eps: f64, what: &str) -> Result<Mat<f64>> {
+pub fn regularised_cholesky(k: Mat<f64>, eps: f64, what: &str) -> Result<Mat<f64>> {
+    regularised_cholesky_cancellable(k, eps, what, &AtomicBool::new(false))
+}
+
+/// [`regularised_cholesky`] polling `cancel` between the factorisation's panels.
+pub fn regularised_cholesky_cancellable(
+    mut k: Mat<f64>,
+    eps: f64,
+    what: &str,
+    cancel: &AtomicBool,
+) -> Result<Mat<f64>> {
     for t in 0..k.nrows() {
         k[(t, t)] += eps;
     }
-    cholesky_in_place(&mut k, what)?;
+    cholesky_in_place_cancellable(&mut k, what, cancel)?;
     Ok(k)
 }
 
@@ -98,8 +172,13 @@ impl RegressionOperator {
     /// Factors `k + eps I` (`k` consumed; only its lower triangle is read). `what` names the
     /// matrix in the error.
     pub fn new(k: Mat<f64>, eps: f64, what: &str) -> Result<Self> {
+        Self::new_cancellable(k, eps, what, &AtomicBool::new(false))
+    }
+
+    /// [`RegressionOperator::new`] polling `cancel` between the factorisation's panels.
+    pub fn new_cancellable(k: Mat<f64>, eps: f64, what: &str, cancel: &AtomicBool) -> Result<Self> {
         Ok(Self {
-            chol: regularised_cholesky(k, eps, what)?,
+            chol: regularised_cholesky_cancellable(k, eps, what, cancel)?,
             eps,
             full: std::cell::OnceCell::new(),
         })
@@ -246,27 +325,40 @@ pub enum JitteredFactor {
 /// The lower Cholesky factor C of K + delta I with the upper triangle cleared (K consumed),
 /// delta = 1e-12 tr K: a centred kernel is singular, and the jitter moves R K R by at most
 /// delta, about 1e-12 relative. When the factorisation fails, K comes back unchanged.
-pub fn jittered_factor(mut k: Mat<f64>) -> JitteredFactor {
+pub fn jittered_factor(k: Mat<f64>) -> JitteredFactor {
+    match jittered_factor_cancellable(k, &AtomicBool::new(false)) {
+        Ok(factored) => factored,
+        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+    }
+}
+
+/// [`jittered_factor`] polling `cancel` between the factorisation's panels; once it is set,
+/// [`FocusError::Interrupted`] (K, partly factored, is dropped).
+pub fn jittered_factor_cancellable(mut k: Mat<f64>, cancel: &AtomicBool) -> Result<JitteredFactor> {
     let n = k.nrows();
     let diagonal: Vec<f64> = (0..n).map(|t| k[(t, t)]).collect();
     let delta = 1e-12 * diagonal.iter().sum::<f64>().max(f64::MIN_POSITIVE);
     for t in 0..n {
         k[(t, t)] += delta;
     }
-    if cholesky_in_place(&mut k, "K + delta I").is_err() {
-        // The factorisation wrote only the lower triangle: K comes back from the upper one.
-        for j in 0..n {
-            k[(j, j)] = diagonal[j];
-            for i in (j + 1)..n {
-                k[(i, j)] = k[(j, i)];
+    match cholesky_in_place_cancellable(&mut k, "K + delta I", cancel) {
+        Err(FocusError::Interrupted) => return Err(FocusError::Interrupted),
+        Err(_) => {
+            // The factorisation wrote only the lower triangle: K comes back from the upper one.
+            for j in 0..n {
+                k[(j, j)] = diagonal[j];
+                for i in (j + 1)..n {
+                    k[(i, j)] = k[(j, i)];
+                }
             }
+            return Ok(JitteredFactor::Unfactored(k));
         }
-        return JitteredFactor::Unfactored(k);
+        Ok(()) => {}
     }
     for j in 1..n {
         k.col_as_slice_mut(j)[..j].iter_mut().for_each(|v| *v = 0.0);
     }
-    JitteredFactor::Factor(k)
+    Ok(JitteredFactor::Factor(k))
 }
 
 /// Width of the row and column blocks that one test's large products are split into (rayon
@@ -521,6 +613,162 @@ mod tests {
         let mut x = Mat::from_fn(n, n, |i, j| if i == j { scale } else { 0.0 });
         cholesky_solve_in_place(&l, &mut x);
         Mat::from_fn(n, n, |i, j| 0.5 * (x[(i, j)] + x[(j, i)]))
+    }
+
+    /// faer's LLT in one call, as the factorisation was before it was split into panels.
+    fn faer_llt(m: &mut Mat<f64>) -> std::result::Result<(), usize> {
+        use faer::linalg::cholesky::llt::factor::{self, LltError};
+        let mut buf = MemBuffer::new(factor::cholesky_in_place_scratch::<f64>(
+            m.nrows(),
+            Par::Seq,
+            Default::default(),
+        ));
+        factor::cholesky_in_place(
+            m.as_mut(),
+            Default::default(),
+            Par::Seq,
+            MemStack::new(&mut buf),
+            Default::default(),
+        )
+        .map(|_| ())
+        .map_err(|LltError::NonPositivePivot { index }| index)
+    }
+
+    /// The regularised centred Gaussian kernel of 3 seeded columns, as the conditional test
+    /// factors it (full rank through the ridge).
+    fn regularised_kernel(n: usize, seed: u64) -> Mat<f64> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let z = Mat::from_fn(n, 3, |_, _| rng.random::<f64>() * 4.0 - 2.0);
+        let mut k = crate::kernel::gaussian_kernel(z.as_ref(), 0.5);
+        crate::kernel::center_in_place(&mut k);
+        for t in 0..n {
+            k[(t, t)] += 1e-3;
+        }
+        k
+    }
+
+    fn same_bits(a: &Mat<f64>, b: &Mat<f64>) -> bool {
+        (0..a.ncols()).all(|j| {
+            (a.col_as_slice(j).iter().zip(b.col_as_slice(j)))
+                .all(|(x, y)| x.to_bits() == y.to_bits())
+        })
+    }
+
+    /// Sizes on both sides of faer's recursion threshold (64), of each panel-width change
+    /// (128, 256) and of whole panels, odd ones included: the panelled factorisation writes the
+    /// same bits as faer's single call, and fails at the same pivot.
+    #[test]
+    fn panelled_cholesky_is_faers_llt_bit_for_bit() {
+        let sizes = [
+            1usize, 2, 3, 17, 63, 64, 65, 100, 127, 128, 129, 150, 191, 255, 256, 257, 300, 383,
+            384, 385, 511, 640, 777, 1025,
+        ];
+        for (seed, &n) in sizes.iter().enumerate() {
+            let k = regularised_kernel(n, seed as u64);
+            let mut want = k.clone();
+            faer_llt(&mut want).unwrap();
+            let mut got = k.clone();
+            cholesky_in_place(&mut got, "k").unwrap();
+            assert!(same_bits(&got, &want), "n = {n}: the factors differ");
+            // A pivot that fails past the first panel: both stop at it.
+            if n > 2 {
+                let mut bad = k.clone();
+                bad[(n - 2, n - 2)] = -1.0;
+                let mut want = bad.clone();
+                let index = faer_llt(&mut want).unwrap_err();
+                let mut got = bad.clone();
+                let err = cholesky_in_place(&mut got, "bad").unwrap_err();
+                assert_eq!(
+                    err,
+                    FocusError::Numerical(format!(
+                        "Cholesky factorisation of bad failed: NonPositivePivot {{ index: {index} }}"
+                    ))
+                );
+                assert!(same_bits(&got, &want), "n = {n}: the failed factors differ");
+            }
+        }
+    }
+
+    /// The same bits inside a 2-thread pool, two factorisations at once (as the conditional
+    /// test runs the z and x factors), as on the calling thread.
+    #[test]
+    fn panelled_cholesky_is_thread_count_independent() {
+        let k = regularised_kernel(700, 9);
+        let mut want = k.clone();
+        faer_llt(&mut want).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let (a, b) = pool.install(|| {
+            rayon::join(
+                || regularised_cholesky(k.clone(), 0.0, "k").unwrap(),
+                || regularised_cholesky(k.clone(), 0.0, "k").unwrap(),
+            )
+        });
+        assert!(same_bits(&a, &want) && same_bits(&b, &want));
+    }
+
+    /// Cancelled from another thread in the middle: the factorisation returns Interrupted at
+    /// the next panel boundary, whatever the machine's load (panels counted, not seconds).
+    #[test]
+    fn cholesky_stops_at_the_next_panel_once_cancelled() {
+        use std::sync::atomic::AtomicUsize;
+        use std::sync::Barrier;
+        let n = 1000;
+        let k = regularised_kernel(n, 4);
+        let panels = n.div_ceil(128);
+        let mut uncancelled = 0usize;
+        cholesky_in_panels(
+            k.clone().as_mut(),
+            "k",
+            &AtomicBool::new(false),
+            &mut |_| uncancelled += 1,
+        )
+        .unwrap();
+        assert_eq!(uncancelled, panels);
+        let cancel = AtomicBool::new(false);
+        let done = AtomicUsize::new(0);
+        // The factorising thread pauses after panel 3 until the other thread has set the flag.
+        let (set, seen) = (Barrier::new(2), Barrier::new(2));
+        let stop_after = 3;
+        let outcome = std::thread::scope(|scope| {
+            scope.spawn(|| {
+                set.wait();
+                cancel.store(true, Ordering::Relaxed);
+                seen.wait();
+            });
+            let mut m = k.clone();
+            cholesky_in_panels(m.as_mut(), "k", &cancel, &mut |_| {
+                let finished = done.fetch_add(1, Ordering::Relaxed) + 1;
+                if finished == stop_after {
+                    set.wait();
+                    seen.wait();
+                }
+            })
+        });
+        assert_eq!(outcome, Err(FocusError::Interrupted));
+        assert_eq!(
+            done.load(Ordering::Relaxed),
+            stop_after,
+            "no panel ran after the flag was seen"
+        );
+        // The public entry points pass the flag through.
+        let set_before = AtomicBool::new(true);
+        let mut m = k.clone();
+        assert_eq!(
+            cholesky_in_place_cancellable(&mut m, "k", &set_before),
+            Err(FocusError::Interrupted)
+        );
+        assert!(matches!(
+            jittered_factor_cancellable(k.clone(), &set_before),
+            Err(FocusError::Interrupted)
+        ));
+        assert!(matches!(
+            RegressionOperator::new_cancellable(k, 1e-3, "k", &set_before),
+            Err(FocusError::Interrupted)
+        ));
     }
 
     #[test]

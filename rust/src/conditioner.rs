@@ -123,7 +123,7 @@ impl<'z> Conditioner<'z> {
     fn z_regression(&self, cancel: &AtomicBool) -> Result<RegressionOperator> {
         let mut kz = gaussian_kernel(self.zs, self.theta_of(self.zs));
         center_in_place(&mut kz);
-        RegressionOperator::new_cancellable(kz, self.epsilon, Z_KERNEL, cancel)
+        regression_operator(kz, self.epsilon, cancel)
     }
 
     /// B = R K~y R for the target `ys` (z-scored), with the R of `input` under fixed widths.
@@ -196,12 +196,19 @@ pub(crate) fn centered_target_kernel(
     CenteredKernel::Full(k)
 }
 
-/// What the error of a failed z-kernel factorisation calls the matrix.
-const Z_KERNEL: &str = "the regularised z kernel (Kz + epsilon I)";
-
-/// The regression operator R = eps (Kz + eps I)^-1, Kz given (centred or not).
-pub(crate) fn regression_operator(kz: Mat<f64>, eps: f64) -> Result<RegressionOperator> {
-    RegressionOperator::new(kz, eps, Z_KERNEL)
+/// The regression operator R = eps (Kz + eps I)^-1, Kz given (centred or not); `cancel` is
+/// polled between the factorisation's panels.
+pub(crate) fn regression_operator(
+    kz: Mat<f64>,
+    eps: f64,
+    cancel: &AtomicBool,
+) -> Result<RegressionOperator> {
+    RegressionOperator::new_cancellable(
+        kz,
+        eps,
+        "the regularised z kernel (Kz + epsilon I)",
+        cancel,
+    )
 }
 
 /// R K~ R, as the full matrix, or as the factor R Q when K~ = Q Q^T (never formed then).

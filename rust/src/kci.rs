@@ -314,7 +314,7 @@ mod tests {
         let t = kernel::empirical_theta_kci(n, 3);
         let mut kz = gaussian_kernel(zs.as_ref(), t);
         center_in_place(&mut kz);
-        let r = regression_operator(kz, 1e-3).unwrap();
+        let r = regression_operator(kz, 1e-3, &AtomicBool::new(false)).unwrap();
         let mut kx = gaussian_kernel(xaug.as_ref(), t);
         center_in_place(&mut kx);
         let a = r.sandwich(kx, false);

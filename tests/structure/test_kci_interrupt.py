@@ -17,6 +17,7 @@ pytestmark = [pytest.mark.skipif(os.name != "posix", reason="sends SIGINT to a c
 
 CHILD = textwrap.dedent(
     """
+    import signal
     import sys
     import time
 
@@ -24,6 +25,9 @@ CHILD = textwrap.dedent(
 
     from focus_rs import kci_test
 
+    # A process started from a background job inherits SIGINT ignored, and Python then leaves it
+    # ignored: install the handler that raises KeyboardInterrupt whoever started the test.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     rng = np.random.default_rng(0)
     n = 6000
     z = rng.normal(size=(n, 3))

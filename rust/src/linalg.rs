@@ -476,12 +476,20 @@ pub fn outer_gram(p: MatRef<'_, f64>) -> Mat<f64> {
     out
 }
 
-/// Copies the strict lower triangle onto the upper one.
+/// Copies the strict lower triangle onto the upper one, in square tiles: the upper triangle is
+/// written along rows, which a plain column loop would touch one cache line per entry.
 pub fn mirror_lower(m: &mut Mat<f64>) {
+    const TILE: usize = 64;
     let n = m.nrows();
-    for j in 0..n {
-        for i in (j + 1)..n {
-            m[(j, i)] = m[(i, j)];
+    for j0 in (0..n).step_by(TILE) {
+        let j1 = (j0 + TILE).min(n);
+        for i0 in (j0..n).step_by(TILE) {
+            let i1 = (i0 + TILE).min(n);
+            for j in j0..j1 {
+                for i in i0.max(j + 1)..i1 {
+                    m[(j, i)] = m[(i, j)];
+                }
+            }
         }
     }
 }
@@ -613,6 +621,20 @@ mod tests {
         let mut x = Mat::from_fn(n, n, |i, j| if i == j { scale } else { 0.0 });
         cholesky_solve_in_place(&l, &mut x);
         Mat::from_fn(n, n, |i, j| 0.5 * (x[(i, j)] + x[(j, i)]))
+    }
+
+    #[test]
+    fn mirror_lower_copies_every_strict_lower_entry_past_one_tile() {
+        for n in [1usize, 63, 64, 65, 200] {
+            let mut m = Mat::from_fn(n, n, |i, j| if i >= j { (i * n + j) as f64 } else { -1.0 });
+            mirror_lower(&mut m);
+            for j in 0..n {
+                for i in 0..n {
+                    let want = (i.max(j) * n + i.min(j)) as f64;
+                    assert_eq!(m[(i, j)], want, "n = {n}, ({i}, {j})");
+                }
+            }
+        }
     }
 
     /// faer's LLT in one call, as the factorisation was before it was split into panels.

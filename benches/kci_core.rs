@@ -1,13 +1,15 @@
-//! Criterion benches of the KCI core: kernels, one conditional test (n = 500, 1000, 2000,
-//! |z| = 6, reference widths, Gamma null, fast path), the GP hyperparameter fit of the calibrated
-//! test, and the 7 x 6 temporal sweep at n = 2000.
-//! `cargo bench --bench kci_core` (a few minutes on 2 cores). Set FOCUS_BENCH_N5000=1 to add the
-//! n = 5000 sweep (one sample).
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+//! Criterion benches of the KCI core: kernels, the Cholesky factorisation of a regularised kernel
+//! (faer's single call against the cancellable one in panels, n = 2000), one conditional test
+//! (n = 500, 1000, 2000, |z| = 6, reference widths, Gamma null, fast path), the GP hyperparameter
+//! fit of the calibrated test, and the 7 x 6 temporal sweep at n = 2000.
+//! `cargo bench --bench kci_core` (a few minutes on 2 cores). Set FOCUS_BENCH_N5000=1 to add
+//! n = 5000 to the factorisation and the sweep.
+use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion};
 use faer::Mat;
 use focus_rs::conditioner::gp_targets;
 use focus_rs::gp::{fit_gp_hyper, GpOptions};
 use focus_rs::kernel::{center_in_place, gaussian_kernel};
+use focus_rs::linalg::cholesky_in_place;
 use focus_rs::{
     discover, kci_test, CiTest, DiscoverOptions, KciOptions, NullDistribution, ThresholdRule,
     WidthRule,
@@ -48,6 +50,34 @@ pub fn toy_system(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
     (s, a, next)
 }
 
+/// n = 2000, and 5000 when FOCUS_BENCH_N5000 is set.
+fn large_sizes() -> Vec<usize> {
+    let mut sizes = vec![2000usize];
+    if std::env::var("FOCUS_BENCH_N5000").is_ok() {
+        sizes.push(5000);
+    }
+    sizes
+}
+
+/// faer's LLT of `m` in place, one sequential call.
+fn faer_llt(m: &mut Mat<f64>) {
+    use faer::dyn_stack::{MemBuffer, MemStack};
+    use faer::linalg::cholesky::llt::factor;
+    let mut buf = MemBuffer::new(factor::cholesky_in_place_scratch::<f64>(
+        m.nrows(),
+        faer::Par::Seq,
+        Default::default(),
+    ));
+    factor::cholesky_in_place(
+        m.as_mut(),
+        Default::default(),
+        faer::Par::Seq,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .unwrap();
+}
+
 fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("kernels");
     g.sample_size(10)
@@ -61,6 +91,35 @@ fn benches(c: &mut Criterion) {
                 center_in_place(&mut k);
                 black_box(k)
             })
+        });
+    }
+    g.finish();
+
+    // The conditional test's z factorisation: faer's LLT in one call, and the same LLT in the
+    // cancellable panels that the tests run (the same bits; the ratio is the cost of the split).
+    let mut g = c.benchmark_group("cholesky");
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(10))
+        .warm_up_time(Duration::from_millis(500));
+    for n in large_sizes() {
+        let mut k = gaussian_kernel(uniform(n, 3, 5).as_ref(), 1.0);
+        center_in_place(&mut k);
+        for t in 0..n {
+            k[(t, t)] += 1e-3;
+        }
+        g.bench_with_input(BenchmarkId::new("faer_single_call", n), &n, |b, _| {
+            b.iter_batched(
+                || k.clone(),
+                |mut m| black_box(faer_llt(&mut m)),
+                BatchSize::LargeInput,
+            )
+        });
+        g.bench_with_input(BenchmarkId::new("cancellable_panels", n), &n, |b, _| {
+            b.iter_batched(
+                || k.clone(),
+                |mut m| black_box(cholesky_in_place(&mut m, "k").unwrap()),
+                BatchSize::LargeInput,
+            )
         });
     }
     g.finish();
@@ -119,11 +178,7 @@ fn benches(c: &mut Criterion) {
     g.sample_size(10)
         .measurement_time(Duration::from_secs(20))
         .warm_up_time(Duration::from_millis(500));
-    let mut sizes = vec![2000usize];
-    if std::env::var("FOCUS_BENCH_N5000").is_ok() {
-        sizes.push(5000);
-    }
-    for n in sizes {
+    for n in large_sizes() {
         let (s, a, next) = toy_system(n, 3);
         let opts = DiscoverOptions {
             test: CiTest::Kci(reference()),

@@ -110,14 +110,20 @@ fn benches(c: &mut Criterion) {
         g.bench_with_input(BenchmarkId::new("faer_single_call", n), &n, |b, _| {
             b.iter_batched(
                 || k.clone(),
-                |mut m| black_box(faer_llt(&mut m)),
+                |mut m| {
+                    faer_llt(&mut m);
+                    black_box(m)
+                },
                 BatchSize::LargeInput,
             )
         });
         g.bench_with_input(BenchmarkId::new("cancellable_panels", n), &n, |b, _| {
             b.iter_batched(
                 || k.clone(),
-                |mut m| black_box(cholesky_in_place(&mut m, "k").unwrap()),
+                |mut m| {
+                    cholesky_in_place(&mut m, "k").unwrap();
+                    black_box(m)
+                },
                 BatchSize::LargeInput,
             )
         });

@@ -33,8 +33,9 @@ pub fn kci_test(
     kci_test_cancellable(x, y, z, opts, &AtomicBool::new(false))
 }
 
-/// [`kci_test`] that returns [`FocusError::Interrupted`] soon after `cancel` is set (polled in
-/// the spectral null's draws and the GP optimiser's steps).
+/// [`kci_test`] that returns [`FocusError::Interrupted`] soon after `cancel` is set (polled
+/// between the panels of the Cholesky factorisations, the blocks of the R K R products, the
+/// spectral null's draws and the GP optimiser's steps; not inside an eigendecomposition).
 pub fn kci_test_cancellable(
     x: MatRef<'_, f64>,
     y: MatRef<'_, f64>,

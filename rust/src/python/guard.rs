@@ -4,7 +4,8 @@
 //! A long call runs on a scoped worker thread while the calling thread, with the GIL released,
 //! waits on a channel and wakes every `POLL_INTERVAL` to re-acquire the GIL, feed the progress
 //! callback and call `check_signals`; a pending Ctrl-C sets the cancel flag the core polls
-//! between tests, and the original `KeyboardInterrupt` is re-raised once the worker stops.
+//! between tests and inside each test's long steps, and the original `KeyboardInterrupt` is
+//! re-raised once the worker stops.
 //! A panic anywhere in the core is caught and becomes a Python exception, never an abort.
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};

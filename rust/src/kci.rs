@@ -33,8 +33,9 @@ pub fn kci_test(
     kci_test_cancellable(x, y, z, opts, &AtomicBool::new(false))
 }
 
-/// [`kci_test`] that returns [`FocusError::Interrupted`] soon after `cancel` is set (polled in
-/// the spectral null's draws and the GP optimiser's steps).
+/// [`kci_test`] that returns [`FocusError::Interrupted`] soon after `cancel` is set (polled
+/// between the panels of the Cholesky factorisations, the blocks of the R K R products, the
+/// spectral null's draws and the GP optimiser's steps; not inside an eigendecomposition).
 pub fn kci_test_cancellable(
     x: MatRef<'_, f64>,
     y: MatRef<'_, f64>,
@@ -314,7 +315,7 @@ mod tests {
         let t = kernel::empirical_theta_kci(n, 3);
         let mut kz = gaussian_kernel(zs.as_ref(), t);
         center_in_place(&mut kz);
-        let r = regression_operator(kz, 1e-3).unwrap();
+        let r = regression_operator(kz, 1e-3, &AtomicBool::new(false)).unwrap();
         let mut kx = gaussian_kernel(xaug.as_ref(), t);
         center_in_place(&mut kx);
         let a = r.sandwich(kx, false);

@@ -1,7 +1,7 @@
 """Time, peak memory and accuracy of the large-n routes against the subsample default.
 
     python benches/bench_large_n.py [--dataset focus_rs/car-random-v0] [--rows 100000] [--n-jobs 2]
-                                    [--routes residual block subsample] [--backend local]
+                                    [--routes residual block subsample] [--backend local] [--episodes]
 
 Runs the 7 x 6 car sweep of `discover_structure` on the dataset's first --rows transitions once
 per route, each in its own process (so peak RSS is that route's), and prints seconds, the ratio
@@ -11,6 +11,7 @@ effective sample size. The dataset is loaded when stored locally, else generated
 with `make_dataset(env="car", kind="random", size=rows, seed=0)`. Load average is printed:
 other processes share the CPU, so compare ratios from one run only.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,7 +40,11 @@ def load_transitions(dataset: str, rows: int):
     except Exception as exc:  # noqa: BLE001 - fall back to generating the same data in memory
         print(f"# {dataset} not loadable ({type(exc).__name__}); generating car random, seed 0", file=sys.stderr)
         ds = make_dataset("car", "random", size=rows, seed=0)
-    return ds.observations[:rows], ds.actions[:rows], ds.next_observations[:rows], ds.metadata.get("env_id")
+    import numpy as np
+
+    ends = np.asarray(ds.terminals[:rows], bool) | np.asarray(ds.timeouts[:rows], bool)
+    starts = np.concatenate([[0], np.flatnonzero(ends[:-1]) + 1])
+    return ds.observations[:rows], ds.actions[:rows], ds.next_observations[:rows], ds.metadata.get("env_id"), starts
 
 
 def run_one(args: argparse.Namespace, route: str) -> dict:
@@ -47,9 +52,18 @@ def run_one(args: argparse.Namespace, route: str) -> dict:
     import numpy as np
     from focus_rs.envs import true_mask
 
-    s, a, nxt, env_id = load_transitions(args.dataset, args.rows)
+    s, a, nxt, env_id, starts = load_transitions(args.dataset, args.rows)
     start = time.perf_counter()
-    st = focus_rs.discover_structure(s, a, nxt, large_n=route, n_jobs=args.n_jobs, seed=0, backend=args.backend)
+    st = focus_rs.discover_structure(
+        s,
+        a,
+        nxt,
+        large_n=route,
+        n_jobs=args.n_jobs,
+        seed=0,
+        backend=args.backend,
+        episode_starts=starts if args.episodes else None,
+    )
     secs = time.perf_counter() - start
     truth = true_mask(env_id or "focus_rs/CarDriving-v0", kind="exact")
     return {
@@ -63,6 +77,7 @@ def run_one(args: argparse.Namespace, route: str) -> dict:
         "block_size": st.options.get("block_size"),
         "effective_samples": getattr(st, "effective_samples", None),
         "samples_per_sweep": st.samples_per_sweep,
+        "episodes": len(starts),
     }
 
 
@@ -73,6 +88,7 @@ def main() -> None:
     parser.add_argument("--n-jobs", type=int, default=2)
     parser.add_argument("--routes", nargs="+", default=["residual", "block", "subsample"])
     parser.add_argument("--backend", default="local")
+    parser.add_argument("--episodes", action="store_true", help="pass the dataset's episode starts")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -81,20 +97,36 @@ def main() -> None:
     print(f"load average before: {load_average()}")
     results = []
     for route in args.routes:
-        cmd = [sys.executable, __file__, "--child", route, "--dataset", args.dataset, "--rows", str(args.rows),
-               "--n-jobs", str(args.n_jobs), "--backend", args.backend]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--child",
+            route,
+            "--dataset",
+            args.dataset,
+            "--rows",
+            str(args.rows),
+            "--n-jobs",
+            str(args.n_jobs),
+            "--backend",
+            args.backend,
+        ] + (["--episodes"] if args.episodes else [])
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
         results.append(json.loads(out))
     base = next((r["seconds"] for r in results if r["route"] == "subsample"), None)
-    print("| route | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges | blocks/batches x rows | min ESS |")
+    print(
+        "| route | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges | blocks/batches x rows | min ESS |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         ratio = f"{r['seconds'] / base:.2f}" if base else "-"
         size = r["block_size"] if r["block_size"] else r["rows"] // r["blocks"] if r["blocks"] else 0
         layout = f"{r['blocks']} x {size}" if r["blocks"] else "-"
         ess = f"{r['effective_samples']:.0f}" if r["effective_samples"] is not None else "-"
-        print(f"| {r['route']} | {r['samples_per_sweep']} | {r['seconds']:.1f} | {ratio} | {r['peak_rss_mib']:.0f} | "
-              f"{r['accuracy']:.3f} | {r['edges']} | {layout} | {ess} |")
+        print(
+            f"| {r['route']} | {r['samples_per_sweep']} | {r['seconds']:.1f} | {ratio} | {r['peak_rss_mib']:.0f} | "
+            f"{r['accuracy']:.3f} | {r['edges']} | {layout} | {ess} |"
+        )
     print(f"load average after: {load_average()}")
 
 

@@ -7,6 +7,7 @@ from typing import Any, final
 import numpy as np
 import numpy.typing as npt
 
+from focus_rs.large_n import LargeNSweep, ResidualSettings
 from focus_rs.options import DiscoverOptions, KCIOptions
 
 __version__: str
@@ -77,12 +78,9 @@ def discover(
     `kci` sets the null distribution, ridge and exactness of its KCI tests (not width or seed)."""
 
 # The large-n block route (focus_rs.large_n): per-block GP fits, per-unit moments, aggregation.
+# The sweep functions read states, actions, next_states, target and subtract_own_state from `sweep`.
 def large_n_fit(
-    states: npt.NDArray[np.float64],
-    actions: npt.NDArray[np.float64],
-    next_states: npt.NDArray[np.float64],
-    target: str,
-    subtract_own_state: bool,
+    sweep: LargeNSweep,
     block_size: int,
     pilot_size: int,
     seed: int,
@@ -92,11 +90,7 @@ def large_n_fit(
     """(encoded per-problem fits, number of blocks)."""
 
 def large_n_units(
-    states: npt.NDArray[np.float64],
-    actions: npt.NDArray[np.float64],
-    next_states: npt.NDArray[np.float64],
-    target: str,
-    subtract_own_state: bool,
+    sweep: LargeNSweep,
     block_size: int,
     fits: npt.NDArray[np.float64],
     units: npt.NDArray[np.int64],
@@ -132,28 +126,16 @@ def large_n_residual_test(
     y: npt.NDArray[np.float64],
     z: npt.NDArray[np.float64] | None,
     seed: int,
-    landmarks: int = 200,
-    pilot_size: int = 400,
-    max_batches: int = 50,
-    extra_features: int = 1,
-    gp_max_iter: int = 100,
+    settings: ResidualSettings,
     n_jobs: int | None = None,
 ) -> list[float]:
     """[pvalue, statistic, autocorrelation time, batches, dof] of one residual test."""
 
 def large_n_residual_sweep(
-    states: npt.NDArray[np.float64],
-    actions: npt.NDArray[np.float64],
-    next_states: npt.NDArray[np.float64],
-    target: str,
-    subtract_own_state: bool,
+    sweep: LargeNSweep,
     inputs: list[int],
     seed: int,
-    landmarks: int = 200,
-    pilot_size: int = 400,
-    max_batches: int = 50,
-    extra_features: int = 1,
-    gp_max_iter: int = 100,
+    settings: ResidualSettings,
     n_jobs: int | None = None,
     progress: Callable[[int, int], Any] | None = None,
 ) -> npt.NDArray[np.float64]:
@@ -172,3 +154,6 @@ def _gp_nll_for_tests(
     signal_variance: float,
     noise_variance: float,
 ) -> tuple[float, list[float]]: ...
+def _large_n_residual_side_for_tests(
+    u: npt.NDArray[np.float64], z: npt.NDArray[np.float64], seed: int, tag: int, settings: ResidualSettings
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -102,6 +102,38 @@ class BlockPlan:
     backend: str
 
 
+@dataclass(frozen=True)
+class LargeNSweep:
+    """The inputs of one large-n sweep (validated float64 matrices, rows aligned) and how to run it.
+    The core's sweep functions read the arrays, `target` and `subtract_own_state` from it."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    target: str
+    subtract_own_state: bool
+    threshold_rule: str
+    threshold_level: float | None
+    seed: int
+    n_jobs: int | None
+    backend: str = "local"
+    progress: Callable[[int, int], Any] | None = None
+    # First row of each episode (checked by check_episode_starts), or None.
+    episode_starts: np.ndarray | None = None
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.states.shape[1] + self.actions.shape[1])
+
+    @property
+    def n_outputs(self) -> int:
+        return int(self.states.shape[1])
+
+
 def choose_route(
     *,
     large_n: str,
@@ -160,56 +192,22 @@ def choose_route(
     return "subsample"
 
 
-def block_discover(
-    state_matrix: np.ndarray,
-    action_matrix: np.ndarray,
-    next_matrix: np.ndarray,
-    *,
-    target: str,
-    subtract_own_state: bool,
+def _sweep_result(
+    pvalues: np.ndarray,
+    statistics: np.ndarray,
+    inflation: np.ndarray,
+    n_rows: int,
     threshold_rule: str,
     threshold_level: float | None,
-    max_samples: int,
-    block_size: int | None,
-    seed: int,
-    n_jobs: int | None,
-    backend: str = "local",
-    progress: Callable[[int, int], Any] | None = None,
-) -> tuple[dict[str, Any], BlockPlan]:
-    """The block sweep; returns the raw result (as `_core.discover`'s, plus `inflation` and
-    `effective_samples` matrices) and the plan. Arrays are validated float64 matrices."""
-    n_rows = state_matrix.shape[0]
-    size = (
-        check.integer("block_size", block_size, minimum=20)
-        if block_size is not None
-        else (default_block_size(n_rows, max_samples))
-    )
-    backend_name = check.choice("backend", backend, BACKENDS)
-    pilot = default_pilot_size(n_rows, size)
-    fits, n_blocks = _core.large_n_fit(
-        state_matrix, action_matrix, next_matrix, target, subtract_own_state, size, pilot, seed, n_jobs=n_jobs
-    )
-    n_inputs, n_outputs = state_matrix.shape[1] + action_matrix.shape[1], state_matrix.shape[1]
-    # Units in block-major order: (block k, input i) at row k * n_inputs + i.
-    units = np.stack(np.meshgrid(np.arange(n_blocks), np.arange(n_inputs), indexing="ij"), axis=-1).reshape(-1, 2)
-    units = units.astype(np.int64)
-    arrays = (state_matrix, action_matrix, next_matrix)
-    if backend_name == "ray":
-        from focus_rs.distributed.ray_backend import run_units
-
-        moments = run_units(arrays, target, subtract_own_state, size, fits, units)
-    else:
-        moments = _core.large_n_units(
-            *arrays, target, subtract_own_state, size, fits, units, n_jobs=n_jobs, progress=progress
-        )
-    moments = np.ascontiguousarray(moments.reshape(n_blocks, n_inputs * n_outputs, 3))
-    agg = _core.large_n_aggregate(moments, n_inputs, n_outputs)
-    pvalues = agg["pvalues"]
+) -> dict[str, Any]:
+    """The raw result of a one-sweep large-n route (as `_core.discover`'s, plus the `inflation`
+    and `effective_samples` matrices); the mask thresholds the p-values with the sweep's rule."""
+    pvalues = np.ascontiguousarray(pvalues)
     thr = float(_core.choose_threshold(np.ascontiguousarray(pvalues.ravel()), threshold_rule, threshold_level))
     mask = pvalues <= thr
-    raw = {
+    return {
         "pvalues": pvalues,
-        "statistics": agg["statistics"],
+        "statistics": np.ascontiguousarray(statistics),
         "edge_frequency": mask.astype(np.float64),
         "mask": mask,
         "threshold": thr,
@@ -217,9 +215,38 @@ def block_discover(
         "repeat_thresholds": [thr],
         "samples_per_sweep": n_rows,
         "sweeps": 1,
-        "inflation": agg["inflation"],
-        "effective_samples": n_rows / agg["inflation"],
+        "inflation": inflation,
+        "effective_samples": n_rows / inflation,
     }
+
+
+def block_discover(sweep: LargeNSweep, *, max_samples: int, block_size: int | None) -> tuple[dict[str, Any], BlockPlan]:
+    """The block sweep; returns the raw result (as `_core.discover`'s, plus `inflation` and
+    `effective_samples` matrices) and the plan."""
+    n_rows = sweep.n_rows
+    size = (
+        check.integer("block_size", block_size, minimum=20)
+        if block_size is not None
+        else (default_block_size(n_rows, max_samples))
+    )
+    backend_name = check.choice("backend", sweep.backend, BACKENDS)
+    pilot = default_pilot_size(n_rows, size)
+    fits, n_blocks = _core.large_n_fit(sweep, size, pilot, sweep.seed, n_jobs=sweep.n_jobs)
+    n_inputs, n_outputs = sweep.n_inputs, sweep.n_outputs
+    # Units in block-major order: (block k, input i) at row k * n_inputs + i.
+    units = np.stack(np.meshgrid(np.arange(n_blocks), np.arange(n_inputs), indexing="ij"), axis=-1).reshape(-1, 2)
+    units = units.astype(np.int64)
+    if backend_name == "ray":
+        from focus_rs.distributed.ray_backend import run_units
+
+        moments = run_units(sweep, size, fits, units)
+    else:
+        moments = _core.large_n_units(sweep, size, fits, units, n_jobs=sweep.n_jobs, progress=sweep.progress)
+    moments = np.ascontiguousarray(moments.reshape(n_blocks, n_inputs * n_outputs, 3))
+    agg = _core.large_n_aggregate(moments, n_inputs, n_outputs)
+    raw = _sweep_result(
+        agg["pvalues"], agg["statistics"], agg["inflation"], n_rows, sweep.threshold_rule, sweep.threshold_level
+    )
     return raw, BlockPlan(block_size=size, pilot_size=pilot, n_blocks=int(n_blocks), backend=backend_name)
 
 
@@ -250,6 +277,8 @@ RESIDUAL_LANDMARKS = 200
 RESIDUAL_PILOT_SIZE = 400
 RESIDUAL_MAX_BATCHES = 50
 RESIDUAL_EXTRA_FEATURES = 1
+# Optimiser iterations of each pilot GP fit.
+RESIDUAL_GP_MAX_ITER = 100
 # Fewest rows of the residual route (10 rows per batch mean at the most batches).
 RESIDUAL_MIN_ROWS = 10 * RESIDUAL_MAX_BATCHES
 # Whether large_n="auto" takes the residual route above max_samples (kci_test: above
@@ -271,6 +300,45 @@ class ResidualTest:
     dof: int
 
 
+class ResidualSettings(TypedDict):
+    """The residual route's settings as the core reads them (`residual_settings` builds them)."""
+
+    landmarks: int
+    pilot_size: int
+    max_batches: int
+    extra_features: int
+    gp_max_iter: int
+    episode_starts: list[int] | None
+
+
+# Smallest value of each integer setting (the core checks the same bounds).
+_SETTING_MINIMUM = {"landmarks": 10, "pilot_size": 20, "max_batches": 10, "extra_features": 0, "gp_max_iter": 1}
+
+
+def residual_settings(episode_starts: np.ndarray | None = None, **overrides: int) -> ResidualSettings:
+    """The residual route's settings: the defaults above, `overrides` (landmarks, pilot_size,
+    max_batches, extra_features, gp_max_iter) checked here, and the checked episode starts."""
+    values = {
+        "landmarks": RESIDUAL_LANDMARKS,
+        "pilot_size": RESIDUAL_PILOT_SIZE,
+        "max_batches": RESIDUAL_MAX_BATCHES,
+        "extra_features": RESIDUAL_EXTRA_FEATURES,
+        "gp_max_iter": RESIDUAL_GP_MAX_ITER,
+    }
+    for name, value in overrides.items():
+        if name not in values:
+            raise InvalidOptionError(f"unknown residual-route setting {name!r} (known: {', '.join(values)})")
+        values[name] = check.integer(name, value, minimum=_SETTING_MINIMUM[name])
+    return ResidualSettings(
+        landmarks=values["landmarks"],
+        pilot_size=values["pilot_size"],
+        max_batches=values["max_batches"],
+        extra_features=values["extra_features"],
+        gp_max_iter=values["gp_max_iter"],
+        episode_starts=None if episode_starts is None else [int(t) for t in episode_starts],
+    )
+
+
 def residual_test(
     x: np.ndarray,
     y: np.ndarray,
@@ -278,87 +346,39 @@ def residual_test(
     *,
     seed: int,
     n_jobs: int | None = None,
-    landmarks: int = RESIDUAL_LANDMARKS,
-    max_batches: int = RESIDUAL_MAX_BATCHES,
+    episode_starts: Any = None,
+    **overrides: int,
 ) -> ResidualTest:
-    """The residual test of x and y given z on validated float64 (n, d) matrices (z may be None)."""
+    """The residual test of x and y given z on validated float64 (n, d) matrices (z may be None).
+
+    `episode_starts` (first row of each episode, rows in time order) makes the batches whole
+    episodes; `overrides` replace the route's settings (see `residual_settings`).
+    """
     check.check_min_rows(x.shape[0], RESIDUAL_MIN_ROWS, what="the residual route")
-    row = _core.large_n_residual_test(
-        x,
-        y,
-        z,
-        seed,
-        landmarks=check.integer("landmarks", landmarks, minimum=10),
-        pilot_size=RESIDUAL_PILOT_SIZE,
-        max_batches=check.integer("max_batches", max_batches, minimum=10),
-        extra_features=RESIDUAL_EXTRA_FEATURES,
-        n_jobs=n_jobs,
-    )
+    episodes = check_episode_starts(episode_starts, x.shape[0])
+    row = _core.large_n_residual_test(x, y, z, seed, residual_settings(episodes, **overrides), n_jobs=n_jobs)
     return ResidualTest(float(row[0]), float(row[1]), float(row[2]), int(row[3]), int(row[4]))
 
 
-def residual_discover(
-    state_matrix: np.ndarray,
-    action_matrix: np.ndarray,
-    next_matrix: np.ndarray,
-    *,
-    target: str,
-    subtract_own_state: bool,
-    threshold_rule: str,
-    threshold_level: float | None,
-    seed: int,
-    n_jobs: int | None,
-    backend: str = "local",
-    progress: Callable[[int, int], Any] | None = None,
-) -> tuple[dict[str, Any], BlockPlan]:
+def residual_discover(sweep: LargeNSweep) -> tuple[dict[str, Any], BlockPlan]:
     """The residual sweep; returns the raw result (as `_core.discover`'s, plus `inflation` (the
     autocorrelation times) and `effective_samples` matrices) and the plan."""
-    n_rows = state_matrix.shape[0]
+    n_rows = sweep.n_rows
     check.check_min_rows(n_rows, RESIDUAL_MIN_ROWS, what="the residual route")
-    backend_name = check.choice("backend", backend, BACKENDS)
-    n_inputs = state_matrix.shape[1] + action_matrix.shape[1]
-    arrays = (state_matrix, action_matrix, next_matrix)
-    settings = {
-        "landmarks": RESIDUAL_LANDMARKS,
-        "pilot_size": RESIDUAL_PILOT_SIZE,
-        "max_batches": RESIDUAL_MAX_BATCHES,
-        "extra_features": RESIDUAL_EXTRA_FEATURES,
-    }
+    backend_name = check.choice("backend", sweep.backend, BACKENDS)
+    settings = residual_settings(sweep.episode_starts)
     if backend_name == "ray":
         from focus_rs.distributed.ray_backend import run_residual_inputs
 
-        rows = run_residual_inputs(arrays, target, subtract_own_state, seed, settings, n_inputs)
+        rows = run_residual_inputs(sweep, settings)
     else:
+        inputs = list(range(sweep.n_inputs))
         rows = _core.large_n_residual_sweep(
-            *arrays,
-            target,
-            subtract_own_state,
-            list(range(n_inputs)),
-            seed,
-            landmarks=settings["landmarks"],
-            pilot_size=settings["pilot_size"],
-            max_batches=settings["max_batches"],
-            extra_features=settings["extra_features"],
-            n_jobs=n_jobs,
-            progress=progress,
+            sweep, inputs, sweep.seed, settings, n_jobs=sweep.n_jobs, progress=sweep.progress
         )
-    pvalues = np.ascontiguousarray(rows[:, :, 0])
-    thr = float(_core.choose_threshold(np.ascontiguousarray(pvalues.ravel()), threshold_rule, threshold_level))
-    mask = pvalues <= thr
-    tau = rows[:, :, 2]
-    raw = {
-        "pvalues": pvalues,
-        "statistics": np.ascontiguousarray(rows[:, :, 1]),
-        "edge_frequency": mask.astype(np.float64),
-        "mask": mask,
-        "threshold": thr,
-        "repeat_pvalues": pvalues[None].copy(),
-        "repeat_thresholds": [thr],
-        "samples_per_sweep": n_rows,
-        "sweeps": 1,
-        "inflation": tau,
-        "effective_samples": n_rows / tau,
-    }
+    raw = _sweep_result(
+        rows[:, :, 0], rows[:, :, 1], rows[:, :, 2], n_rows, sweep.threshold_rule, sweep.threshold_level
+    )
     batches = int(np.min(rows[:, :, 3][rows[:, :, 3] > 0])) if np.any(rows[:, :, 3] > 0) else 0
     return raw, BlockPlan(
         block_size=n_rows // max(batches, 1),

@@ -262,8 +262,9 @@ def discover_structure(
         names: n_s + n_a variable names (states then actions); targets get a prime.
         progress: True draws a tqdm progress bar; a callable is called as progress(done, total).
         episode_starts: first row of each episode (sorted, starting at 0), when the rows are
-            time steps of episodes laid end to end; checked and recorded. The block route's
-            serial-dependence correction needs rows in time order within episodes.
+            time steps of episodes laid end to end; checked and recorded. The residual route
+            makes its batch means of whole episodes when there are enough of them; the block
+            route's serial-dependence correction needs rows in time order within episodes.
 
     Returns:
         A `CausalStructure` with p-values and mask of shape (n_s + n_a, n_s).
@@ -342,38 +343,26 @@ def discover_structure(
     try:
         # large-n route: begin
         threshold_rule, threshold_level = options.threshold_rule
+        request = _large_n.LargeNSweep(
+            state_matrix,
+            action_matrix,
+            next_matrix,
+            target=options.target,
+            subtract_own_state=options.subtract_own_state,
+            threshold_rule=threshold_rule,
+            threshold_level=threshold_level,
+            seed=options.seed,
+            n_jobs=options.n_jobs,
+            backend=options.backend,
+            progress=callback,
+            episode_starts=episodes,
+        )
         if route == "block":
-            raw, plan = _large_n.block_discover(
-                state_matrix,
-                action_matrix,
-                next_matrix,
-                target=options.target,
-                subtract_own_state=options.subtract_own_state,
-                threshold_rule=threshold_rule,
-                threshold_level=threshold_level,
-                max_samples=options.max_samples,
-                block_size=options.block_size,
-                seed=options.seed,
-                n_jobs=options.n_jobs,
-                backend=options.backend,
-                progress=callback,
-            )
+            raw, plan = _large_n.block_discover(request, max_samples=options.max_samples, block_size=options.block_size)
             record.update(block_size=plan.block_size, pilot_size=plan.pilot_size, blocks=plan.n_blocks)
             sweep = _Sweep.from_block_route(raw)
         elif route == "residual":
-            raw, plan = _large_n.residual_discover(
-                state_matrix,
-                action_matrix,
-                next_matrix,
-                target=options.target,
-                subtract_own_state=options.subtract_own_state,
-                threshold_rule=threshold_rule,
-                threshold_level=threshold_level,
-                seed=options.seed,
-                n_jobs=options.n_jobs,
-                backend=options.backend,
-                progress=callback,
-            )
+            raw, plan = _large_n.residual_discover(request)
             record.update(pilot_size=plan.pilot_size, batches=plan.n_blocks)
             sweep = _Sweep.from_block_route(raw)
         else:

@@ -209,3 +209,51 @@ def test_residual_route_errors_name_the_route():
     s, a, nxt = small_system(1000, 0)
     with pytest.raises(InvalidOptionError, match="large_n='residual' needs test='kci'"):
         discover_structure(s, a, nxt, large_n="residual", test="fisherz")
+
+
+def episodic_null(n, episode, phi, seed):
+    """A null whose z and noises are AR(1) in time, restarted at each of the n / episode episodes."""
+    rng = np.random.default_rng([11, seed])
+    e = rng.standard_normal((n, 4))
+    ar = np.empty_like(e)
+    for t in range(n):
+        ar[t] = e[t] if t % episode == 0 else phi * ar[t - 1] + np.sqrt(1 - phi * phi) * e[t]
+    z = ar[:, :2]
+    x = np.sin(1.5 * z[:, 0]) + 0.3 * ar[:, 2]
+    y = np.cos(1.2 * z[:, 1]) + 0.3 * z[:, 0] ** 2 + 0.3 * ar[:, 3]
+    return x[:, None], y[:, None], z
+
+
+def test_residual_batches_are_whole_episodes_when_episode_starts_are_given():
+    """Episodes of 150 rows with phi 0.99 (correlated over the whole episode): given the starts,
+    the 20 episodes are the 20 batches (independent sums, no ladder) and 30 nulls stay within
+    the binomial 99.9% bound; without them the batches are contiguous rows of the ladder."""
+    n, episode, repeats, alpha = 3000, 150, 30, 0.05
+    starts = np.arange(0, n, episode)
+    rejections = 0
+    for r in range(repeats):
+        x, y, z = episodic_null(n, episode, 0.99, r)
+        res = large_n.residual_test(x, y, z, seed=r, episode_starts=starts)
+        assert res.batches == n // episode, res
+        rejections += res.pvalue <= alpha
+    assert rejections <= binom.ppf(0.999, repeats, alpha), rejections
+    plain = large_n.residual_test(x, y, z, seed=0)
+    assert plain.batches != n // episode
+
+
+def test_residual_route_sweep_uses_episode_starts():
+    s, a, nxt = small_system(3000, 0)
+    starts = np.arange(0, 3000, 200)
+    st = discover_structure(s, a, nxt, large_n="residual", seed=2, episode_starts=starts)
+    assert st.options["batches"] == 15  # 15 episodes of 200 rows, one batch each
+    assert st.episode_starts.tolist() == starts.tolist()
+    assert np.array_equal(st.mask, TRUE_MASK), st.pvalues
+
+
+def test_residual_test_episode_starts_errors_name_the_argument():
+    x, y, z = null_problem(1000, 1)
+    x, y = x[:, None], y[:, None]
+    with pytest.raises(InvalidInputError, match="episode_starts must start with row 0"):
+        large_n.residual_test(x, y, z, seed=0, episode_starts=[3, 500])
+    with pytest.raises(InvalidOptionError, match="unknown residual-route setting 'landmark'"):
+        large_n.residual_test(x, y, z, seed=0, landmark=100)

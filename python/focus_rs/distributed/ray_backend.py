@@ -9,9 +9,13 @@ when Ray is not initialised, a local instance is started with Ray's defaults.
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from focus_rs.large_n import LargeNSweep, ResidualSettings
 
 # Units per task: enough work per task (a few seconds) to hide Ray's scheduling cost.
 UNITS_PER_TASK = 16
@@ -25,23 +29,27 @@ def _import_ray() -> Any:
     return ray
 
 
-def _units_task(
-    arrays: tuple[np.ndarray, np.ndarray, np.ndarray],
-    target: str,
-    subtract_own_state: bool,
-    block_size: int,
-    fits: np.ndarray,
-    units: np.ndarray,
-) -> np.ndarray:
+def _remote_tasks(function: Any) -> tuple[Any, Any]:
+    """(ray, `function` as a one-CPU Ray task); starts a local Ray when none is initialised."""
+    ray = _import_ray()
+    if not ray.is_initialized():
+        ray.init()
+    return ray, ray.remote(num_cpus=1)(function)
+
+
+def _without_progress(sweep: LargeNSweep) -> LargeNSweep:
+    """The sweep as the tasks get it: the progress callback stays local (tasks report nothing)."""
+    return replace(sweep, progress=None)
+
+
+def _units_task(sweep: LargeNSweep, block_size: int, fits: np.ndarray, units: np.ndarray) -> np.ndarray:
     from focus_rs import _core
 
-    return _core.large_n_units(*arrays, target, subtract_own_state, block_size, fits, units, n_jobs=1)
+    return _core.large_n_units(sweep, block_size, fits, units, n_jobs=1)
 
 
 def run_units(
-    arrays: tuple[np.ndarray, np.ndarray, np.ndarray],
-    target: str,
-    subtract_own_state: bool,
+    sweep: LargeNSweep,
     block_size: int,
     fits: np.ndarray,
     units: np.ndarray,
@@ -49,55 +57,24 @@ def run_units(
     units_per_task: int = UNITS_PER_TASK,
 ) -> np.ndarray:
     """Block moments of `units` (rows: block, input) computed as Ray tasks, in unit order."""
-    ray = _import_ray()
-    if not ray.is_initialized():
-        ray.init()
-    remote = ray.remote(num_cpus=1)(_units_task)
+    ray, remote = _remote_tasks(_units_task)
     # The data and fits go to the object store once; every task reads the same copy.
-    arrays_ref = ray.put(arrays)
+    sweep_ref = ray.put(_without_progress(sweep))
     fits_ref = ray.put(fits)
     chunks = [units[start : start + units_per_task] for start in range(0, len(units), units_per_task)]
-    futures = [remote.remote(arrays_ref, target, subtract_own_state, block_size, fits_ref, c) for c in chunks]
+    futures = [remote.remote(sweep_ref, block_size, fits_ref, c) for c in chunks]
     return np.concatenate(ray.get(futures), axis=0)
 
 
-def _residual_task(
-    arrays: tuple[np.ndarray, np.ndarray, np.ndarray],
-    target: str,
-    subtract_own_state: bool,
-    seed: int,
-    settings: dict[str, int],
-    inputs: list[int],
-) -> np.ndarray:
+def _residual_task(sweep: LargeNSweep, settings: ResidualSettings, inputs: list[int]) -> np.ndarray:
     from focus_rs import _core
 
-    return _core.large_n_residual_sweep(
-        *arrays,
-        target,
-        subtract_own_state,
-        inputs,
-        seed,
-        landmarks=settings["landmarks"],
-        pilot_size=settings["pilot_size"],
-        max_batches=settings["max_batches"],
-        extra_features=settings["extra_features"],
-        n_jobs=1,
-    )
+    return _core.large_n_residual_sweep(sweep, inputs, sweep.seed, settings, n_jobs=1)
 
 
-def run_residual_inputs(
-    arrays: tuple[np.ndarray, np.ndarray, np.ndarray],
-    target: str,
-    subtract_own_state: bool,
-    seed: int,
-    settings: dict[str, int],
-    n_inputs: int,
-) -> np.ndarray:
+def run_residual_inputs(sweep: LargeNSweep, settings: ResidualSettings) -> np.ndarray:
     """Residual tests of every input (one Ray task per input), stacked in input order."""
-    ray = _import_ray()
-    if not ray.is_initialized():
-        ray.init()
-    remote = ray.remote(num_cpus=1)(_residual_task)
-    arrays_ref = ray.put(arrays)
-    futures = [remote.remote(arrays_ref, target, subtract_own_state, seed, settings, [i]) for i in range(n_inputs)]
+    ray, remote = _remote_tasks(_residual_task)
+    sweep_ref = ray.put(_without_progress(sweep))
+    futures = [remote.remote(sweep_ref, settings, [i]) for i in range(sweep.n_inputs)]
     return np.concatenate(ray.get(futures), axis=0)

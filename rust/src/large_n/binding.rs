@@ -8,6 +8,7 @@ use crate::error::FocusError as CoreError;
 use crate::large_n::residual::{self, ResidualOptions, ResidualResult};
 use crate::large_n::{self, BlockOptions, ProblemFit, SideFit, SweepData};
 use crate::Target;
+use faer::MatRef;
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyReadonlyArray2};
 use pyo3::prelude::*;
@@ -25,21 +26,53 @@ fn parse_target(py: Python<'_>, target: &str) -> PyResult<Target> {
     }
 }
 
-/// The sweep's z-scored data from the three converted arrays (one place for every entry point).
-fn sweep_data(
-    s: &faer::Mat<f64>,
-    a: &faer::Mat<f64>,
-    ns: &faer::Mat<f64>,
+/// The sweep's arrays and target (the attributes of a `focus_rs.large_n.LargeNSweep`).
+#[derive(FromPyObject)]
+struct SweepArgs<'py> {
+    #[pyo3(attribute)]
+    states: PyReadonlyArray2<'py, f64>,
+    #[pyo3(attribute)]
+    actions: PyReadonlyArray2<'py, f64>,
+    #[pyo3(attribute)]
+    next_states: PyReadonlyArray2<'py, f64>,
+    #[pyo3(attribute)]
+    target: String,
+    #[pyo3(attribute)]
+    subtract_own_state: bool,
+}
+
+/// The converted arrays of a sweep, owned so that the guarded job can build its data.
+struct SweepMats {
+    s: faer::Mat<f64>,
+    a: faer::Mat<f64>,
+    ns: faer::Mat<f64>,
     target: Target,
     subtract_own_state: bool,
-) -> Result<SweepData, CoreError> {
-    SweepData::new(
-        s.as_ref(),
-        a.as_ref(),
-        ns.as_ref(),
-        target,
-        subtract_own_state,
-    )
+}
+
+impl SweepArgs<'_> {
+    fn convert(&self, py: Python<'_>) -> PyResult<SweepMats> {
+        Ok(SweepMats {
+            s: to_mat(&self.states),
+            a: to_mat(&self.actions),
+            ns: to_mat(&self.next_states),
+            target: parse_target(py, &self.target)?,
+            subtract_own_state: self.subtract_own_state,
+        })
+    }
+}
+
+impl SweepMats {
+    /// The sweep's z-scored data (one place for every entry point).
+    fn data(&self) -> Result<SweepData, CoreError> {
+        SweepData::new(
+            self.s.as_ref(),
+            self.a.as_ref(),
+            self.ns.as_ref(),
+            self.target,
+            self.subtract_own_state,
+        )
+    }
 }
 
 fn block_options(
@@ -116,27 +149,20 @@ fn pool(n_jobs: Option<usize>) -> Result<rayon::ThreadPool, CoreError> {
 
 /// Pilot GP fits of the temporal sweep on the block route; returns (fits, n_blocks).
 #[pyfunction]
-#[pyo3(signature = (states, actions, next_states, target, subtract_own_state, block_size, pilot_size,
-    seed, gp_max_iter=100, n_jobs=None))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (sweep, block_size, pilot_size, seed, gp_max_iter=100, n_jobs=None))]
 fn large_n_fit<'py>(
     py: Python<'py>,
-    states: PyReadonlyArray2<'py, f64>,
-    actions: PyReadonlyArray2<'py, f64>,
-    next_states: PyReadonlyArray2<'py, f64>,
-    target: &str,
-    subtract_own_state: bool,
+    sweep: SweepArgs<'py>,
     block_size: usize,
     pilot_size: usize,
     seed: u64,
     gp_max_iter: usize,
     n_jobs: Option<usize>,
 ) -> PyResult<(Bound<'py, numpy::PyArray2<f64>>, usize)> {
-    let target = parse_target(py, target)?;
     let opts = block_options(block_size, pilot_size, seed, gp_max_iter);
-    let (s, a, ns) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
+    let mats = sweep.convert(py)?;
     let (fits, n_blocks, n_s) = run_guarded(py, 1, None, move |_| {
-        let data = sweep_data(&s, &a, &ns, target, subtract_own_state)?;
+        let data = mats.data()?;
         let n_blocks = opts.n_blocks(data.xs.nrows())?;
         let fits = pool(n_jobs)?.install(|| large_n::fit_sweep(&data, n_blocks, &opts))?;
         Ok((fits, n_blocks, data.n_outputs()))
@@ -146,25 +172,18 @@ fn large_n_fit<'py>(
 
 /// Block moments of the units (rows of `units`: block, input); returns (len(units), n_s, 3).
 #[pyfunction]
-#[pyo3(signature = (states, actions, next_states, target, subtract_own_state, block_size, fits, units,
-    n_jobs=None, progress=None))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (sweep, block_size, fits, units, n_jobs=None, progress=None))]
 fn large_n_units<'py>(
     py: Python<'py>,
-    states: PyReadonlyArray2<'py, f64>,
-    actions: PyReadonlyArray2<'py, f64>,
-    next_states: PyReadonlyArray2<'py, f64>,
-    target: &str,
-    subtract_own_state: bool,
+    sweep: SweepArgs<'py>,
     block_size: usize,
     fits: PyReadonlyArray2<'py, f64>,
     units: PyReadonlyArray2<'py, i64>,
     n_jobs: Option<usize>,
     progress: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
-    let target = parse_target(py, target)?;
     let opts = BlockOptions::new(block_size, 0);
-    let (s, a, ns) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
+    let mats = sweep.convert(py)?;
     let fits = fits.as_array().to_owned();
     let units_view = units.as_array();
     if units_view.ncols() != 2 {
@@ -188,9 +207,9 @@ fn large_n_units<'py>(
         unit_list.push((k as usize, i as usize));
     }
     let total = unit_list.len();
-    let n_s = s.ncols();
+    let n_s = mats.s.ncols();
     let flat = run_guarded(py, total, progress.as_ref(), move |control| {
-        let data = sweep_data(&s, &a, &ns, target, subtract_own_state)?;
+        let data = mats.data()?;
         let n_blocks = opts.n_blocks(data.xs.nrows())?;
         let fits = decode_fits(&fits, data.n_inputs(), data.n_outputs())?;
         let workers = crate::resources::resolve_workers(n_jobs);
@@ -268,6 +287,29 @@ fn large_n_aggregate<'py>(
     Ok(out)
 }
 
+/// Runs one test of x and y given z under the guard on an `n_jobs` pool (one progress tick).
+fn run_one_test<T, F>(
+    py: Python<'_>,
+    x: &PyReadonlyArray2<'_, f64>,
+    y: &PyReadonlyArray2<'_, f64>,
+    z: Option<&PyReadonlyArray2<'_, f64>>,
+    n_jobs: Option<usize>,
+    test: F,
+) -> PyResult<T>
+where
+    T: Send,
+    F: FnOnce(MatRef<'_, f64>, MatRef<'_, f64>, Option<MatRef<'_, f64>>) -> Result<T, CoreError>
+        + Send,
+{
+    let (x, y, z) = (to_mat(x), to_mat(y), z.map(to_mat));
+    run_guarded(py, 1, None, move |control| {
+        let out = pool(n_jobs)?
+            .install(|| test(x.as_ref(), y.as_ref(), z.as_ref().map(|z| z.as_ref())))?;
+        control.report(1, 1);
+        Ok(out)
+    })
+}
+
 /// One block KCI test; returns (pvalue, statistic, inflation, n_blocks).
 #[pyfunction]
 #[pyo3(signature = (x, y, z, block_size, pilot_size, seed, gp_max_iter=100, n_jobs=None))]
@@ -284,18 +326,8 @@ fn large_n_kci_test(
     n_jobs: Option<usize>,
 ) -> PyResult<(f64, f64, f64, usize)> {
     let opts = block_options(block_size, pilot_size, seed, gp_max_iter);
-    let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
-    let (r, n_blocks) = run_guarded(py, 1, None, move |control| {
-        let out = pool(n_jobs)?.install(|| {
-            large_n::block_kci_test(
-                x.as_ref(),
-                y.as_ref(),
-                z.as_ref().map(|z| z.as_ref()),
-                &opts,
-            )
-        })?;
-        control.report(1, 1);
-        Ok(out)
+    let (r, n_blocks) = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z| {
+        large_n::block_kci_test(x, y, z, &opts)
     })?;
     Ok((r.test.pvalue, r.test.statistic, r.inflation, n_blocks))
 }
@@ -306,21 +338,30 @@ fn large_n_block_bytes(block_size: usize, workers: usize) -> u64 {
     large_n::block_bytes(block_size, workers)
 }
 
-fn residual_options(
-    seed: u64,
+/// The residual route's settings, passed from Python as one dict (`focus_rs.large_n`'s
+/// `residual_settings`), so the single test and the sweep read them in one place.
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+struct ResidualSettings {
     landmarks: usize,
     pilot_size: usize,
     max_batches: usize,
     extra_features: usize,
     gp_max_iter: usize,
-) -> ResidualOptions {
-    let mut o = ResidualOptions::new(seed);
-    o.landmarks = landmarks;
-    o.pilot_size = pilot_size;
-    o.max_batches = max_batches;
-    o.extra_features = extra_features;
-    o.gp.max_iter = gp_max_iter;
-    o
+    episode_starts: Option<Vec<usize>>,
+}
+
+impl ResidualSettings {
+    fn options(self, seed: u64) -> ResidualOptions {
+        let mut o = ResidualOptions::new(seed);
+        o.landmarks = self.landmarks;
+        o.pilot_size = self.pilot_size;
+        o.max_batches = self.max_batches;
+        o.extra_features = self.extra_features;
+        o.gp.max_iter = self.gp_max_iter;
+        o.episode_starts = self.episode_starts;
+        o
+    }
 }
 
 fn residual_row(r: &ResidualResult) -> [f64; 5] {
@@ -335,42 +376,19 @@ fn residual_row(r: &ResidualResult) -> [f64; 5] {
 
 /// One residual test; returns [pvalue, statistic, autocorrelation time, batches, dof].
 #[pyfunction]
-#[pyo3(signature = (x, y, z, seed, landmarks=200, pilot_size=400, max_batches=50, extra_features=1,
-    gp_max_iter=100, n_jobs=None))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (x, y, z, seed, settings, n_jobs=None))]
 fn large_n_residual_test(
     py: Python<'_>,
     x: PyReadonlyArray2<'_, f64>,
     y: PyReadonlyArray2<'_, f64>,
     z: Option<PyReadonlyArray2<'_, f64>>,
     seed: u64,
-    landmarks: usize,
-    pilot_size: usize,
-    max_batches: usize,
-    extra_features: usize,
-    gp_max_iter: usize,
+    settings: ResidualSettings,
     n_jobs: Option<usize>,
 ) -> PyResult<[f64; 5]> {
-    let opts = residual_options(
-        seed,
-        landmarks,
-        pilot_size,
-        max_batches,
-        extra_features,
-        gp_max_iter,
-    );
-    let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
-    let r = run_guarded(py, 1, None, move |control| {
-        let out = pool(n_jobs)?.install(|| {
-            residual::residual_test(
-                x.as_ref(),
-                y.as_ref(),
-                z.as_ref().map(|z| z.as_ref()),
-                &opts,
-            )
-        })?;
-        control.report(1, 1);
-        Ok(out)
+    let opts = settings.options(seed);
+    let r = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z| {
+        residual::residual_test(x, y, z, &opts)
     })?;
     Ok(residual_row(&r))
 }
@@ -378,38 +396,19 @@ fn large_n_residual_test(
 /// Residual tests of the listed inputs of a temporal sweep against every target;
 /// returns (len(inputs), n_s, 5): [pvalue, statistic, autocorrelation time, batches, dof].
 #[pyfunction]
-#[pyo3(signature = (states, actions, next_states, target, subtract_own_state, inputs, seed,
-    landmarks=200, pilot_size=400, max_batches=50, extra_features=1, gp_max_iter=100, n_jobs=None,
-    progress=None))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (sweep, inputs, seed, settings, n_jobs=None, progress=None))]
 fn large_n_residual_sweep<'py>(
     py: Python<'py>,
-    states: PyReadonlyArray2<'py, f64>,
-    actions: PyReadonlyArray2<'py, f64>,
-    next_states: PyReadonlyArray2<'py, f64>,
-    target: &str,
-    subtract_own_state: bool,
+    sweep: SweepArgs<'py>,
     inputs: Vec<i64>,
     seed: u64,
-    landmarks: usize,
-    pilot_size: usize,
-    max_batches: usize,
-    extra_features: usize,
-    gp_max_iter: usize,
+    settings: ResidualSettings,
     n_jobs: Option<usize>,
     progress: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
-    let target = parse_target(py, target)?;
-    let opts = residual_options(
-        seed,
-        landmarks,
-        pilot_size,
-        max_batches,
-        extra_features,
-        gp_max_iter,
-    );
-    let (s, a, ns) = (to_mat(&states), to_mat(&actions), to_mat(&next_states));
-    let n_x = s.ncols() + a.ncols();
+    let opts = settings.options(seed);
+    let mats = sweep.convert(py)?;
+    let n_x = mats.s.ncols() + mats.a.ncols();
     let mut input_list = Vec::with_capacity(inputs.len());
     for &i in &inputs {
         if i < 0 || i as usize >= n_x {
@@ -421,9 +420,9 @@ fn large_n_residual_sweep<'py>(
         input_list.push(i as usize);
     }
     let total = input_list.len();
-    let n_s = s.ncols();
+    let n_s = mats.s.ncols();
     let rows = run_guarded(py, total, progress.as_ref(), move |control| {
-        let data = sweep_data(&s, &a, &ns, target, subtract_own_state)?;
+        let data = mats.data()?;
         let done = std::sync::atomic::AtomicUsize::new(0);
         let pool = pool(n_jobs)?;
         let mut out = Vec::with_capacity(total);
@@ -447,6 +446,35 @@ fn large_n_residual_sweep<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// Test hook: the z-scored features of one side and their out-of-fold residuals (n x q each),
+/// so a diagnostic can compare the fitted E[feature | z] with a generator's known one.
+#[cfg(feature = "test-hooks")]
+#[pyfunction]
+fn _large_n_residual_side_for_tests<'py>(
+    py: Python<'py>,
+    u: PyReadonlyArray2<'py, f64>,
+    z: PyReadonlyArray2<'py, f64>,
+    seed: u64,
+    tag: u64,
+    settings: ResidualSettings,
+) -> PyResult<(
+    Bound<'py, numpy::PyArray2<f64>>,
+    Bound<'py, numpy::PyArray2<f64>>,
+)> {
+    let opts = settings.options(seed);
+    let (u, z) = (to_mat(&u), to_mat(&z));
+    let (feats, resid) = run_guarded(py, 1, None, move |_control| {
+        let (us, _) = crate::kernel::zscore(u.as_ref());
+        let (zs, _) = crate::kernel::zscore(z.as_ref());
+        let side = residual::side_residuals(us.as_ref(), zs.as_ref(), &opts, tag)?;
+        Ok((side.features, side.resid))
+    })?;
+    let to_array = |m: &faer::Mat<f64>| {
+        Array2::from_shape_fn((m.nrows(), m.ncols()), |(r, c)| m[(r, c)]).into_pyarray(py)
+    };
+    Ok((to_array(&feats), to_array(&resid)))
+}
+
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(large_n_fit, m)?)?;
     m.add_function(wrap_pyfunction!(large_n_units, m)?)?;
@@ -455,6 +483,8 @@ pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(large_n_block_bytes, m)?)?;
     m.add_function(wrap_pyfunction!(large_n_residual_test, m)?)?;
     m.add_function(wrap_pyfunction!(large_n_residual_sweep, m)?)?;
+    #[cfg(feature = "test-hooks")]
+    m.add_function(wrap_pyfunction!(_large_n_residual_side_for_tests, m)?)?;
     m.add("LARGE_N_MIN_BLOCKS", large_n::MIN_BLOCKS)?;
     Ok(())
 }

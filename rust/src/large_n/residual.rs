@@ -4,9 +4,9 @@
 //! - Features. Each side gets its z-scored columns plus `extra_features` seeded random Fourier
 //!   features sqrt(2) cos(w . u + b) (w ~ N(0, I), b ~ U(0, 2 pi)), so the test sees more than
 //!   the linear covariance of the residuals.
-//! - Regressions. The features of each side are regressed on z by Nystrom kernel ridge with the
-//!   GP kernel (ARD length scales, signal, noise and the index column) learned once on a seeded
-//!   pilot. The rows are cut into 2 * FOLD_CHUNKS contiguous chunks, alternately in two folds;
+//! - Regressions. Each feature column of each side is regressed on z by Nystrom kernel ridge
+//!   with its own GP kernel (ARD length scales, signal, noise and the index column) learned once
+//!   on a seeded pilot. The rows are cut into 2 * FOLD_CHUNKS contiguous chunks, alternately in two folds;
 //!   each fold's residuals come from the regression fitted on the other fold, so a row's own
 //!   noise never enters its fitted value. Cost O(n m^2) per side for m landmarks; the kernel is
 //!   streamed in row chunks (never an n x n or an n x m matrix).
@@ -64,6 +64,9 @@ pub struct ResidualOptions {
     pub extra_features: usize,
     pub gp: GpOptions,
     pub seed: u64,
+    /// First row of each episode (sorted, starting at 0), when the rows are time steps of
+    /// independent episodes laid end to end: the batches are then made of whole episodes.
+    pub episode_starts: Option<Vec<usize>>,
 }
 
 impl ResidualOptions {
@@ -75,6 +78,7 @@ impl ResidualOptions {
             extra_features: 1,
             gp: GpOptions::default(),
             seed,
+            episode_starts: None,
         }
     }
 
@@ -104,6 +108,15 @@ impl ResidualOptions {
                  max_batches={}), got {n}; use the exact test",
                 self.max_batches
             )));
+        }
+        if let Some(starts) = &self.episode_starts {
+            let ordered = starts.windows(2).all(|w| w[0] < w[1]);
+            if starts.first() != Some(&0) || !ordered || starts.last().is_some_and(|&l| l >= n) {
+                return Err(FocusError::InvalidInput(format!(
+                    "episode_starts must be strictly increasing row indices starting at 0 and below \
+                     the {n} rows"
+                )));
+            }
         }
         Ok(())
     }
@@ -298,6 +311,8 @@ fn cross_fit_residuals(
 /// The residuals of one side: z-scored features minus their out-of-fold fit on z (the centred
 /// features when z has no columns).
 pub struct SideResiduals {
+    /// The z-scored features (the regression targets).
+    pub features: Mat<f64>,
     pub resid: Mat<f64>,
 }
 
@@ -312,45 +327,102 @@ pub fn side_residuals(
     let feats = side_features(u, opts.extra_features, mix(opts.seed, 0xFEA7 ^ tag));
     let (feats, _) = kernel::zscore(feats.as_ref());
     if z.ncols() == 0 {
-        return Ok(SideResiduals { resid: feats });
+        return Ok(SideResiduals {
+            resid: feats.clone(),
+            features: feats,
+        });
     }
     let rows = pilot_rows(n, opts.pilot_size, mix(opts.seed, tag));
-    let gp_opts = GpOptions {
-        seed: mix(opts.seed, 0x6B ^ tag),
-        ..opts.gp.clone()
-    };
-    let fit = fit_regression(z, feats.as_ref(), &rows, &gp_opts)?;
     let folds = fold_of_rows(n);
-    let resid = cross_fit_residuals(
-        z,
-        feats.as_ref(),
-        &fit,
-        &folds,
-        opts.landmarks,
-        mix(opts.seed, 0x1A ^ tag),
-    )?;
-    Ok(SideResiduals { resid })
+    // One GP fit per feature column: the columns differ in smoothness and noise share (the
+    // cosine feature is much noisier than the variable itself), and one kernel with one shared
+    // noise over-smooths the cleaner column; its regression error then biases the statistic.
+    let columns: Vec<Result<Mat<f64>>> = (0..feats.ncols())
+        .into_par_iter()
+        .map(|c| {
+            let col = feats.as_ref().subcols(c, 1);
+            // The GP fit uses the whole pilot (its own subsample cap would undo a larger pilot).
+            let gp_opts = GpOptions {
+                seed: mix(mix(opts.seed, 0x6B ^ tag), c as u64),
+                max_fit_samples: opts.gp.max_fit_samples.max(opts.pilot_size),
+                ..opts.gp.clone()
+            };
+            let fit = fit_regression(z, col, &rows, &gp_opts)?;
+            cross_fit_residuals(
+                z,
+                col,
+                &fit,
+                &folds,
+                opts.landmarks,
+                mix(opts.seed, 0x1A ^ tag),
+            )
+        })
+        .collect();
+    let mut resid = Mat::<f64>::zeros(n, feats.ncols());
+    for (c, column) in columns.into_iter().enumerate() {
+        let column = column?;
+        for t in 0..n {
+            resid[(t, c)] = column[(t, 0)];
+        }
+    }
+    Ok(SideResiduals {
+        features: feats,
+        resid,
+    })
 }
 
-/// Batch means of the rows of `r` over `b` contiguous batches of floor or ceil n / b rows.
-fn batch_means(r: MatRef<'_, f64>, b: usize) -> Mat<f64> {
-    let (n, p) = (r.nrows(), r.ncols());
+/// Row bounds of `b` contiguous batches of floor or ceil n / b rows.
+fn equal_bounds(n: usize, b: usize) -> Vec<usize> {
+    (0..=b).map(|k| k * n / b).collect()
+}
+
+/// Row bounds of `b` batches made of whole episodes (`ends`: the row after each episode, the
+/// last one n; at least b episodes): an episode closes its batch when adding the next one would
+/// take the batch further from an equal share of the rows left, or when the episodes left are
+/// only enough for the batches left.
+pub fn episode_bounds(ends: &[usize], b: usize) -> Vec<usize> {
+    let n = *ends.last().unwrap_or(&0);
+    let mut bounds = vec![0];
+    for (e, &end) in ends.iter().enumerate() {
+        let last = *bounds.last().unwrap_or(&0);
+        let left = b + 1 - bounds.len();
+        if left == 1 || e + 1 == ends.len() {
+            continue;
+        }
+        let target = (n - last) as f64 / left as f64;
+        let next_len = (ends[e + 1] - last) as f64;
+        let closer_now = ((end - last) as f64 - target).abs() <= (next_len - target).abs();
+        if closer_now || ends.len() - e - 1 == left - 1 {
+            bounds.push(end);
+        }
+    }
+    bounds.push(n);
+    bounds
+}
+
+/// Batch statistics of the rows of `r` between consecutive `bounds`: the means, or with
+/// `scaled` the sums over sqrt(length) (equal variance for batches of unequal length).
+fn batch_stats(r: MatRef<'_, f64>, bounds: &[usize], scaled: bool) -> Mat<f64> {
+    let (b, p) = (bounds.len() - 1, r.ncols());
     let mut out = Mat::<f64>::zeros(b, p);
     for k in 0..b {
-        let (lo, hi) = (k * n / b, (k + 1) * n / b);
+        let (lo, hi) = (bounds[k], bounds[k + 1]);
+        let len = (hi - lo) as f64;
         for c in 0..p {
             let s: f64 = (lo..hi).map(|t| r[(t, c)]).sum();
-            out[(k, c)] = s / (hi - lo) as f64;
+            out[(k, c)] = if scaled { s / len.sqrt() } else { s / len };
         }
     }
     out
 }
 
-/// tau(L) = L var(batch means) / var(rows), the largest over columns, for b = n / L batches.
-fn autocorr_time(r: MatRef<'_, f64>, row_var: &[f64], b: usize) -> f64 {
+/// tau = var(batch statistics) / var(rows) (the means scaled by their mean length), the largest
+/// over columns.
+fn autocorr_time(r: MatRef<'_, f64>, row_var: &[f64], bounds: &[usize], scaled: bool) -> f64 {
     let n = r.nrows();
-    let means = batch_means(r, b);
-    let len = n as f64 / b as f64;
+    let b = bounds.len() - 1;
+    let means = batch_stats(r, bounds, scaled);
+    let len = if scaled { 1.0 } else { n as f64 / b as f64 };
     let mut tau: f64 = 0.0;
     for c in 0..r.ncols() {
         if !(row_var[c] > 0.0) {
@@ -371,8 +443,15 @@ fn products(rx: MatRef<'_, f64>, ry: MatRef<'_, f64>) -> Mat<f64> {
     })
 }
 
-/// The batch-means Hotelling test of E[R] = 0 (see the module documentation).
-pub fn batch_hotelling(r: MatRef<'_, f64>, max_batches: usize) -> Result<ResidualResult> {
+/// The batch-means Hotelling test of E[R] = 0 (see the module documentation). With
+/// `episode_starts` holding at least p + MIN_EXTRA_BATCHES episodes the batches are whole
+/// episodes (sums over independent episodes need no autocorrelation ladder); otherwise they are
+/// contiguous and the ladder sets their length.
+pub fn batch_hotelling(
+    r: MatRef<'_, f64>,
+    max_batches: usize,
+    episode_starts: Option<&[usize]>,
+) -> Result<ResidualResult> {
     let (n, p) = (r.nrows(), r.ncols());
     let min_batches = p + MIN_EXTRA_BATCHES;
     let mut row_var = vec![0.0; p];
@@ -380,14 +459,30 @@ pub fn batch_hotelling(r: MatRef<'_, f64>, max_batches: usize) -> Result<Residua
         let mu: f64 = (0..n).map(|t| r[(t, c)]).sum::<f64>() / n as f64;
         row_var[c] = (0..n).map(|t| (r[(t, c)] - mu).powi(2)).sum::<f64>() / (n as f64 - 1.0);
     }
-    // Doubling ladder of batch lengths: stop at the first long enough for its own tau.
-    let mut b = max_batches.min(n / 2).max(min_batches);
-    let mut tau = autocorr_time(r, &row_var, b);
-    while (n as f64 / b as f64) < BATCH_AUTOCORR_TIMES * tau && b / 2 >= min_batches {
-        b /= 2;
-        tau = autocorr_time(r, &row_var, b);
-    }
-    let means = batch_means(r, b);
+    let episodes = episode_starts.filter(|s| s.len() >= min_batches);
+    let (bounds, scaled, tau) = match episodes {
+        Some(starts) => {
+            let ends: Vec<usize> = starts.iter().skip(1).copied().chain([n]).collect();
+            let b = max_batches.max(min_batches).min(ends.len());
+            let bounds = episode_bounds(&ends, b);
+            let tau = autocorr_time(r, &row_var, &bounds, true);
+            (bounds, true, tau)
+        }
+        None => {
+            // Doubling ladder of batch lengths: stop at the first long enough for its own tau.
+            let mut b = max_batches.min(n / 2).max(min_batches);
+            let mut bounds = equal_bounds(n, b);
+            let mut tau = autocorr_time(r, &row_var, &bounds, false);
+            while (n as f64 / b as f64) < BATCH_AUTOCORR_TIMES * tau && b / 2 >= min_batches {
+                b /= 2;
+                bounds = equal_bounds(n, b);
+                tau = autocorr_time(r, &row_var, &bounds, false);
+            }
+            (bounds, false, tau)
+        }
+    };
+    let b = bounds.len() - 1;
+    let means = batch_stats(r, &bounds, scaled);
     let mut mu = vec![0.0; p];
     for c in 0..p {
         mu[c] = (0..b).map(|k| means[(k, c)]).sum::<f64>() / b as f64;
@@ -475,6 +570,7 @@ pub fn residual_tests(
             Some(side) => batch_hotelling(
                 products(rx.resid.as_ref(), side.resid.as_ref()).as_ref(),
                 opts.max_batches,
+                opts.episode_starts.as_deref(),
             ),
         })
         .collect()

@@ -210,12 +210,12 @@ mod residual_route {
 
     #[test]
     fn batches_lengthen_with_the_autocorrelation_time() {
-        let iid = batch_hotelling(ar_products(20_000, 0.0, 5).as_ref(), 50).unwrap();
+        let iid = batch_hotelling(ar_products(20_000, 0.0, 5).as_ref(), 50, None).unwrap();
         assert_eq!(iid.batches, 50, "{iid:?}");
         assert!(iid.autocorr_time < 2.0, "{iid:?}");
         // Product of two AR(1) with phi = 0.98: tau = (1 + 0.9604) / (1 - 0.9604), about 49.5, so
         // 50 batches of 400 rows are too short and the ladder must halve them.
-        let slow = batch_hotelling(ar_products(20_000, 0.98, 5).as_ref(), 50).unwrap();
+        let slow = batch_hotelling(ar_products(20_000, 0.98, 5).as_ref(), 50, None).unwrap();
         assert!(slow.autocorr_time > 20.0, "{slow:?}");
         assert!(slow.batches < 50, "{slow:?}");
         assert!(
@@ -229,12 +229,98 @@ mod residual_route {
         // 200 AR(1) nulls with phi = 0.95: rejections at 0.05 within the binomial 99.9% range.
         let rejected = (0..200)
             .filter(|&s| {
-                batch_hotelling(ar_products(5_000, 0.95, 100 + s).as_ref(), 50)
+                batch_hotelling(ar_products(5_000, 0.95, 100 + s).as_ref(), 50, None)
                     .unwrap()
                     .pvalue
                     <= 0.05
             })
             .count();
         assert!((2..=22).contains(&rejected), "{rejected} of 200");
+    }
+
+    /// Products of two AR(1) processes restarted (from their stationary law) at every episode
+    /// start; episodes of `lengths` rows. Returns the products and the episode starts.
+    fn episodic_ar_products(
+        n: usize,
+        phi: f64,
+        lengths: std::ops::RangeInclusive<usize>,
+        seed: u64,
+    ) -> (Mat<f64>, Vec<usize>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut starts = vec![0];
+        while let Some(&last) = starts.last() {
+            let next = last + rng.random_range(lengths.clone());
+            if next >= n {
+                break;
+            }
+            starts.push(next);
+        }
+        let scale = (1.0 - phi * phi).sqrt();
+        let (mut a, mut b) = (0.0f64, 0.0f64);
+        let mut out = Mat::<f64>::zeros(n, 1);
+        for t in 0..n {
+            let (ga, gb): (f64, f64) = (
+                StandardNormal.sample(&mut rng),
+                StandardNormal.sample(&mut rng),
+            );
+            if starts.binary_search(&t).is_ok() {
+                (a, b) = (ga, gb);
+            } else {
+                a = phi * a + scale * ga;
+                b = phi * b + scale * gb;
+            }
+            out[(t, 0)] = a * b;
+        }
+        (out, starts)
+    }
+
+    #[test]
+    fn episode_bounds_are_whole_episodes_of_nearly_equal_rows() {
+        let (_, starts) = episodic_ar_products(20_000, 0.5, 100..=300, 7);
+        let ends: Vec<usize> = starts.iter().skip(1).copied().chain([20_000]).collect();
+        for b in [7, 20, 50, ends.len()] {
+            let bounds = episode_bounds(&ends, b);
+            assert_eq!(bounds.len(), b + 1, "{b}");
+            assert_eq!((bounds[0], bounds[b]), (0, 20_000));
+            assert!(bounds.windows(2).all(|w| w[0] < w[1]), "{bounds:?}");
+            assert!(bounds.iter().all(|t| starts.contains(t) || *t == 20_000));
+            // Each batch within one episode (at most 300 rows) of an equal share.
+            let share = 20_000 / b;
+            assert!(
+                bounds
+                    .windows(2)
+                    .all(|w| (w[1] - w[0]).abs_diff(share) <= 300),
+                "{b}: {bounds:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn batches_of_whole_episodes_are_calibrated_under_strong_serial_dependence() {
+        // AR(1) with phi = 0.995 inside 8-12 episodes of 400-600 rows (the products stay
+        // correlated over a whole episode): rows of different episodes are independent, so one
+        // batch per episode gives an exact null without the autocorrelation ladder.
+        let mut with_episodes = 0;
+        for s in 0..200 {
+            let (r, starts) = episodic_ar_products(5_000, 0.995, 400..=600, 300 + s);
+            let ep = batch_hotelling(r.as_ref(), 50, Some(&starts)).unwrap();
+            assert_eq!(ep.batches, starts.len(), "{ep:?}");
+            with_episodes += (ep.pvalue <= 0.05) as usize;
+        }
+        assert!((2..=22).contains(&with_episodes), "{with_episodes} of 200");
+    }
+
+    #[test]
+    fn malformed_episode_starts_are_an_input_error() {
+        let (x, y, z) = system(3000, 0.0, 1);
+        for starts in [vec![5, 10], vec![0, 10, 10], vec![0, 3000]] {
+            let mut opts = ResidualOptions::new(0);
+            opts.episode_starts = Some(starts.clone());
+            let err = residual_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), &opts).unwrap_err();
+            assert!(
+                matches!(err, FocusError::InvalidInput(ref m) if m.contains("episode_starts")),
+                "{starts:?}: {err}"
+            );
+        }
     }
 }

@@ -5,7 +5,8 @@ docs/LARGE_N.md for the methods, their nulls and their assumptions). Two routes:
 
 - "residual": a residual-covariance test (kernel ridge regressions of x and y features on z
   fitted out of fold, Hotelling test of the residual products' batch means, batches long
-  against the measured autocorrelation time). Calibrated on the measured nulls.
+  against the measured autocorrelation time, or whole episodes when episode_starts are given);
+  opt-in until its calibration cells are in range (AUTO_RESIDUAL_ROUTE).
 - "block": exact KCI statistics on disjoint row blocks, summed (opt-in: not calibrated).
 
 The numeric work is in the Rust core; this module picks the route, checks its options, lays out
@@ -282,10 +283,11 @@ RESIDUAL_GP_MAX_ITER = 100
 # Fewest rows of the residual route (10 rows per batch mean at the most batches).
 RESIDUAL_MIN_ROWS = 10 * RESIDUAL_MAX_BATCHES
 # Whether large_n="auto" takes the residual route above max_samples (kci_test: above
-# KCI_TEST_EXACT_LIMIT). Off: the calibration table in docs/LARGE_N.md has 10-20 repeats per
-# null at 20,000 rows (10 of 90 rejected at alpha 0.05 pooled, interval 0.055-0.195), too few
-# to show a rate within 0.02-0.08, and 11 of 50 AR(1) nulls (phi 0.9) on 2000 consecutive rows
-# were rejected. Turn it on only once the 100-repeat cells are in range.
+# KCI_TEST_EXACT_LIMIT). Off: the calibration cells in docs/LARGE_N.md have about 10 repeats each
+# (the shared CPU allowed no more), too few to show any rate within 0.02-0.08, the single-index
+# null still rejected 3 of 10 at 20,000 rows, and the 100,000-row car sweep's mask was less
+# accurate than the subsample vote's. Turning it on changes every pipeline mask above
+# max_samples rows; do it only once 100-repeat cells are in range.
 AUTO_RESIDUAL_ROUTE = False
 
 

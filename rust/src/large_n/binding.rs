@@ -446,6 +446,13 @@ fn large_n_residual_sweep<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// (features, residuals) of one side, n x q each.
+#[cfg(feature = "test-hooks")]
+type FeaturesAndResiduals<'py> = (
+    Bound<'py, numpy::PyArray2<f64>>,
+    Bound<'py, numpy::PyArray2<f64>>,
+);
+
 /// Test hook: the z-scored features of one side and their out-of-fold residuals (n x q each),
 /// so a diagnostic can compare the fitted E[feature | z] with a generator's known one.
 #[cfg(feature = "test-hooks")]
@@ -457,10 +464,7 @@ fn _large_n_residual_side_for_tests<'py>(
     seed: u64,
     tag: u64,
     settings: ResidualSettings,
-) -> PyResult<(
-    Bound<'py, numpy::PyArray2<f64>>,
-    Bound<'py, numpy::PyArray2<f64>>,
-)> {
+) -> PyResult<FeaturesAndResiduals<'py>> {
     let opts = settings.options(seed);
     let (u, z) = (to_mat(&u), to_mat(&z));
     let (feats, resid) = run_guarded(py, 1, None, move |_control| {

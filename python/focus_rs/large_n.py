@@ -283,11 +283,11 @@ RESIDUAL_GP_MAX_ITER = 100
 # Fewest rows of the residual route (10 rows per batch mean at the most batches).
 RESIDUAL_MIN_ROWS = 10 * RESIDUAL_MAX_BATCHES
 # Whether large_n="auto" takes the residual route above max_samples (kci_test: above
-# KCI_TEST_EXACT_LIMIT). Off: the calibration cells in docs/LARGE_N.md have about 10 repeats each
-# (the shared CPU allowed no more), too few to show any rate within 0.02-0.08, the single-index
-# null still rejected 3 of 10 at 20,000 rows, and the 100,000-row car sweep's mask was less
-# accurate than the subsample vote's. Turning it on changes every pipeline mask above
-# max_samples rows; do it only once 100-repeat cells are in range.
+# KCI_TEST_EXACT_LIMIT). Off: the calibration cells in docs/LARGE_N.md have 50 repeats each (the
+# shared CPU allowed no more), the single-index null rejected 12 of 50 at 20,000 rows (interval
+# 0.13-0.38), and the 100,000-row car sweep's mask was less accurate than the subsample vote's.
+# Turning it on changes every pipeline mask above max_samples rows; do it only once 100-repeat
+# cells are in range.
 AUTO_RESIDUAL_ROUTE = False
 
 

@@ -245,7 +245,7 @@ def test_train_commit_points_are_all_covered(train_setup):
 @pytest.mark.parametrize("kill_at", range(1, MAX_TRAIN_COMMITS + 1))
 def test_train_killed_at_every_commit_point_then_resumed(train_setup, fault_log, kill_at):
     if kill_at > train_setup.renames:
-        pytest.skip(f"the run has {train_setup.renames} commit points")
+        pytest.skip(f"kill point {kill_at} lies past this run's {train_setup.renames} commit points")
     kill_and_continue(train_setup, fault_log, kill_at=kill_at)
 
 

@@ -4,7 +4,6 @@ import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,15 +16,6 @@ from focus_rs.utils.checkpoint import atomic_save  # noqa: E402
 
 OBS_DIM, ACT_DIM = 5, 2
 LOW, HIGH = np.array([-1.0, -3.0]), np.array([2.0, 3.0])
-
-
-def mypy_env(python_dir):
-    """mypy finds an installed focus_rs by its py.typed marker, and refuses site-packages on MYPYPATH;
-    a source checkout (the package beside rust/) is put on MYPYPATH instead."""
-    env = dict(os.environ)
-    if "site-packages" not in python_dir:
-        env["MYPYPATH"] = python_dir
-    return env
 
 
 def _trained_agent(seed=3, updates=5):
@@ -170,9 +160,8 @@ def test_clear_errors(tmp_path):
         Policy(3, 1, -1, 1, metadata={"f": object()})
 
 
-def test_a_user_script_type_checks_with_mypy(tmp_path):
+def test_a_user_script_type_checks_with_mypy(tmp_path, run_mypy):
     """focus_rs.load_policy and Policy.predict have real types for mypy (the lazy names included)."""
-    pytest.importorskip("mypy", reason="needs mypy (the `test` extra), which scripts/test.sh installs")
     good = tmp_path / "good.py"
     good.write_text(
         textwrap.dedent("""
@@ -193,24 +182,7 @@ def test_a_user_script_type_checks_with_mypy(tmp_path):
         count: str = policy.obs_dim
     """)
     )
-    python_dir = str(Path(focus_rs.__file__).resolve().parent.parent)
-    # torch's own sources are skipped (their analysis takes minutes); focus-rs's annotations are what is checked.
-    config = tmp_path / "mypy.ini"
-    config.write_text("[mypy]\nignore_missing_imports = True\n[mypy-torch.*]\nfollow_imports = skip\n")
-    env = mypy_env(python_dir)
-    command = [
-        sys.executable,
-        "-m",
-        "mypy",
-        "--config-file",
-        str(config),
-        "--no-incremental",
-        "--follow-imports=silent",
-        "--cache-dir",
-        str(tmp_path / "cache"),
-        "--no-error-summary",
-    ]
-    result = subprocess.run([*command, str(good), str(bad)], capture_output=True, text=True, env=env, cwd=tmp_path)
+    result = run_mypy(good, bad)
     assert result.returncode == 1, result.stdout + result.stderr
     errors = [line for line in result.stdout.splitlines() if ": error:" in line]
     assert not [line for line in errors if line.startswith(good.name)], result.stdout

@@ -1,8 +1,6 @@
 """Graph exports of `CausalStructure`: pandas, networkx, Tigramite arrays, edge list, text matrix, figures."""
 
-import os
 import re
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
@@ -15,15 +13,6 @@ from focus_rs import CausalStructure, InvalidInputError, InvalidOptionError
 from focus_rs.graph import env_variable_names, mark_mask_errors
 
 CAR_NAMES = ["d", "v", "v_x", "v_y", "p_x", "p_y", "a"]
-
-
-def mypy_env(python_dir):
-    """mypy finds an installed focus_rs by its py.typed marker, and refuses site-packages on MYPYPATH;
-    a source checkout (the package beside rust/) is put on MYPYPATH instead."""
-    env = dict(os.environ)
-    if "site-packages" not in python_dir:
-        env["MYPYPATH"] = python_dir
-    return env
 
 
 def _structure(names=None, sweeps=1):
@@ -224,8 +213,7 @@ def test_missing_optional_library_gives_an_install_hint(monkeypatch):
         _structure().to_networkx()
 
 
-def test_mypy_catches_a_mistyped_option(tmp_path):
-    pytest.importorskip("mypy", reason="needs mypy (the `test` extra), which scripts/test.sh installs")
+def test_mypy_catches_a_mistyped_option(tmp_path, run_mypy):
     script = tmp_path / "user.py"
     script.write_text(
         textwrap.dedent("""
@@ -236,26 +224,6 @@ def test_mypy_catches_a_mistyped_option(tmp_path):
             print(structure.to_pandas("pvalue"))
     """)
     )
-    python_dir = str(Path(focus_rs.__file__).resolve().parent.parent)
-    config = tmp_path / "mypy.ini"
-    config.write_text("[mypy]\nignore_missing_imports = True\n[mypy-torch.*]\nfollow_imports = skip\n")
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "mypy",
-            "--config-file",
-            str(config),
-            "--no-incremental",
-            "--follow-imports=silent",
-            "--cache-dir",
-            str(tmp_path / "cache"),
-            str(script),
-        ],
-        capture_output=True,
-        text=True,
-        env=mypy_env(python_dir),
-        cwd=tmp_path,
-    )
+    result = run_mypy(script)
     errors = [line for line in result.stdout.splitlines() if ": error:" in line]
     assert len(errors) == 1 and "user.py:6:" in errors[0] and "Literal['pvalue']" in errors[0], result.stdout

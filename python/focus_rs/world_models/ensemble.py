@@ -35,6 +35,9 @@ from focus_rs.world_models.layers import BatchedLinear, BatchedMLP
 
 FORMAT_VERSION = 1
 HOLDOUT_SPLITS = ("random", "stratified")
+# Settings left out of a fit's identity while they hold these values, so that a checkpoint written
+# before the setting existed still resumes; a refusal message puts them back to name them.
+_IDENTITY_DEFAULTS_OMITTED = {"holdout_split": "random"}
 # Tukey's "far out" fences: a reward beyond Q1 - 3 IQR or Q3 + 3 IQR is a rare transition
 # (the car's arrival bonus of +50 against per-step rewards of -6..+4; a pendulum's fall, reward 0).
 FAR_OUT_FENCE = 3.0
@@ -582,8 +585,8 @@ class EnsembleDynamics(nn.Module):
     def _fit_identity(self, inputs: np.ndarray, targets: np.ndarray, strata: np.ndarray | None) -> dict[str, Any]:
         """What makes two fits the same fit: settings, masks, seed and the data (a sha256).
 
-        The random holdout split is left out of the settings and the strata out of the data, so a
-        checkpoint written before the split was a setting still resumes.
+        Settings at their `_IDENTITY_DEFAULTS_OMITTED` value are left out, and the strata out of the
+        data, so a checkpoint written before the split was a setting still resumes.
         """
         import hashlib
 
@@ -591,8 +594,9 @@ class EnsembleDynamics(nn.Module):
         for array in (inputs, targets) if strata is None else (inputs, targets, strata):
             digest.update(np.ascontiguousarray(array).tobytes())
         config = json.loads(json.dumps(asdict(self.config)))
-        if config["holdout_split"] == "random":
-            del config["holdout_split"]
+        for key, value in _IDENTITY_DEFAULTS_OMITTED.items():
+            if config[key] == value:
+                del config[key]
         return {
             "config": config,
             "architecture": self.architecture,
@@ -618,8 +622,7 @@ class EnsembleDynamics(nn.Module):
         if differing:
             detail = ", ".join(differing)
             if "config" in differing:
-                # The identity leaves the random split out; name it in the message all the same.
-                default = {"holdout_split": "random"}
+                default = _IDENTITY_DEFAULTS_OMITTED
                 changes = _dict_differences({**default, **saved["config"]}, {**default, **identity["config"]})
                 detail += f" (world_model settings: {changes})"
             raise ValueError(

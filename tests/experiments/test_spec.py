@@ -119,6 +119,25 @@ def test_shipped_specs_load_with_the_required_seeds():
     assert len(tiny.datasets) * sum(len(m.seeds) for m in tiny.methods.values()) == 2
 
 
+@pytest.mark.parametrize(
+    ("name", "override"),
+    [
+        ("remedy_data_median", {"mopo": {"penalty_scale": "data_median"}}),
+        ("remedy_stratified", {"world_model": {"holdout_split": "stratified"}}),
+        ("remedy_pairwise", {"mopo": {"penalty_kind": "max_pairwise_diff"}}),
+    ],
+)
+def test_remedy_specs_pair_with_table2_and_change_one_setting(name, override):
+    root = TINY_SPEC.parent
+    remedy, table2 = load_spec(root / f"{name}.toml"), load_spec(root / "table2.toml")
+    assert remedy.overrides == override
+    assert remedy.preset == table2.preset and table2.overrides == {}
+    for method, settings in remedy.methods.items():
+        assert settings.seeds == table2.methods[method].seeds == (100, 101, 102, 103, 104)
+        assert settings.overrides == table2.methods[method].overrides
+    assert {ref.source for ref in remedy.datasets} <= {ref.source for ref in table2.datasets}
+
+
 def test_true_mask_is_one_cell_on_the_car_and_two_on_the_pendulum():
     spec = parse_spec(
         with_(methods=["true-mask"], datasets=["focus_rs/car-random-v0", "focus_rs/pendulum-random-v0"], seeds=[0])

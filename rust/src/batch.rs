@@ -103,7 +103,7 @@ pub struct Structure {
 fn matrices_per_worker(test: &CiTest) -> usize {
     match test {
         CiTest::FisherZ => 0,
-        CiTest::Kci(o) if o.exact_reference => 9,
+        CiTest::Kci(o) if o.exact_reference => 10,
         CiTest::Kci(_) => 6,
     }
 }

@@ -6,7 +6,7 @@
 //! (the learned z-kernels are not centred; epsilon is the learned noise variance).
 use crate::error::{check_cancel, FocusError, Result};
 use crate::gp::{self, GpOptions};
-use crate::kernel::{self, center_in_place, gaussian_kernel};
+use crate::kernel::{self, center_in_place, gaussian_kernel_cancellable};
 use crate::linalg::{self, RegressionOperator};
 use crate::options::{KciOptions, WidthRule};
 use faer::{Mat, MatRef};
@@ -50,13 +50,14 @@ impl<'z> Conditioner<'z> {
     }
 
     /// Precision of a kernel on `data` (x with z, or a target) under the width rule; the GP
-    /// rule uses the empirical widths for x and y and learns only the z-kernel.
-    fn theta_of(&self, data: MatRef<'_, f64>) -> f64 {
-        match &self.width {
-            WidthRule::Median => kernel::median_theta(data, self.width_seed),
+    /// rule uses the empirical widths for x and y and learns only the z-kernel. `cancel` is
+    /// polled inside the median rule's pairwise distances.
+    fn theta_of(&self, data: MatRef<'_, f64>, cancel: &AtomicBool) -> Result<f64> {
+        Ok(match &self.width {
+            WidthRule::Median => kernel::median_theta_cancellable(data, self.width_seed, cancel)?,
             WidthRule::Manual(w) => 1.0 / (w * w),
             _ => self.empirical_theta(),
-        }
+        })
     }
 
     /// The target kernel's precision when it depends on z (the empirical rule, by n and d_z);
@@ -71,8 +72,21 @@ impl<'z> Conditioner<'z> {
 
     /// The centred target kernel (low-rank unless exact) at this test's precision.
     pub(crate) fn target_kernel(&self, ys: MatRef<'_, f64>) -> CenteredKernel {
+        match self.target_kernel_cancellable(ys, &AtomicBool::new(false)) {
+            Ok(k) => k,
+            Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+        }
+    }
+
+    /// [`Conditioner::target_kernel`] polling `cancel` inside the width rule and the full
+    /// kernel's build.
+    pub(crate) fn target_kernel_cancellable(
+        &self,
+        ys: MatRef<'_, f64>,
+        cancel: &AtomicBool,
+    ) -> Result<CenteredKernel> {
         // The exact path keeps the full target kernel: parity with the reference to round-off.
-        centered_target_kernel(ys, self.theta_of(ys), !self.exact)
+        centered_target_kernel_cancellable(ys, self.theta_of(ys, cancel)?, !self.exact, cancel)
     }
 
     /// A = R K~x R for the input `xs` (z-scored), the kernel taken on [x, z / 2] as the
@@ -103,7 +117,8 @@ impl<'z> Conditioner<'z> {
         let (r, kx) = rayon::join(
             || self.z_regression(cancel),
             || {
-                let mut kx = gaussian_kernel(xaug.as_ref(), self.theta_of(xaug.as_ref()));
+                let theta = self.theta_of(xaug.as_ref(), cancel)?;
+                let mut kx = gaussian_kernel_cancellable(xaug.as_ref(), theta, cancel)?;
                 center_in_place(&mut kx);
                 if self.exact {
                     Ok(linalg::JitteredFactor::Unfactored(kx))
@@ -121,7 +136,8 @@ impl<'z> Conditioner<'z> {
     /// R = eps (K~z + eps I)^-1 under fixed widths, held as its Cholesky factor (`cancel`
     /// polled between the factorisation's panels).
     fn z_regression(&self, cancel: &AtomicBool) -> Result<RegressionOperator> {
-        let mut kz = gaussian_kernel(self.zs, self.theta_of(self.zs));
+        let theta = self.theta_of(self.zs, cancel)?;
+        let mut kz = gaussian_kernel_cancellable(self.zs, theta, cancel)?;
         center_in_place(&mut kz);
         regression_operator(kz, self.epsilon, cancel)
     }
@@ -138,7 +154,7 @@ impl<'z> Conditioner<'z> {
         if let WidthRule::Gp(g) = &self.width {
             return gp_regressed(ys, self.zs, self.empirical_theta(), g, !self.exact, cancel);
         }
-        let ky = self.target_kernel(ys);
+        let ky = self.target_kernel_cancellable(ys, cancel)?;
         match input.and_then(RegressedInput::shared_regression) {
             Some(r) => self.regress_kernel(r, &ky, cancel),
             None => self.regress_kernel(&self.z_regression(cancel)?, &ky, cancel),
@@ -176,11 +192,25 @@ pub(crate) const TARGET_FACTOR_RTOL: f64 = 1e-10;
 pub(crate) const TARGET_FACTOR_MAX_RANK: usize = 200;
 
 /// The centred Gaussian kernel of y (z-scored), low-rank when a tight factor exists.
+#[cfg(test)]
 pub(crate) fn centered_target_kernel(
     ys: MatRef<'_, f64>,
     theta: f64,
     allow_factor: bool,
 ) -> CenteredKernel {
+    match centered_target_kernel_cancellable(ys, theta, allow_factor, &AtomicBool::new(false)) {
+        Ok(k) => k,
+        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+    }
+}
+
+/// [`centered_target_kernel`] polling `cancel` inside the full kernel's build.
+pub(crate) fn centered_target_kernel_cancellable(
+    ys: MatRef<'_, f64>,
+    theta: f64,
+    allow_factor: bool,
+    cancel: &AtomicBool,
+) -> Result<CenteredKernel> {
     let n = ys.nrows();
     if allow_factor {
         let max_rank = TARGET_FACTOR_MAX_RANK.min(n / 4);
@@ -188,12 +218,12 @@ pub(crate) fn centered_target_kernel(
             kernel::pivoted_cholesky_gaussian(ys, theta, TARGET_FACTOR_RTOL * n as f64, max_rank)
         {
             kernel::center_columns_in_place(&mut g);
-            return CenteredKernel::Factor(g);
+            return Ok(CenteredKernel::Factor(g));
         }
     }
-    let mut k = gaussian_kernel(ys, theta);
+    let mut k = gaussian_kernel_cancellable(ys, theta, cancel)?;
     center_in_place(&mut k);
-    CenteredKernel::Full(k)
+    Ok(CenteredKernel::Full(k))
 }
 
 /// The regression operator R = eps (Kz + eps I)^-1, Kz given (centred or not); `cancel` is
@@ -223,13 +253,6 @@ impl Regressed {
         match self {
             Regressed::Full(m) => m,
             Regressed::Factor(p) => linalg::outer_gram(p.as_ref()),
-        }
-    }
-
-    pub(crate) fn full(&self) -> std::borrow::Cow<'_, Mat<f64>> {
-        match self {
-            Regressed::Full(m) => std::borrow::Cow::Borrowed(m),
-            Regressed::Factor(p) => std::borrow::Cow::Owned(linalg::outer_gram(p.as_ref())),
         }
     }
 }
@@ -377,9 +400,9 @@ pub(crate) fn gp_regressed(
             "GP fit returned a noise variance of {eps}"
         )));
     }
-    let kz = gp::ard_kernel(zs, &hyper);
+    let kz = gp::ard_kernel_cancellable(zs, &hyper, cancel)?;
     const WHAT: &str = "the regularised GP z kernel (Kz + epsilon I)";
-    match centered_target_kernel(data, theta, allow_factor) {
+    match centered_target_kernel_cancellable(data, theta, allow_factor, cancel)? {
         // R Q by two triangular solves: no n x n inverse.
         CenteredKernel::Factor(q) => Ok(Regressed::Factor(
             RegressionOperator::new_cancellable(kz, eps, WHAT, cancel)?.apply(q.as_ref()),

@@ -228,6 +228,18 @@ pub fn fit_bytes(m: usize, d_z: usize) -> u64 {
 /// Panics if `hyper.lengthscales.len() != z.ncols()`; call [`GpHyper::validate`] first on
 /// hyperparameters that did not come from [`fit_gp_hyper`] on the same z.
 pub fn ard_kernel(z: MatRef<'_, f64>, hyper: &GpHyper) -> Mat<f64> {
+    match ard_kernel_cancellable(z, hyper, &std::sync::atomic::AtomicBool::new(false)) {
+        Ok(k) => k,
+        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+    }
+}
+
+/// [`ard_kernel`] polling `cancel` before every column (n d_z multiply-adds and n exps each).
+pub fn ard_kernel_cancellable(
+    z: MatRef<'_, f64>,
+    hyper: &GpHyper,
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<Mat<f64>> {
     let (n, d_z) = (z.nrows(), z.ncols());
     assert_eq!(
         hyper.lengthscales.len(),
@@ -240,6 +252,7 @@ pub fn ard_kernel(z: MatRef<'_, f64>, hyper: &GpHyper) -> Mat<f64> {
     let mut out = Mat::zeros(n, n);
     crate::linalg::clear_upper_vector_state();
     for j in 0..n {
+        crate::error::check_cancel(cancel)?;
         out[(j, j)] = hyper.signal_variance;
         for i in (j + 1)..n {
             let mut d2 = 0.0;
@@ -252,7 +265,7 @@ pub fn ard_kernel(z: MatRef<'_, f64>, hyper: &GpHyper) -> Mat<f64> {
             out[(j, i)] = v;
         }
     }
-    out
+    Ok(out)
 }
 
 /// Negative log marginal likelihood of `targets` (n x d, used as given: no centring or scaling)

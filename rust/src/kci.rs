@@ -13,11 +13,12 @@
 use crate::conditioner::{Conditioner, Regressed};
 use crate::error::{FocusError, Result};
 use crate::gp;
-use crate::kernel::{self, center_in_place, gaussian_kernel};
+use crate::kernel::{self, center_in_place, gaussian_kernel_cancellable};
 use crate::linalg::{self, fused_pair_sums};
 use crate::null::{gamma_pvalue, spectral_pvalue, truncate_spectrum};
 use crate::options::{KciOptions, NullDistribution, TestResult, WidthRule, MIN_ROWS};
 use faer::{Mat, MatRef};
+use std::borrow::Cow;
 use std::sync::atomic::AtomicBool;
 
 /// KCI test of x independent of y (given z when `z` is Some with >= 1 column).
@@ -79,10 +80,10 @@ pub fn kci_test_cancellable(
 }
 
 /// Peak bytes of one test on n rows with `d_z` conditioning columns: its live n x n matrices
-/// (6, or 9 on the exact-reference path) and, under the GP rule, the hyperparameter fit's
-/// pairwise arrays (see [`gp::fit_bytes`]).
+/// (6, or 10 on the exact-reference path, whose eigendecompositions work on a copy of A) and,
+/// under the GP rule, the hyperparameter fit's pairwise arrays (see [`gp::fit_bytes`]).
 pub fn test_bytes(n: usize, d_z: usize, opts: &KciOptions) -> u64 {
-    let n_mats = if opts.exact_reference { 9 } else { 6 };
+    let n_mats = if opts.exact_reference { 10 } else { 6 };
     let matrices = crate::resources::bytes_for(n, n_mats, 1);
     match opts.width.resolved() {
         WidthRule::Gp(g) if d_z > 0 => {
@@ -137,18 +138,18 @@ pub(crate) fn unconditional_zscored(
         // units (a 1e10 scale makes the kernel constant and p = 1): reproduced on the
         // exact-reference path only, the default stays scale-free.
         WidthRule::Median if opts.exact_reference => (
-            kernel::median_theta_as_given(data.x, opts.seed),
-            kernel::median_theta_as_given(data.y, opts.seed),
+            kernel::median_theta_as_given_cancellable(data.x, opts.seed, cancel)?,
+            kernel::median_theta_as_given_cancellable(data.y, opts.seed, cancel)?,
         ),
         WidthRule::Median => (
-            kernel::median_theta(xs, opts.seed),
-            kernel::median_theta(ys, opts.seed),
+            kernel::median_theta_cancellable(xs, opts.seed, cancel)?,
+            kernel::median_theta_cancellable(ys, opts.seed, cancel)?,
         ),
         WidthRule::Manual(w) => (1.0 / (w * w), 1.0 / (w * w)),
     };
-    let mut kx = gaussian_kernel(xs, tx);
+    let mut kx = gaussian_kernel_cancellable(xs, tx, cancel)?;
     center_in_place(&mut kx);
-    let mut ky = gaussian_kernel(ys, ty);
+    let mut ky = gaussian_kernel_cancellable(ys, ty, cancel)?;
     center_in_place(&mut ky);
     let (stat, _, _) = fused_pair_sums(&kx, &ky);
     let pvalue = match opts.null {
@@ -166,8 +167,10 @@ pub(crate) fn unconditional_zscored(
         }
         NullDistribution::Spectral { samples } => {
             let num_eig = if n > 1000 { n / 2 } else { n };
-            let (ex, _) = linalg::symmetric_eigen(kx.as_ref(), false, "centred kernel of x")?;
-            let (ey, _) = linalg::symmetric_eigen(ky.as_ref(), false, "centred kernel of y")?;
+            let (ex, _) =
+                linalg::symmetric_eigen_cancellable(kx, false, "centred kernel of x", cancel)?;
+            let (ey, _) =
+                linalg::symmetric_eigen_cancellable(ky, false, "centred kernel of y", cancel)?;
             // Top num_eig of each (the reference), then products above 1e-6 of the largest product.
             let mut ex = ex;
             let mut ey = ey;
@@ -204,14 +207,14 @@ pub(crate) fn conditional_from_ab(
 ) -> Result<TestResult> {
     let (stat, mean_fast, var_half) = match b {
         Regressed::Full(b) => fused_pair_sums(a, b),
-        Regressed::Factor(p) => linalg::fused_factor_sums(a, p),
+        Regressed::Factor(p) => linalg::fused_factor_sums_cancellable(a, p, cancel)?,
     };
     if !opts.exact_reference {
         let pvalue = match opts.null {
             NullDistribution::Gamma => gamma_pvalue(stat, mean_fast, 2.0 * var_half),
             NullDistribution::Spectral { samples } => {
-                let ab = hadamard(a, &b.full());
-                let (eig, _) = linalg::symmetric_eigen(ab.as_ref(), false, "A o B")?;
+                let ab = hadamard(a, full_cancellable(b, cancel)?.as_ref());
+                let (eig, _) = linalg::symmetric_eigen_cancellable(ab, false, "A o B", cancel)?;
                 let w = truncate_spectrum(eig, 1e-5, a.nrows());
                 spectral_pvalue(&w, stat, 1.0, samples, seed, cancel)?
             }
@@ -223,15 +226,20 @@ pub(crate) fn conditional_from_ab(
         .checked("conditional KCI test");
     }
     // Reference path: truncated eigen-reconstructions A_k, B_k.
-    let b = b.full();
-    let ak = truncated_reconstruction(a, "A = R Kx R")?;
-    let bk = truncated_reconstruction(&b, "B = R Ky R")?;
+    // The decompositions own their input (see `linalg::symmetric_eigen_cancellable`): A and B
+    // stay the caller's, so each is copied in turn.
+    let ak = truncated_reconstruction(a.clone(), "A = R Kx R", cancel)?;
+    let bk = truncated_reconstruction(
+        full_cancellable(b, cancel)?.into_owned(),
+        "B = R Ky R",
+        cancel,
+    )?;
     let (_, mean, var_half) = fused_pair_sums(&ak, &bk);
     let pvalue = match opts.null {
         NullDistribution::Gamma => gamma_pvalue(stat, mean, 2.0 * var_half),
         NullDistribution::Spectral { samples } => {
             let ab = hadamard(&ak, &bk);
-            let (eig, _) = linalg::symmetric_eigen(ab.as_ref(), false, "A_k o B_k")?;
+            let (eig, _) = linalg::symmetric_eigen_cancellable(ab, false, "A_k o B_k", cancel)?;
             let w = truncate_spectrum(eig, 1e-5, a.nrows());
             spectral_pvalue(&w, stat, 1.0, samples, seed, cancel)?
         }
@@ -243,20 +251,27 @@ pub(crate) fn conditional_from_ab(
     .checked("conditional KCI test")
 }
 
+/// B in full: borrowed, or formed from its factor P as P P^T (polling `cancel`).
+fn full_cancellable<'b>(b: &'b Regressed, cancel: &AtomicBool) -> Result<Cow<'b, Mat<f64>>> {
+    Ok(match b {
+        Regressed::Full(m) => Cow::Borrowed(m),
+        Regressed::Factor(p) => Cow::Owned(linalg::outer_gram_cancellable(p.clone(), cancel)?),
+    })
+}
+
 fn hadamard(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
     Mat::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)] * b[(i, j)])
 }
 
 /// V_k W_k V_k^T over the eigenpairs with eigenvalue > 1e-5 * the largest (reference truncation).
-fn truncated_reconstruction(m: &Mat<f64>, what: &str) -> Result<Mat<f64>> {
-    let (vals, vecs) = linalg::symmetric_eigen(m.as_ref(), true, what)?;
+fn truncated_reconstruction(m: Mat<f64>, what: &str, cancel: &AtomicBool) -> Result<Mat<f64>> {
+    let n = m.nrows();
+    let (vals, vecs) = linalg::symmetric_eigen_cancellable(m, true, what, cancel)?;
     let v = vecs.expect("vectors requested");
     let max = vals.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     let keep: Vec<usize> = (0..vals.len()).filter(|&k| vals[k] > max * 1e-5).collect();
-    let scaled = Mat::from_fn(m.nrows(), keep.len(), |i, c| {
-        v[(i, keep[c])] * vals[keep[c]].sqrt()
-    });
-    Ok(linalg::outer_gram(scaled.as_ref()))
+    let scaled = Mat::from_fn(n, keep.len(), |i, c| v[(i, keep[c])] * vals[keep[c]].sqrt());
+    linalg::outer_gram_cancellable(scaled, cancel)
 }
 
 /// Conditional test on z-scored x, y and z (z without constant columns, >= 1 column).
@@ -276,9 +291,9 @@ pub(crate) fn conditional_zscored(
         // The target kernel is built beside R and A (independent rayon tasks).
         let (input, ky) = rayon::join(
             || conditioner.regress_input(xs, cancel),
-            || conditioner.target_kernel(ys),
+            || conditioner.target_kernel_cancellable(ys, cancel),
         );
-        let input = input?;
+        let (input, ky) = (input?, ky?);
         let b = match input.shared_regression() {
             Some(r) => conditioner.regress_kernel(r, &ky, cancel)?,
             None => conditioner.regress_target(Some(&input), ys, cancel)?,
@@ -313,10 +328,10 @@ mod tests {
         let (zs, _) = kernel::zscore(z.as_ref());
         let xaug = kernel::hstack_scaled(xs.as_ref(), zs.as_ref(), 0.5);
         let t = kernel::empirical_theta_kci(n, 3);
-        let mut kz = gaussian_kernel(zs.as_ref(), t);
+        let mut kz = kernel::gaussian_kernel(zs.as_ref(), t);
         center_in_place(&mut kz);
         let r = regression_operator(kz, 1e-3, &AtomicBool::new(false)).unwrap();
-        let mut kx = gaussian_kernel(xaug.as_ref(), t);
+        let mut kx = kernel::gaussian_kernel(xaug.as_ref(), t);
         center_in_place(&mut kx);
         let a = r.sandwich(kx, false);
         let go = AtomicBool::new(false);

@@ -1,11 +1,12 @@
 //! Pre-processing and Gaussian kernels with the reference semantics (causal-learn 0.1.4.8):
 //! z-scoring with ddof = 1, k(a, b) = exp(-theta/2 ||a - b||^2), centring H K H, the width
 //! rules and a pivoted-Cholesky low-rank factor.
-use crate::error::{FocusError, Result};
+use crate::error::{check_cancel, FocusError, Result};
 use faer::{Mat, MatRef};
 use rand::seq::index::sample;
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use std::sync::atomic::AtomicBool;
 
 /// Columns z-scored with the sample standard deviation (ddof = 1). A constant column (all
 /// values equal) becomes all zeros (causal-learn's NaN -> 0); its index is returned in the
@@ -114,6 +115,20 @@ fn sq_dist(x: MatRef<'_, f64>, a: usize, b: usize) -> f64 {
 
 /// Gaussian kernel matrix `exp(-theta/2 ||x_a - x_b||^2)` (n x n, symmetric, unit diagonal).
 pub fn gaussian_kernel(x: MatRef<'_, f64>, theta: f64) -> Mat<f64> {
+    match gaussian_kernel_cancellable(x, theta, &AtomicBool::new(false)) {
+        Ok(k) => k,
+        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+    }
+}
+
+/// [`gaussian_kernel`] that stops with [`FocusError::Interrupted`] soon after `cancel` is set:
+/// it is polled before every column of the lower triangle (n d multiply-adds and n exps each),
+/// so a kernel on thousands of rows or columns does not run to its end after Ctrl-C.
+pub fn gaussian_kernel_cancellable(
+    x: MatRef<'_, f64>,
+    theta: f64,
+    cancel: &AtomicBool,
+) -> Result<Mat<f64>> {
     let n = x.nrows();
     let d = x.ncols();
     // Row-major copy: the inner distance loop then reads contiguous memory.
@@ -125,6 +140,7 @@ pub fn gaussian_kernel(x: MatRef<'_, f64>, theta: f64) -> Mat<f64> {
     let half = -0.5 * theta;
     crate::linalg::clear_upper_vector_state();
     for b in 0..n {
+        check_cancel(cancel)?;
         let rb = &rows[b * d..(b + 1) * d];
         let col = k.col_as_slice_mut(b);
         col[b] = 1.0;
@@ -135,7 +151,7 @@ pub fn gaussian_kernel(x: MatRef<'_, f64>, theta: f64) -> Mat<f64> {
         }
     }
     crate::linalg::mirror_lower(&mut k);
-    k
+    Ok(k)
 }
 
 /// H K H in place (K symmetric): K - row means - column means + grand mean.
@@ -193,6 +209,15 @@ pub fn empirical_theta_kci(n: usize, d_z: usize) -> f64 {
 /// `x` (a seeded subsample of 1000 rows when n > 1000), theta = 1 / (2 md^2). All rows equal
 /// (no non-zero distance): theta = 1 (the kernel is constant anyway).
 pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
+    match median_theta_cancellable(x, seed, &AtomicBool::new(false)) {
+        Ok(theta) => theta,
+        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+    }
+}
+
+/// [`median_theta`] polling `cancel` before every row's distances (up to 1000 rows against
+/// the rest, d subtractions each: wide data make the pairs the slow part).
+pub fn median_theta_cancellable(x: MatRef<'_, f64>, seed: u64, cancel: &AtomicBool) -> Result<f64> {
     let n = x.nrows();
     let idx: Vec<usize> = if n > 1000 {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -204,6 +229,7 @@ pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
     };
     let mut dists = Vec::with_capacity(idx.len() * idx.len() / 2);
     for (p, &a) in idx.iter().enumerate() {
+        check_cancel(cancel)?;
         for &b in &idx[p + 1..] {
             let d = sq_dist(x, a, b).sqrt();
             if d > 0.0 {
@@ -212,7 +238,7 @@ pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
         }
     }
     if dists.is_empty() {
-        return 1.0;
+        return Ok(1.0);
     }
     // numpy's median over the full symmetric matrix counts every pair twice: same median.
     dists.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -222,7 +248,7 @@ pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
     } else {
         0.5 * (dists[m / 2 - 1] + dists[m / 2])
     };
-    1.0 / (2.0 * md * md)
+    Ok(1.0 / (2.0 * md * md))
 }
 
 /// [`median_theta`] of data as given (not z-scored), safe at any magnitude: data whose largest
@@ -231,16 +257,28 @@ pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
 /// that the units push beyond f64 (data near 1e-160 or 1e160) comes back as inf or 0, the width
 /// rule's own answer there.
 pub fn median_theta_as_given(x: MatRef<'_, f64>, seed: u64) -> f64 {
+    match median_theta_as_given_cancellable(x, seed, &AtomicBool::new(false)) {
+        Ok(theta) => theta,
+        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+    }
+}
+
+/// [`median_theta_as_given`] polling `cancel` as [`median_theta_cancellable`] does.
+pub fn median_theta_as_given_cancellable(
+    x: MatRef<'_, f64>,
+    seed: u64,
+    cancel: &AtomicBool,
+) -> Result<f64> {
     let max_abs = (0..x.ncols())
         .flat_map(|c| (0..x.nrows()).map(move |r| x[(r, c)].abs()))
         .fold(0.0, f64::max);
     let (s1, s2) = safe_scale(max_abs);
     if (s1, s2) == (1.0, 1.0) {
-        return median_theta(x, seed);
+        return median_theta_cancellable(x, seed, cancel);
     }
     let scaled = Mat::from_fn(x.nrows(), x.ncols(), |r, c| x[(r, c)] * s1 * s2);
     // theta scales as 1 / distance^2: distances of the scaled data are s1 s2 times larger.
-    median_theta(scaled.as_ref(), seed) * s1 * s1 * s2 * s2
+    Ok(median_theta_cancellable(scaled.as_ref(), seed, cancel)? * s1 * s1 * s2 * s2)
 }
 
 /// Pivoted Cholesky factor G (n x r) of the Gaussian kernel of `x` with precision `theta`,
@@ -405,6 +443,56 @@ mod tests {
         for j in 0..3 {
             assert!(kc.col_as_slice(j).iter().sum::<f64>().abs() < 1e-14);
         }
+    }
+
+    /// The kernel build and the median width stop with Interrupted once the flag is set
+    /// (before, or 20 ms into a build that takes far longer), and give the same values
+    /// through both entry points otherwise.
+    #[test]
+    fn kernel_builds_stop_once_cancelled() {
+        use std::sync::atomic::Ordering;
+        let (n, d) = (2000, 500);
+        let x = Mat::from_fn(n, d, |r, c| ((r * 7 + c * 13) % 101) as f64 / 50.0 - 1.0);
+        let set = AtomicBool::new(true);
+        assert!(matches!(
+            gaussian_kernel_cancellable(x.as_ref(), 0.01, &set),
+            Err(FocusError::Interrupted)
+        ));
+        assert!(matches!(
+            median_theta_cancellable(x.as_ref(), 0, &set),
+            Err(FocusError::Interrupted)
+        ));
+        assert!(matches!(
+            median_theta_as_given_cancellable(x.as_ref(), 0, &set),
+            Err(FocusError::Interrupted)
+        ));
+        let go = AtomicBool::new(false);
+        let small = x.as_ref().subrows(0, 50);
+        let k = gaussian_kernel_cancellable(small, 0.01, &go).unwrap();
+        assert_eq!(k, gaussian_kernel(small, 0.01));
+        assert_eq!(
+            median_theta_cancellable(small, 3, &go).unwrap(),
+            median_theta(small, 3)
+        );
+        // n^2 d / 2 = 1e9 multiply-adds: well over 20 ms on any machine.
+        let cancel = AtomicBool::new(false);
+        let started = std::time::Instant::now();
+        let outcome = std::thread::scope(|scope| {
+            scope.spawn(|| {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                cancel.store(true, Ordering::Relaxed);
+            });
+            gaussian_kernel_cancellable(x.as_ref(), 0.01, &cancel)
+        });
+        let waited = started.elapsed();
+        assert!(matches!(outcome, Err(FocusError::Interrupted)));
+        let t = std::time::Instant::now();
+        gaussian_kernel(x.as_ref(), 0.01);
+        let whole = t.elapsed();
+        assert!(
+            waited < whole / 2,
+            "stopped after {waited:?}; the whole build takes {whole:?}"
+        );
     }
 
     #[test]

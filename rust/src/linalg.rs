@@ -198,23 +198,20 @@ impl RegressionOperator {
     }
 
     fn explicit(&self) -> Mat<f64> {
-        let n = self.chol.nrows();
-        let mut linv = Mat::<f64>::zeros(n, n);
-        faer::linalg::triangular_inverse::invert_lower_triangular(
-            linv.as_mut(),
-            self.chol.as_ref(),
-            Par::Seq,
-        );
-        let mut out = Mat::<f64>::zeros(n, n);
-        product(
-            out.as_mut(),
-            BlockStructure::TriangularLower,
-            (linv.as_ref().transpose(), BlockStructure::TriangularUpper),
-            (linv.as_ref(), BlockStructure::TriangularLower),
-            self.eps,
-        );
-        mirror_lower(&mut out);
-        out
+        explicit_inverse(self.chol.as_ref(), self.eps)
+    }
+
+    /// [`RegressionOperator::full`] through [`run_interruptible`] (on a copy of the factor)
+    /// when R is not formed yet.
+    fn full_cancellable(&self, cancel: &AtomicBool) -> Result<&Mat<f64>> {
+        if let Some(r) = self.full.get() {
+            return Ok(r);
+        }
+        let (chol, eps) = (self.chol.clone(), self.eps);
+        let r = run_interruptible(chol.nrows(), "the explicit R", cancel, move || {
+            Ok(explicit_inverse(chol.as_ref(), eps))
+        })?;
+        Ok(self.full.get_or_init(|| r))
     }
 
     /// R K R for a symmetric positive semi-definite K (consumed).
@@ -239,9 +236,10 @@ impl RegressionOperator {
         cancel: &AtomicBool,
     ) -> Result<Mat<f64>> {
         if exact {
-            return Ok(self.explicit_sandwich(k));
+            return self.explicit_sandwich_cancellable(k, cancel);
         }
-        self.sandwich_from_factor_cancellable(jittered_factor(k), cancel)
+        let factored = jittered_factor_cancellable(k, cancel)?;
+        self.sandwich_from_factor_cancellable(factored, cancel)
     }
 
     /// R K R from the outcome of [`jittered_factor`] (consumed): from C, E = L^-T (L^-1 C) in
@@ -259,6 +257,9 @@ impl RegressionOperator {
         factored: JitteredFactor,
         cancel: &AtomicBool,
     ) -> Result<Mat<f64>> {
+        if let JitteredFactor::Unfactored(k) = factored {
+            return self.explicit_sandwich_cancellable(k, cancel);
+        }
         let out = self.sandwich_skipping_on(factored, cancel);
         // Once `cancel` is set the remaining blocks were skipped: `out` is incomplete.
         check_cancel(cancel)?;
@@ -283,6 +284,19 @@ impl RegressionOperator {
     /// R K R by the explicit R: R (K R), as the reference computes it.
     pub fn explicit_sandwich(&self, k: Mat<f64>) -> Mat<f64> {
         sandwich(self.full().as_ref(), k.as_ref())
+    }
+
+    /// [`RegressionOperator::explicit_sandwich`] through [`run_interruptible`] (the forming of
+    /// R, then the two n^3 products on a copy of R).
+    pub fn explicit_sandwich_cancellable(
+        &self,
+        k: Mat<f64>,
+        cancel: &AtomicBool,
+    ) -> Result<Mat<f64>> {
+        let r = self.full_cancellable(cancel)?.clone();
+        run_interruptible(k.nrows(), "the product R K R", cancel, move || {
+            Ok(sandwich(r.as_ref(), k.as_ref()))
+        })
     }
 
     /// E = L^-T (L^-1 C) in place, C lower triangular. Column blocks are independent, so they
@@ -310,6 +324,23 @@ impl RegressionOperator {
                 solve_upper_triangular_in_place(l.transpose(), block, Par::Seq);
             });
     }
+}
+
+/// R = eps L^-T L^-1 from the lower Cholesky factor L of K + eps I.
+fn explicit_inverse(chol: MatRef<'_, f64>, eps: f64) -> Mat<f64> {
+    let n = chol.nrows();
+    let mut linv = Mat::<f64>::zeros(n, n);
+    faer::linalg::triangular_inverse::invert_lower_triangular(linv.as_mut(), chol, Par::Seq);
+    let mut out = Mat::<f64>::zeros(n, n);
+    product(
+        out.as_mut(),
+        BlockStructure::TriangularLower,
+        (linv.as_ref().transpose(), BlockStructure::TriangularUpper),
+        (linv.as_ref(), BlockStructure::TriangularLower),
+        eps,
+    );
+    mirror_lower(&mut out);
+    out
 }
 
 /// What [`jittered_factor`] gives back: the factor, or K itself (unchanged) when it is not
@@ -541,6 +572,81 @@ pub fn symmetric_eigen(
     Ok((vals, u))
 }
 
+/// Order below which [`run_interruptible`] runs its job on the calling thread: under about a
+/// tenth of a second of dense work, less than a thread start is worth.
+const DETACHED_MIN_ORDER: usize = 256;
+
+/// How often the caller of a detached job looks at the cancel flag.
+const DETACHED_POLL: std::time::Duration = std::time::Duration::from_millis(10);
+
+/// Runs `job`, a dense faer computation on an `order` x `order` problem that has no point at
+/// which it could be stopped from the outside, so that the caller returns
+/// [`FocusError::Interrupted`] within [`DETACHED_POLL`] of `cancel` being set.
+///
+/// From [`DETACHED_MIN_ORDER`] up, the job runs on a thread of its own that owns its inputs
+/// (the same sequential faer calls as on the calling thread, so the same bits) while the
+/// caller waits on it and polls the flag. Once interrupted, the caller returns at once and the
+/// abandoned job keeps one core busy, and holds its matrices, until it ends; its result is
+/// then dropped. A panic on that thread is carried back to the caller, as if it had run there.
+pub fn run_interruptible<T, F>(order: usize, what: &str, cancel: &AtomicBool, job: F) -> Result<T>
+where
+    T: Send + 'static,
+    F: FnOnce() -> Result<T> + Send + 'static,
+{
+    check_cancel(cancel)?;
+    if order < DETACHED_MIN_ORDER {
+        return job();
+    }
+    let (sender, receiver) = std::sync::mpsc::sync_channel(1);
+    std::thread::Builder::new()
+        .name("focus-rs-dense".into())
+        .spawn(move || {
+            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(job));
+            // The receiver is gone when the caller was interrupted: nothing is waiting.
+            let _ = sender.send(outcome);
+        })
+        .map_err(|e| FocusError::Numerical(format!("could not start a thread for {what}: {e}")))?;
+    loop {
+        match receiver.recv_timeout(DETACHED_POLL) {
+            Ok(Ok(result)) => return result,
+            Ok(Err(panic)) => std::panic::resume_unwind(panic),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => check_cancel(cancel)?,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                return Err(FocusError::Numerical(format!(
+                    "{what} stopped without a result"
+                )))
+            }
+        }
+    }
+}
+
+/// [`symmetric_eigen`] (`m` consumed) that returns [`FocusError::Interrupted`] soon after
+/// `cancel` is set, through [`run_interruptible`]: faer's tridiagonal reduction is one
+/// unblocked loop of rank-2 updates and its tridiagonal eigensolvers (QR, divide and conquer)
+/// are private to faer, so there is no step boundary to poll at. After Ctrl-C the abandoned
+/// decomposition runs on (n = 6000 with vectors: about a minute of one core).
+pub fn symmetric_eigen_cancellable(
+    m: Mat<f64>,
+    vectors: bool,
+    what: &str,
+    cancel: &AtomicBool,
+) -> Result<(Vec<f64>, Option<Mat<f64>>)> {
+    let what_owned = what.to_owned();
+    run_interruptible(
+        m.nrows(),
+        &format!("the eigendecomposition of {what}"),
+        cancel,
+        move || symmetric_eigen(m.as_ref(), vectors, &what_owned),
+    )
+}
+
+/// [`outer_gram`] (`p` consumed) through [`run_interruptible`].
+pub fn outer_gram_cancellable(p: Mat<f64>, cancel: &AtomicBool) -> Result<Mat<f64>> {
+    run_interruptible(p.nrows(), "the product P P^T", cancel, move || {
+        Ok(outer_gram(p.as_ref()))
+    })
+}
+
 /// Sums over the symmetric pair (A, B) in one pass over the lower triangle:
 /// `(sum A o B, sum_t A_tt B_tt, sum (A o B)^2)`.
 pub fn fused_pair_sums(a: &Mat<f64>, b: &Mat<f64>) -> (f64, f64, f64) {
@@ -576,12 +682,26 @@ fn fuse_lower_column(ca: &[f64], cb: &[f64], [s_off, s_diag, q_off, q_diag]: [&m
 /// As [`fused_pair_sums`] with B = P P^T given by its factor P (n x r), without forming B:
 /// column s of B's lower triangle is accumulated in a buffer (r axpys), then fused with A.
 pub fn fused_factor_sums(a: &Mat<f64>, p: &Mat<f64>) -> (f64, f64, f64) {
+    match fused_factor_sums_cancellable(a, p, &AtomicBool::new(false)) {
+        Ok(sums) => sums,
+        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+    }
+}
+
+/// [`fused_factor_sums`] polling `cancel` before every column (n r multiply-adds each: the
+/// n^2 r of the whole is a few seconds at n = 6000 and the largest target rank).
+pub fn fused_factor_sums_cancellable(
+    a: &Mat<f64>,
+    p: &Mat<f64>,
+    cancel: &AtomicBool,
+) -> Result<(f64, f64, f64)> {
     let n = a.nrows();
     let r = p.ncols();
     let cols: Vec<&[f64]> = (0..r).map(|k| p.col_as_slice(k)).collect();
     let mut buf = vec![0.0f64; n];
     let (mut s_off, mut s_diag, mut q_off, mut q_diag) = (0.0, 0.0, 0.0, 0.0);
     for j in 0..n {
+        check_cancel(cancel)?;
         let b = &mut buf[j..];
         b.iter_mut().for_each(|v| *v = 0.0);
         for c in &cols {
@@ -596,7 +716,7 @@ pub fn fused_factor_sums(a: &Mat<f64>, p: &Mat<f64>) -> (f64, f64, f64) {
             [&mut s_off, &mut s_diag, &mut q_off, &mut q_diag],
         );
     }
-    (2.0 * s_off + s_diag, s_diag, 2.0 * q_off + q_diag)
+    Ok((2.0 * s_off + s_diag, s_diag, 2.0 * q_off + q_diag))
 }
 
 #[cfg(test)]
@@ -791,6 +911,137 @@ mod tests {
             RegressionOperator::new_cancellable(k, 1e-3, "k", &set_before),
             Err(FocusError::Interrupted)
         ));
+    }
+
+    /// A job that cannot finish until released: the caller returns Interrupted as soon as the
+    /// flag is set, with the job still running (no timing involved).
+    #[test]
+    fn interruptible_job_returns_while_the_job_still_runs() {
+        let cancel = AtomicBool::new(false);
+        let (release, wait) = std::sync::mpsc::channel::<()>();
+        let (started, has_started) = std::sync::mpsc::channel::<()>();
+        let (finished, has_finished) = std::sync::mpsc::channel::<()>();
+        let flag = &cancel;
+        let outcome = std::thread::scope(|scope| {
+            scope.spawn(move || {
+                has_started.recv().unwrap();
+                flag.store(true, Ordering::Relaxed);
+            });
+            run_interruptible(DETACHED_MIN_ORDER, "a held job", &cancel, move || {
+                started.send(()).unwrap();
+                wait.recv().unwrap();
+                finished.send(()).unwrap();
+                Ok(1)
+            })
+        });
+        assert_eq!(outcome, Err(FocusError::Interrupted));
+        assert!(
+            has_finished.try_recv().is_err(),
+            "the caller waited for the job"
+        );
+        release.send(()).unwrap();
+        has_finished.recv().unwrap();
+        // Uncancelled, detached or inline, the job's own result and error come back.
+        let go = AtomicBool::new(false);
+        assert_eq!(
+            run_interruptible(DETACHED_MIN_ORDER, "job", &go, || Ok(7)),
+            Ok(7)
+        );
+        assert_eq!(run_interruptible(1, "job", &go, || Ok(7)), Ok(7));
+        let failed = || -> Result<()> { Err(FocusError::Numerical("no".into())) };
+        assert_eq!(
+            run_interruptible(DETACHED_MIN_ORDER, "job", &go, failed),
+            failed()
+        );
+        // A panic on the job's thread reaches the caller as a panic.
+        let panicked = std::panic::catch_unwind(|| {
+            run_interruptible::<(), _>(DETACHED_MIN_ORDER, "job", &go, || panic!("in the job"))
+        });
+        assert!(panicked.is_err());
+    }
+
+    /// The detached eigendecomposition gives faer's bits, with and without vectors, and stops
+    /// with Interrupted when the flag is set before it or while it runs.
+    #[test]
+    fn eigendecomposition_is_the_same_and_stops_once_cancelled() {
+        let n = 1200;
+        let m = regularised_kernel(n, 5);
+        let go = AtomicBool::new(false);
+        for vectors in [false, true] {
+            let (want_vals, want_vecs) = symmetric_eigen(m.as_ref(), vectors, "m").unwrap();
+            let (vals, vecs) = symmetric_eigen_cancellable(m.clone(), vectors, "m", &go).unwrap();
+            assert!(vals
+                .iter()
+                .zip(&want_vals)
+                .all(|(a, b)| a.to_bits() == b.to_bits()));
+            match (vecs, want_vecs) {
+                (Some(v), Some(w)) => assert!(same_bits(&v, &w)),
+                (None, None) => {}
+                _ => panic!("vectors asked for {vectors}"),
+            }
+        }
+        let set_before = AtomicBool::new(true);
+        assert_eq!(
+            symmetric_eigen_cancellable(m.clone(), true, "m", &set_before),
+            Err(FocusError::Interrupted)
+        );
+        // Set 20 ms into a decomposition that takes far longer (n = 1200 with vectors: a
+        // second or more on one core): it returns Interrupted, long before the decomposition ends.
+        let cancel = AtomicBool::new(false);
+        let started = std::time::Instant::now();
+        let outcome = std::thread::scope(|scope| {
+            scope.spawn(|| {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                cancel.store(true, Ordering::Relaxed);
+            });
+            symmetric_eigen_cancellable(m.clone(), true, "m", &cancel)
+        });
+        let waited = started.elapsed();
+        assert_eq!(outcome, Err(FocusError::Interrupted));
+        let whole = {
+            let t = std::time::Instant::now();
+            symmetric_eigen(m.as_ref(), true, "m").unwrap();
+            t.elapsed()
+        };
+        assert!(
+            waited < whole / 2,
+            "stopped after {waited:?}; the whole decomposition takes {whole:?}"
+        );
+    }
+
+    /// The exact route's explicit R and R K R, and P P^T, through the detached runner: the same
+    /// bits as the direct calls, and Interrupted once the flag is set.
+    #[test]
+    fn explicit_route_is_the_same_and_stops_once_cancelled() {
+        let n = 300;
+        let kz = regularised_kernel(n, 6);
+        let k = regularised_kernel(n, 7);
+        let go = AtomicBool::new(false);
+        let want = RegressionOperator::new(kz.clone(), 1e-3, "kz")
+            .unwrap()
+            .sandwich(k.clone(), true);
+        let op = RegressionOperator::new(kz.clone(), 1e-3, "kz").unwrap();
+        let got = op.sandwich_cancellable(k.clone(), true, &go).unwrap();
+        assert!(same_bits(&got, &want));
+        let p = Mat::from_fn(n, 40, |i, c| ((i * (c + 1)) as f64 * 0.01).sin());
+        assert!(same_bits(
+            &outer_gram_cancellable(p.clone(), &go).unwrap(),
+            &outer_gram(p.as_ref())
+        ));
+        let set = AtomicBool::new(true);
+        let fresh = RegressionOperator::new(kz, 1e-3, "kz").unwrap();
+        assert_eq!(
+            fresh.sandwich_cancellable(k.clone(), true, &set).err(),
+            Some(FocusError::Interrupted)
+        );
+        assert_eq!(
+            op.sandwich_cancellable(k, false, &set).err(),
+            Some(FocusError::Interrupted)
+        );
+        assert_eq!(
+            outer_gram_cancellable(p, &set).err(),
+            Some(FocusError::Interrupted)
+        );
     }
 
     #[test]

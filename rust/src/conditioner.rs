@@ -330,6 +330,16 @@ pub(crate) fn index_coefficients(
     zs: MatRef<'_, f64>,
     target: faer::ColRef<'_, f64>,
 ) -> Result<Option<Mat<f64>>> {
+    index_coefficients_cancellable(zs, target, &AtomicBool::new(false))
+}
+
+/// [`index_coefficients`] polling `cancel` between the panels of the d x d factorisation (d^3 / 3
+/// multiply-adds: half a minute for a z of 10,000 columns).
+pub(crate) fn index_coefficients_cancellable(
+    zs: MatRef<'_, f64>,
+    target: faer::ColRef<'_, f64>,
+    cancel: &AtomicBool,
+) -> Result<Option<Mat<f64>>> {
     let (n, d) = (zs.nrows(), zs.ncols());
     if d < 2 {
         return Ok(None);
@@ -345,7 +355,12 @@ pub(crate) fn index_coefficients(
             .map(|i| zs[(i, k)] * (target[i] - mean_t))
             .sum::<f64>()
     });
-    linalg::cholesky_in_place(&mut gram, "the z Gram matrix of the GP index fit")?;
+    check_cancel(cancel)?;
+    linalg::cholesky_in_place_cancellable(
+        &mut gram,
+        "the z Gram matrix of the GP index fit",
+        cancel,
+    )?;
     linalg::cholesky_solve_in_place(&gram, &mut b);
     Ok(Some(b))
 }
@@ -356,9 +371,10 @@ pub(crate) fn index_coefficients(
 fn with_index_column(
     zs: MatRef<'_, f64>,
     target: faer::ColRef<'_, f64>,
+    cancel: &AtomicBool,
 ) -> Result<Option<Mat<f64>>> {
     let (n, d) = (zs.nrows(), zs.ncols());
-    let Some(b) = index_coefficients(zs, target)? else {
+    let Some(b) = index_coefficients_cancellable(zs, target, cancel)? else {
         return Ok(None);
     };
     let u = linalg::matmul(zs, b.as_ref());
@@ -388,7 +404,7 @@ pub(crate) fn gp_regressed(
 ) -> Result<Regressed> {
     let targets = gp_targets(data, theta)?;
     let z_index = if gp_opts.index_feature {
-        with_index_column(zs, targets.col(0))?
+        with_index_column(zs, targets.col(0), cancel)?
     } else {
         None
     };
@@ -436,7 +452,10 @@ mod tests {
         let (zs, _) = kernel::zscore(z.as_ref());
         let index: Vec<f64> = (0..n).map(|i| zs[(i, 0)] - 2.0 * zs[(i, 2)]).collect();
         let t = Mat::from_fn(n, 1, |i, _| 3.0 * index[i] + 5.0);
-        let za = with_index_column(zs.as_ref(), t.col(0)).unwrap().unwrap();
+        let go = AtomicBool::new(false);
+        let za = with_index_column(zs.as_ref(), t.col(0), &go)
+            .unwrap()
+            .unwrap();
         assert_eq!(za.ncols(), 4);
         let m = index.iter().sum::<f64>() / n as f64;
         let sd = (index.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n as f64 - 1.0)).sqrt();
@@ -445,7 +464,7 @@ mod tests {
             assert_eq!(za[(i, 1)], zs[(i, 1)]);
         }
         // One z column: nothing to add.
-        assert!(with_index_column(zs.subcols(0, 1), t.col(0))
+        assert!(with_index_column(zs.subcols(0, 1), t.col(0), &go)
             .unwrap()
             .is_none());
     }

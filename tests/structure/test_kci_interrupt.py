@@ -6,7 +6,8 @@ stops it within a small share of the test's own time instead of after the step.
 - the eigendecompositions of the spectral null and of the exact-reference route (and its explicit R
   and R K R), which faer cannot stop from the outside: they run on a thread of their own that the
   interrupted test leaves behind;
-- the kernel builds (a column at a time), here an unconditional test on wide data.
+- the kernel builds (a column at a time), here an unconditional test on wide data, and the GP rule's
+  index fit on a wide z (its d_z x d_z factorisation, in panels).
 """
 
 import os
@@ -144,11 +145,17 @@ def _bound(whole: float) -> float:
     return min(STOP_WITHIN_SECONDS, 0.1 * whole + 0.25)
 
 
+# Where the signals land, as shares of the uninterrupted test: one run each. On a loaded machine a
+# run's steps shift by a tenth of the test or more, so one signal could land at the end of an
+# unpolled step; of three, at least one lands well inside one.
+SHARES = (0.25, 0.5, 0.75)
+AT_SHARES = [lambda whole, share=share: share * whole for share in SHARES]
+
+
 def test_sigint_inside_the_spectral_eigendecompositions_stops_at_once():
     """The spectral null of an unconditional test on the exact-reference route: after two O(n^2)
     kernels, nearly all its time is two eigendecompositions of the n x n centred kernels (about
-    half each) before a few draws. The signal lands three quarters into the test, inside the
-    second one."""
+    half each) before a few draws."""
     waits, whole = _interrupt(
         """
         n = 2000
@@ -161,7 +168,7 @@ def test_sigint_inside_the_spectral_eigendecompositions_stops_at_once():
         print(f"timed {whole:.4f}", flush=True)
         """,
         "kci_test(x, y, **options)",
-        [lambda whole: 0.75 * whole],
+        AT_SHARES,
     )
     _assert_stopped(waits, whole, _bound(whole))
 
@@ -169,8 +176,7 @@ def test_sigint_inside_the_spectral_eigendecompositions_stops_at_once():
 def test_sigint_anywhere_in_the_exact_reference_route_stops_at_once():
     """The conditional test on the exact-reference route: the explicit R, the products R (K R) of A
     and B, then two eigendecompositions with vectors (A and B, truncated and rebuilt), one step
-    after the other and each a sizeable share of the test. Signals at a quarter, half and three
-    quarters of the test land in different steps."""
+    after the other and each a sizeable share of the test."""
     waits, whole = _interrupt(
         """
         n = 1500
@@ -184,7 +190,7 @@ def test_sigint_anywhere_in_the_exact_reference_route_stops_at_once():
         print(f"timed {whole:.4f}", flush=True)
         """,
         "kci_test(x, y, z, **options)",
-        [lambda whole, share=share: share * whole for share in (0.25, 0.5, 0.75)],
+        AT_SHARES,
     )
     _assert_stopped(waits, whole, _bound(whole))
 
@@ -194,7 +200,7 @@ def test_sigint_inside_a_kernel_build_stops_at_once():
     of x's kernel. The signal lands a third of the way in."""
     waits, whole = _interrupt(
         """
-        n = 1500
+        n = 2000
         x = rng.normal(size=(n, 1000))
         y = x[:, :1] + rng.normal(size=(n, 1))
         """,
@@ -204,5 +210,26 @@ def test_sigint_inside_a_kernel_build_stops_at_once():
         """,
         'kci_test(x, y, kernel_width="empirical")',
         [lambda whole: whole / 3],
+    )
+    _assert_stopped(waits, whole, _bound(whole))
+
+
+def test_sigint_inside_the_gp_index_fit_of_a_wide_z_stops_at_once():
+    """The GP rule's index column is a ridge least-squares fit on z: with 5 rows and 5000 columns of
+    z most of the test's time is the d_z x d_z Cholesky factorisations of that fit (one for x's side,
+    one for y's)."""
+    waits, whole = _interrupt(
+        """
+        n, d_z = 5, 5000
+        z = rng.normal(size=(n, d_z))
+        x = z[:, :1] + rng.normal(size=(n, 1))
+        y = z[:, 1:2] + rng.normal(size=(n, 1))
+        """,
+        """
+        whole = seconds(x, y, z, kernel_width="gp")
+        print(f"timed {whole:.4f}", flush=True)
+        """,
+        'kci_test(x, y, z, kernel_width="gp")',
+        AT_SHARES,
     )
     _assert_stopped(waits, whole, _bound(whole))

@@ -450,7 +450,6 @@ mod tests {
     /// through both entry points otherwise.
     #[test]
     fn kernel_builds_stop_once_cancelled() {
-        use std::sync::atomic::Ordering;
         let (n, d) = (2000, 500);
         let x = Mat::from_fn(n, d, |r, c| ((r * 7 + c * 13) % 101) as f64 / 50.0 - 1.0);
         let set = AtomicBool::new(true);
@@ -475,16 +474,9 @@ mod tests {
             median_theta(small, 3)
         );
         // n^2 d / 2 = 1e9 multiply-adds: well over 20 ms on any machine.
-        let cancel = AtomicBool::new(false);
-        let started = std::time::Instant::now();
-        let outcome = std::thread::scope(|scope| {
-            scope.spawn(|| {
-                std::thread::sleep(std::time::Duration::from_millis(20));
-                cancel.store(true, Ordering::Relaxed);
-            });
-            gaussian_kernel_cancellable(x.as_ref(), 0.01, &cancel)
+        let (outcome, waited) = crate::linalg::run_cancelled_after_20_ms(|cancel| {
+            gaussian_kernel_cancellable(x.as_ref(), 0.01, cancel)
         });
-        let waited = started.elapsed();
         assert!(matches!(outcome, Err(FocusError::Interrupted)));
         let t = std::time::Instant::now();
         gaussian_kernel(x.as_ref(), 0.01);

@@ -719,6 +719,24 @@ pub fn fused_factor_sums_cancellable(
     Ok((2.0 * s_off + s_diag, s_diag, 2.0 * q_off + q_diag))
 }
 
+/// Runs `job` with a cancel flag that another thread sets 20 ms after the start; returns the
+/// job's outcome and how long it ran (the tests of the polls inside long steps).
+#[cfg(test)]
+pub(crate) fn run_cancelled_after_20_ms<T>(
+    job: impl FnOnce(&AtomicBool) -> T,
+) -> (T, std::time::Duration) {
+    let cancel = AtomicBool::new(false);
+    let started = std::time::Instant::now();
+    let outcome = std::thread::scope(|scope| {
+        scope.spawn(|| {
+            std::thread::sleep(std::time::Duration::from_millis(20));
+            cancel.store(true, Ordering::Relaxed);
+        });
+        job(&cancel)
+    });
+    (outcome, started.elapsed())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -987,16 +1005,9 @@ mod tests {
         );
         // Set 20 ms into a decomposition that takes far longer (n = 1200 with vectors: a
         // second or more on one core): it returns Interrupted, long before the decomposition ends.
-        let cancel = AtomicBool::new(false);
-        let started = std::time::Instant::now();
-        let outcome = std::thread::scope(|scope| {
-            scope.spawn(|| {
-                std::thread::sleep(std::time::Duration::from_millis(20));
-                cancel.store(true, Ordering::Relaxed);
-            });
-            symmetric_eigen_cancellable(m.clone(), true, "m", &cancel)
+        let (outcome, waited) = run_cancelled_after_20_ms(|cancel| {
+            symmetric_eigen_cancellable(m.clone(), true, "m", cancel)
         });
-        let waited = started.elapsed();
         assert_eq!(outcome, Err(FocusError::Interrupted));
         let whole = {
             let t = std::time::Instant::now();

@@ -34,9 +34,13 @@ pub fn kci_test(
     kci_test_cancellable(x, y, z, opts, &AtomicBool::new(false))
 }
 
-/// [`kci_test`] that returns [`FocusError::Interrupted`] soon after `cancel` is set (polled
+/// [`kci_test`] that returns [`FocusError::Interrupted`] soon after `cancel` is set: polled
 /// between the panels of the Cholesky factorisations, the blocks of the R K R products, the
-/// spectral null's draws and the GP optimiser's steps; not inside an eigendecomposition).
+/// columns of the kernel builds, median widths and factor sums, the spectral null's draws and
+/// the GP optimiser's steps; the eigendecompositions and the exact route's explicit products
+/// run on a detached thread that is left to finish on its own (see
+/// [`linalg::run_interruptible`]). Not polled: the pivoted-Cholesky factors (of the target
+/// kernel, rank <= 200, and of the GP targets, rank <= 600) and the solves R Q with them.
 pub fn kci_test_cancellable(
     x: MatRef<'_, f64>,
     y: MatRef<'_, f64>,

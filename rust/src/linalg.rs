@@ -624,7 +624,7 @@ where
 /// `cancel` is set, through [`run_interruptible`]: faer's tridiagonal reduction is one
 /// unblocked loop of rank-2 updates and its tridiagonal eigensolvers (QR, divide and conquer)
 /// are private to faer, so there is no step boundary to poll at. After Ctrl-C the abandoned
-/// decomposition runs on (n = 6000 with vectors: about a minute of one core).
+/// decomposition runs on to its end (n = 2000 without vectors: about 2 s of one core).
 pub fn symmetric_eigen_cancellable(
     m: Mat<f64>,
     vectors: bool,

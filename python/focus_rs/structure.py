@@ -102,6 +102,7 @@ def kci_test(
     n_jobs: int | None = None,
     large_n: LargeNRoute = "auto",
     block_size: int | None = None,
+    episode_starts: Any = None,
 ) -> KCIResult:
     """Kernel (conditional) independence test of x and y given z.
 
@@ -119,6 +120,10 @@ def kci_test(
             test over every row, kernel_width "auto"/"gp", Gamma null), "residual" (the
             cross-fitted residual test with a batch-means F null, >= 500 rows) or "subsample" (exact).
         block_size: rows per block of the block test (None: n / 100 within [100, 500]).
+        episode_starts: first row of each episode (sorted, starting at 0), when the rows are
+            time steps of episodes laid end to end: the residual test then makes its batch means
+            of whole episodes. Only the residual route reads them (the exact and block tests
+            assume independent rows), so another route with episode_starts is an error.
 
     With `kernel_width="empirical", null="gamma"` this reproduces causal-learn 0.1.4.8's
     `KCI_CInd().compute_pvalue(x, y, z)` (`KCI_UInd` when z is None), except that p comes from
@@ -151,12 +156,22 @@ def kci_test(
         raise InvalidOptionError(
             "large_n='residual' needs kernel_width 'auto' or 'gp', null='gamma' and exact_reference=False"
         )
-    if route == "residual" or (route == "auto" and block_ok and _large_n.auto_residual(n_rows)):
-        res = _large_n.residual_test(x_matrix, y_matrix, z_matrix, seed=options.seed, n_jobs=jobs)
+    episodes = _large_n.check_episode_starts(episode_starts, n_rows)
+    takes_residual = route == "residual" or (route == "auto" and block_ok and _large_n.auto_residual(n_rows))
+    takes_block = route == "block" or (route == "auto" and block_ok and auto_block)
+    if episodes is not None and not takes_residual:
+        raise InvalidOptionError(
+            "episode_starts is read by the residual test only (large_n='residual'); the "
+            f"{'block' if takes_block else 'exact'} test this call takes assumes independent rows"
+        )
+    if takes_residual:
+        res = _large_n.residual_test(
+            x_matrix, y_matrix, z_matrix, seed=options.seed, n_jobs=jobs, episode_starts=episodes
+        )
         return KCIResult(
             pvalue=res.pvalue, statistic=res.statistic, null="F", kernel_width=options.kernel_width, n_samples=n_rows
         )
-    if route == "block" or (route == "auto" and block_ok and auto_block):
+    if takes_block:
         pvalue, statistic, _, _ = _large_n.block_kci_test(
             x_matrix, y_matrix, z_matrix, block_size=block_size, seed=options.seed, n_jobs=jobs
         )

@@ -250,6 +250,31 @@ def test_residual_route_sweep_uses_episode_starts():
     assert np.array_equal(st.mask, TRUE_MASK), st.pvalues
 
 
+def test_kci_test_residual_route_takes_episode_starts():
+    """kci_test passes episode_starts to the residual test (batches of whole episodes): its
+    p-value is the residual test's with the starts, not the one without them."""
+    n, episode = 3000, 150
+    starts = np.arange(0, n, episode)
+    x, y, z = episodic_null(n, episode, 0.99, 3)
+    with_starts = large_n.residual_test(x, y, z, seed=5, episode_starts=starts)
+    without = large_n.residual_test(x, y, z, seed=5)
+    assert with_starts.batches == n // episode and without.batches != n // episode
+    res = kci_test(x, y, z, seed=5, large_n="residual", episode_starts=starts)
+    assert res.null == "F"
+    assert res.pvalue == with_starts.pvalue and res.statistic == with_starts.statistic
+    assert res.pvalue != without.pvalue
+    with pytest.raises(InvalidInputError, match="episode_starts must be strictly increasing"):
+        kci_test(x, y, z, seed=5, large_n="residual", episode_starts=[0, 300, 300])
+    # The exact and block tests assume independent rows: episode_starts there is an error.
+    for route in ("subsample", "block"):
+        with pytest.raises(
+            InvalidOptionError,
+            match=f"episode_starts is read by the residual test only.*the "
+            f"{'exact' if route == 'subsample' else 'block'} test",
+        ):
+            kci_test(x, y, z, seed=5, large_n=route, episode_starts=starts)
+
+
 def test_residual_test_episode_starts_errors_name_the_argument():
     x, y, z = null_problem(1000, 1)
     x, y = x[:, None], y[:, None]

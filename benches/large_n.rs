@@ -61,7 +61,9 @@ fn benches(c: &mut Criterion) {
             )
         })
     });
-    let residual_opts = ResidualOptions::new(0);
+    // The landmark count the Python route uses at 20,000 rows (`residual_landmarks`: 3 sqrt(n)).
+    let mut residual_opts = ResidualOptions::new(0);
+    residual_opts.landmarks = 424;
     g.bench_function("residual_test_n20000_dz3", |b| {
         b.iter(|| {
             black_box(

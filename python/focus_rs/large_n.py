@@ -274,10 +274,27 @@ def block_memory_bytes(block_size: int, workers: int) -> int:
 # Residual route defaults (docs/LARGE_N.md): Nystrom landmarks per regression, the GP pilot,
 # the most batch means (the shortest batch is n / RESIDUAL_MAX_BATCHES rows) and the random
 # Fourier features added to each side's own columns.
+# Landmarks grow like sqrt(n): the statistic's bias is sqrt(n) times the product of the two
+# regression errors, so a fixed landmark count (a fixed approximation error) inflates the test
+# as n grows. RESIDUAL_LANDMARKS_PER_SQRT_ROWS * sqrt(n), within [RESIDUAL_LANDMARKS,
+# RESIDUAL_MAX_LANDMARKS]; the Nystrom cost is O(n m^2) per feature column. The cap bounds
+# that cost at large n (600 landmarks at 100,000 rows is 9 times the work of 200): beyond about
+# 400 landmarks the regression error at 20,000 rows falls little (the rest comes from the pilot's
+# GP kernel, which neither more landmarks nor a smaller ridge change).
 RESIDUAL_LANDMARKS = 200
+RESIDUAL_LANDMARKS_PER_SQRT_ROWS = 3.0
+RESIDUAL_MAX_LANDMARKS = 600
 RESIDUAL_PILOT_SIZE = 400
 RESIDUAL_MAX_BATCHES = 50
-RESIDUAL_EXTRA_FEATURES = 1
+# No random Fourier features by default: a cosine feature's residual is nearly collinear with
+# its variable's, and the Hotelling statistic weighs the regression bias through the inverse
+# covariance of the product columns: on the single-index null, column biases of at most 0.16
+# null sd made a noncentrality of up to 5.7 along that low-variance direction (a rejection rate
+# of 0.4 at alpha 0.05). With the variable alone the statistic is the one product column and its
+# bias is that column's own.
+RESIDUAL_EXTRA_FEATURES = 0
+# The Nystrom ridge over the GP's learned noise variance.
+RESIDUAL_RIDGE_SCALE = 1.0
 # Optimiser iterations of each pilot GP fit.
 RESIDUAL_GP_MAX_ITER = 100
 # Fewest rows of the residual route (10 rows per batch mean at the most batches).
@@ -309,6 +326,7 @@ class ResidualSettings(TypedDict):
     pilot_size: int
     max_batches: int
     extra_features: int
+    ridge_scale: float
     gp_max_iter: int
     episode_starts: list[int] | None
 
@@ -317,11 +335,20 @@ class ResidualSettings(TypedDict):
 _SETTING_MINIMUM = {"landmarks": 10, "pilot_size": 20, "max_batches": 10, "extra_features": 0, "gp_max_iter": 1}
 
 
-def residual_settings(episode_starts: np.ndarray | None = None, **overrides: int) -> ResidualSettings:
-    """The residual route's settings: the defaults above, `overrides` (landmarks, pilot_size,
-    max_batches, extra_features, gp_max_iter) checked here, and the checked episode starts."""
+def residual_landmarks(n_rows: int) -> int:
+    """Nystrom landmarks of each residual-route regression at n_rows (see RESIDUAL_LANDMARKS)."""
+    grown = int(round(RESIDUAL_LANDMARKS_PER_SQRT_ROWS * np.sqrt(n_rows)))
+    return int(min(RESIDUAL_MAX_LANDMARKS, max(RESIDUAL_LANDMARKS, grown)))
+
+
+def residual_settings(
+    n_rows: int, episode_starts: np.ndarray | None = None, ridge_scale: float | None = None, **overrides: int
+) -> ResidualSettings:
+    """The residual route's settings at n_rows: the defaults above, `overrides` (landmarks,
+    pilot_size, max_batches, extra_features, gp_max_iter) checked here, and the checked episode
+    starts."""
     values = {
-        "landmarks": RESIDUAL_LANDMARKS,
+        "landmarks": residual_landmarks(n_rows),
         "pilot_size": RESIDUAL_PILOT_SIZE,
         "max_batches": RESIDUAL_MAX_BATCHES,
         "extra_features": RESIDUAL_EXTRA_FEATURES,
@@ -336,6 +363,7 @@ def residual_settings(episode_starts: np.ndarray | None = None, **overrides: int
         pilot_size=values["pilot_size"],
         max_batches=values["max_batches"],
         extra_features=values["extra_features"],
+        ridge_scale=RESIDUAL_RIDGE_SCALE if ridge_scale is None else check.positive_float("ridge_scale", ridge_scale),
         gp_max_iter=values["gp_max_iter"],
         episode_starts=None if episode_starts is None else [int(t) for t in episode_starts],
     )
@@ -349,6 +377,7 @@ def residual_test(
     seed: int,
     n_jobs: int | None = None,
     episode_starts: Any = None,
+    ridge_scale: float | None = None,
     **overrides: int,
 ) -> ResidualTest:
     """The residual test of x and y given z on validated float64 (n, d) matrices (z may be None).
@@ -358,7 +387,8 @@ def residual_test(
     """
     check.check_min_rows(x.shape[0], RESIDUAL_MIN_ROWS, what="the residual route")
     episodes = check_episode_starts(episode_starts, x.shape[0])
-    row = _core.large_n_residual_test(x, y, z, seed, residual_settings(episodes, **overrides), n_jobs=n_jobs)
+    settings = residual_settings(x.shape[0], episodes, ridge_scale, **overrides)
+    row = _core.large_n_residual_test(x, y, z, seed, settings, n_jobs=n_jobs)
     return ResidualTest(float(row[0]), float(row[1]), float(row[2]), int(row[3]), int(row[4]))
 
 
@@ -368,7 +398,7 @@ def residual_discover(sweep: LargeNSweep) -> tuple[dict[str, Any], BlockPlan]:
     n_rows = sweep.n_rows
     check.check_min_rows(n_rows, RESIDUAL_MIN_ROWS, what="the residual route")
     backend_name = check.choice("backend", sweep.backend, BACKENDS)
-    settings = residual_settings(sweep.episode_starts)
+    settings = residual_settings(n_rows, sweep.episode_starts)
     if backend_name == "ray":
         from focus_rs.distributed.ray_backend import run_residual_inputs
 

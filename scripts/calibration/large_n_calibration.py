@@ -8,6 +8,7 @@
     python scripts/calibration/large_n_calibration.py mix   --cells null:nonlinear:3:20000 ar:0.9:100:2000:episodes
         power:0.03:20000 [--repeats 200]   (one repeat of each cell in turn; --interleave does the same for the
         other modes)
+    (any mode) --first-repeat R: problems R .. R + repeats - 1, to continue a run cut short after R repeats
 
 --method residual (default): focus_rs.large_n.residual_test; block: kci_test(..., large_n="block")
 (the exact test at n <= 5000); exact: the exact kci_test on all rows.
@@ -112,7 +113,7 @@ def scenario_triple(rng: np.random.Generator, n: int, d_z: int, scenario: str, d
 
 BLOCK_SIZE: int | None = None
 METHOD = "residual"
-# Residual-route setting overrides (--landmarks, --pilot-size).
+# Residual-route setting overrides (--landmarks, --pilot-size, --extra-features).
 OVERRIDES: dict[str, int] = {}
 
 
@@ -158,14 +159,16 @@ class Cell:
         )
 
 
-def run_cells(cells: list[Cell], repeats: int, alpha: float, interleave: bool) -> None:
-    """Runs every cell to `repeats`: one after another, or (interleave) one repeat of each cell in
-    turn, so that a run cut short leaves every cell with about the same number of repeats. A
-    partial count goes to stderr every 10 repeats of a cell."""
+def run_cells(cells: list[Cell], repeats: int, alpha: float, interleave: bool, first: int = 0) -> None:
+    """Runs problems first .. first + repeats - 1 of every cell: one cell after another, or
+    (interleave) one repeat of each cell in turn, so that a run cut short leaves every cell with
+    about the same number of repeats. A partial count goes to stderr every 10 repeats of a cell.
+    A run continued with `first` (the repeats an earlier run finished) counts the new problems
+    only; the two counts add up."""
     if interleave:
-        order = [(r, c) for r in range(repeats) for c in cells]
+        order = [(r, c) for r in range(first, first + repeats) for c in cells]
     else:
-        order = [(r, c) for c in cells for r in range(repeats)]
+        order = [(r, c) for c in cells for r in range(first, first + repeats)]
     for r, cell in order:
         cell.run(r, alpha)
         if cell.done % 10 == 0:  # partial counts, so that a cut-short run still reports
@@ -228,6 +231,9 @@ def main() -> None:
     parser.add_argument("--n", type=int, nargs="+", default=None)
     parser.add_argument("--dz", type=int, nargs="+", default=None)
     parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument(
+        "--first-repeat", type=int, default=0, help="first problem index (continue an earlier run's counts)"
+    )
     parser.add_argument("--phi", type=float, nargs="+", default=[0.9, 0.99])
     parser.add_argument("--episode", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--dependence", type=float, nargs="+", default=[0.05])
@@ -238,6 +244,9 @@ def main() -> None:
     parser.add_argument("--use-episodes", action="store_true", help="ar: pass the episode starts to the residual route")
     parser.add_argument("--landmarks", type=int, default=None, help="residual route: Nystrom landmarks")
     parser.add_argument("--pilot-size", type=int, default=None, help="residual route: GP pilot rows")
+    parser.add_argument(
+        "--extra-features", type=int, default=None, help="residual route: random Fourier features per side"
+    )
     parser.add_argument(
         "--scenario",
         nargs="+",
@@ -252,6 +261,8 @@ def main() -> None:
         OVERRIDES["landmarks"] = args.landmarks
     if args.pilot_size is not None:
         OVERRIDES["pilot_size"] = args.pilot_size
+    if args.extra_features is not None:
+        OVERRIDES["extra_features"] = args.extra_features
     print(f"load average: {load_average()}")
     print(
         "| cell | route | n | repeats | rejection rate [95% CI] | median tau | median batches | s/test |\n"
@@ -276,7 +287,7 @@ def main() -> None:
         cells = [power_cell(args.seed, n, dz, dep) for dep in args.dependence for n in args.n or [2000, 20000]]
     else:
         cells = [parse_cell(spec, args.seed) for spec in args.cells]
-    run_cells(cells, args.repeats, args.alpha, args.interleave or args.mode == "mix")
+    run_cells(cells, args.repeats, args.alpha, args.interleave or args.mode == "mix", args.first_repeat)
 
 
 if __name__ == "__main__":

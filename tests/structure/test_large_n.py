@@ -282,3 +282,40 @@ def test_residual_test_episode_starts_errors_name_the_argument():
         large_n.residual_test(x, y, z, seed=0, episode_starts=[3, 500])
     with pytest.raises(InvalidOptionError, match="unknown residual-route setting 'landmark'"):
         large_n.residual_test(x, y, z, seed=0, landmark=100)
+    with pytest.raises(InvalidOptionError, match="ridge_scale must be a finite number > 0, got 0.0"):
+        large_n.residual_test(x, y, z, seed=0, ridge_scale=0.0)
+
+
+def single_index_y(n, seed):
+    """z (n, 3) correlated normal; y = sin(2 s) + 0.5 s^2 + noise for one oblique index s of z;
+    returns (y, z, E[y | z])."""
+    rng = np.random.default_rng([11, seed])
+    z = rng.standard_normal((n, 3)) @ np.linalg.cholesky(np.full((3, 3), 0.5) + 0.5 * np.eye(3)).T
+    s = z.sum(axis=1) / np.sqrt(6.0)
+    mean = np.sin(2.0 * s) + 0.5 * s**2
+    return mean + 0.3 * rng.standard_normal(n), z, mean
+
+
+def test_residual_landmarks_grow_with_n_and_cut_the_single_index_regression_error(core_hooks):
+    """The statistic's bias is sqrt(n) times the product of the two regression errors, so the
+    Nystrom landmarks grow like sqrt(n). On a single-index y at 20,000 rows the out-of-fold fit's
+    mean square error (against the known E[y | z], over the residual variance) at the grown count
+    (424) is below 0.8 times that of 200 landmarks (measured: 0.014 against 0.025)."""
+    assert large_n.residual_landmarks(2000) == large_n.residual_landmarks(4000) == large_n.RESIDUAL_LANDMARKS
+    assert large_n.residual_landmarks(20000) == round(large_n.RESIDUAL_LANDMARKS_PER_SQRT_ROWS * np.sqrt(20000))
+    assert large_n.residual_landmarks(10**7) == large_n.RESIDUAL_MAX_LANDMARKS
+    n = 20000
+    errors = {}
+    for landmarks in (None, 200):
+        overrides = {"extra_features": 0} | ({} if landmarks is None else {"landmarks": landmarks})
+        rel = []
+        for seed in (0, 1):
+            y, z, mean = single_index_y(n, seed)
+            settings = large_n.residual_settings(n, **overrides)
+            feats, resid = core_hooks._large_n_residual_side_for_tests(y[:, None], z, seed, 1, settings)
+            # The feature is z-scored y: a y + b, so its conditional mean is a E[y | z] + b.
+            a = (feats[1, 0] - feats[0, 0]) / (y[1] - y[0])
+            truth = a * mean + (feats[0, 0] - a * y[0])
+            rel.append(np.mean((feats[:, 0] - resid[:, 0] - truth) ** 2) / np.var(resid[:, 0]))
+        errors[landmarks] = float(np.mean(rel))
+    assert errors[None] < 0.8 * errors[200], errors

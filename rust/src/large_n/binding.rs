@@ -347,6 +347,7 @@ struct ResidualSettings {
     pilot_size: usize,
     max_batches: usize,
     extra_features: usize,
+    ridge_scale: f64,
     gp_max_iter: usize,
     episode_starts: Option<Vec<usize>>,
 }
@@ -358,6 +359,7 @@ impl ResidualSettings {
         o.pilot_size = self.pilot_size;
         o.max_batches = self.max_batches;
         o.extra_features = self.extra_features;
+        o.ridge_scale = self.ridge_scale;
         o.gp.max_iter = self.gp_max_iter;
         o.episode_starts = self.episode_starts;
         o

@@ -2,8 +2,11 @@
 //!
 //! Method (a generalised covariance measure with out-of-fold regressions):
 //! - Features. Each side gets its z-scored columns plus `extra_features` seeded random Fourier
-//!   features sqrt(2) cos(w . u + b) (w ~ N(0, I), b ~ U(0, 2 pi)), so the test sees more than
-//!   the linear covariance of the residuals.
+//!   features sqrt(2) cos(w . u + b) (w ~ N(0, I), b ~ U(0, 2 pi)), which let the test see more
+//!   than the linear covariance of the residuals. None by default: a cosine's residual is nearly
+//!   collinear with its variable's, and the Hotelling statistic weighs the regression bias by the
+//!   inverse covariance of the product columns, so a small bias along that low-variance direction
+//!   inflates the test.
 //! - Regressions. Each feature column of each side is regressed on z by Nystrom kernel ridge
 //!   with its own GP kernel (ARD length scales, signal, noise and the index column) learned once
 //!   on a seeded pilot. The rows are cut into 2 * FOLD_CHUNKS contiguous chunks, alternately in two folds;
@@ -54,7 +57,7 @@ const COVARIANCE_RTOL: f64 = 1e-9;
 /// Options of the residual route.
 #[derive(Debug, Clone)]
 pub struct ResidualOptions {
-    /// Nystrom landmarks per regression.
+    /// Nystrom landmarks per regression (the Python route grows them like sqrt(n)).
     pub landmarks: usize,
     /// Rows of the seeded pilot on which the GP hyperparameters are learned.
     pub pilot_size: usize,
@@ -62,6 +65,9 @@ pub struct ResidualOptions {
     pub max_batches: usize,
     /// Random Fourier features added to each side's columns.
     pub extra_features: usize,
+    /// The Nystrom ridge over the GP's learned noise variance (below 1 undersmooths: less
+    /// smoothing bias, which is what the statistic's bias is made of, for more fit variance).
+    pub ridge_scale: f64,
     pub gp: GpOptions,
     pub seed: u64,
     /// First row of each episode (sorted, starting at 0), when the rows are time steps of
@@ -75,7 +81,8 @@ impl ResidualOptions {
             landmarks: 200,
             pilot_size: 400,
             max_batches: 50,
-            extra_features: 1,
+            extra_features: 0,
+            ridge_scale: 1.0,
             gp: GpOptions::default(),
             seed,
             episode_starts: None,
@@ -93,6 +100,12 @@ impl ResidualOptions {
             return Err(FocusError::InvalidOption(format!(
                 "pilot_size must be >= 20, got {}",
                 self.pilot_size
+            )));
+        }
+        if !(self.ridge_scale > 0.0 && self.ridge_scale.is_finite()) {
+            return Err(FocusError::InvalidOption(format!(
+                "ridge_scale must be a positive finite number, got {}",
+                self.ridge_scale
             )));
         }
         if self.max_batches < 10 {
@@ -227,6 +240,7 @@ fn cross_fit_residuals(
     fit: &SideFit,
     folds: &[u8],
     landmarks: usize,
+    ridge: f64,
     seed: u64,
 ) -> Result<Mat<f64>> {
     let (n, q) = (targets.nrows(), targets.ncols());
@@ -272,7 +286,7 @@ fn cross_fit_residuals(
             let trace: f64 = (0..m).map(|i| gram[(i, i)]).sum::<f64>() / m as f64;
             for i in 0..m {
                 for j in 0..m {
-                    gram[(i, j)] += fit.hyper.noise_variance * kmm[(i, j)];
+                    gram[(i, j)] += ridge * kmm[(i, j)];
                 }
                 gram[(i, i)] += LANDMARK_JITTER * trace.max(1e-300);
             }
@@ -354,6 +368,7 @@ pub fn side_residuals(
                 &fit,
                 &folds,
                 opts.landmarks,
+                opts.ridge_scale * fit.hyper.noise_variance,
                 mix(opts.seed, 0x1A ^ tag),
             )
         })

@@ -3,12 +3,11 @@
 //! the units on other processes and get the same bits: `large_n_fit` (the pilot fits, an
 //! opaque float64 matrix), `large_n_units` (block moments of (block, input) units) and
 //! `large_n_aggregate`; `large_n_discover` runs the three locally in one call.
-use super::{invalid_option, run_guarded, to_mat};
+use super::{invalid_option, run_guarded, run_one_test, to_mat, worker_pool};
 use crate::error::FocusError as CoreError;
 use crate::large_n::residual::{self, ResidualOptions, ResidualResult};
 use crate::large_n::{self, BlockOptions, ProblemFit, SideFit, SweepData};
 use crate::Target;
-use faer::MatRef;
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyReadonlyArray2};
 use pyo3::prelude::*;
@@ -143,10 +142,6 @@ fn decode_fits(m: &Array2<f64>, n_x: usize, n_s: usize) -> Result<Vec<ProblemFit
         .collect()
 }
 
-fn pool(n_jobs: Option<usize>) -> Result<rayon::ThreadPool, CoreError> {
-    crate::resources::worker_pool(crate::resources::resolve_workers(n_jobs))
-}
-
 /// Pilot GP fits of the temporal sweep on the block route; returns (fits, n_blocks).
 #[pyfunction]
 #[pyo3(signature = (sweep, block_size, pilot_size, seed, gp_max_iter=100, n_jobs=None))]
@@ -164,7 +159,7 @@ fn large_n_fit<'py>(
     let (fits, n_blocks, n_s) = run_guarded(py, 1, None, move |_| {
         let data = mats.data()?;
         let n_blocks = opts.n_blocks(data.xs.nrows())?;
-        let fits = pool(n_jobs)?.install(|| large_n::fit_sweep(&data, n_blocks, &opts))?;
+        let fits = worker_pool(n_jobs)?.install(|| large_n::fit_sweep(&data, n_blocks, &opts))?;
         Ok((fits, n_blocks, data.n_outputs()))
     })?;
     Ok((encode_fits(&fits, n_s).into_pyarray(py), n_blocks))
@@ -215,7 +210,7 @@ fn large_n_units<'py>(
         let workers = crate::resources::resolve_workers(n_jobs);
         large_n::check_block_memory(block_size, workers)?;
         let done = std::sync::atomic::AtomicUsize::new(0);
-        pool(n_jobs)?.install(|| {
+        worker_pool(n_jobs)?.install(|| {
             large_n::moments_for_units(
                 &data,
                 &fits,
@@ -287,29 +282,6 @@ fn large_n_aggregate<'py>(
     Ok(out)
 }
 
-/// Runs one test of x and y given z under the guard on an `n_jobs` pool (one progress tick).
-fn run_one_test<T, F>(
-    py: Python<'_>,
-    x: &PyReadonlyArray2<'_, f64>,
-    y: &PyReadonlyArray2<'_, f64>,
-    z: Option<&PyReadonlyArray2<'_, f64>>,
-    n_jobs: Option<usize>,
-    test: F,
-) -> PyResult<T>
-where
-    T: Send,
-    F: FnOnce(MatRef<'_, f64>, MatRef<'_, f64>, Option<MatRef<'_, f64>>) -> Result<T, CoreError>
-        + Send,
-{
-    let (x, y, z) = (to_mat(x), to_mat(y), z.map(to_mat));
-    run_guarded(py, 1, None, move |control| {
-        let out = pool(n_jobs)?
-            .install(|| test(x.as_ref(), y.as_ref(), z.as_ref().map(|z| z.as_ref())))?;
-        control.report(1, 1);
-        Ok(out)
-    })
-}
-
 /// One block KCI test; returns (pvalue, statistic, inflation, n_blocks).
 #[pyfunction]
 #[pyo3(signature = (x, y, z, block_size, pilot_size, seed, gp_max_iter=100, n_jobs=None))]
@@ -326,7 +298,7 @@ fn large_n_kci_test(
     n_jobs: Option<usize>,
 ) -> PyResult<(f64, f64, f64, usize)> {
     let opts = block_options(block_size, pilot_size, seed, gp_max_iter);
-    let (r, n_blocks) = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z| {
+    let (r, n_blocks) = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z, _cancel| {
         large_n::block_kci_test(x, y, z, &opts)
     })?;
     Ok((r.test.pvalue, r.test.statistic, r.inflation, n_blocks))
@@ -389,7 +361,7 @@ fn large_n_residual_test(
     n_jobs: Option<usize>,
 ) -> PyResult<[f64; 5]> {
     let opts = settings.options(seed);
-    let r = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z| {
+    let r = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z, _cancel| {
         residual::residual_test(x, y, z, &opts)
     })?;
     Ok(residual_row(&r))
@@ -426,7 +398,7 @@ fn large_n_residual_sweep<'py>(
     let rows = run_guarded(py, total, progress.as_ref(), move |control| {
         let data = mats.data()?;
         let done = std::sync::atomic::AtomicUsize::new(0);
-        let pool = pool(n_jobs)?;
+        let pool = worker_pool(n_jobs)?;
         let mut out = Vec::with_capacity(total);
         for &i in &input_list {
             if control.cancel.load(Ordering::Relaxed) {

@@ -7,8 +7,12 @@ mod guard;
 #[cfg(feature = "test-hooks")]
 mod test_hooks;
 
+use faer::MatRef;
 use numpy::{PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
+use std::sync::atomic::AtomicBool;
+
+use crate::error::FocusError as CoreError;
 
 use crate::{ThresholdRule, WidthRule};
 use convert::{threshold_rule, KciTestOptions, SweepOptions, SweepResult};
@@ -29,23 +33,51 @@ fn kci_test(
     n_jobs: Option<usize>,
 ) -> PyResult<(f64, f64)> {
     let options = options.0;
-    let (x, y, z) = (to_mat(&x), to_mat(&y), z.as_ref().map(to_mat));
-    let result = run_guarded(py, 1, None, move |control| {
-        // One test's independent blocks are rayon tasks on this pool.
-        let pool = crate::resources::worker_pool(crate::resources::resolve_workers(n_jobs))?;
-        let result = pool.install(|| {
-            crate::kci_test_cancellable(
+    let result = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z, cancel| {
+        crate::kci_test_cancellable(x, y, z, &options, cancel)
+    })?;
+    Ok((result.pvalue, result.statistic))
+}
+
+/// The rayon pool of `n_jobs` workers (None or -1: all cores) a binding runs its core call on.
+fn worker_pool(n_jobs: Option<usize>) -> Result<rayon::ThreadPool, CoreError> {
+    crate::resources::worker_pool(crate::resources::resolve_workers(n_jobs))
+}
+
+/// Runs one test of x and y given z under the guard on an `n_jobs` pool (one progress tick);
+/// `test` gets the arrays and the cancel flag to poll. A test's independent blocks are rayon
+/// tasks on that pool.
+fn run_one_test<T, F>(
+    py: Python<'_>,
+    x: &PyReadonlyArray2<'_, f64>,
+    y: &PyReadonlyArray2<'_, f64>,
+    z: Option<&PyReadonlyArray2<'_, f64>>,
+    n_jobs: Option<usize>,
+    test: F,
+) -> PyResult<T>
+where
+    T: Send,
+    F: FnOnce(
+            MatRef<'_, f64>,
+            MatRef<'_, f64>,
+            Option<MatRef<'_, f64>>,
+            &AtomicBool,
+        ) -> Result<T, CoreError>
+        + Send,
+{
+    let (x, y, z) = (to_mat(x), to_mat(y), z.map(to_mat));
+    run_guarded(py, 1, None, move |control| {
+        let out = worker_pool(n_jobs)?.install(|| {
+            test(
                 x.as_ref(),
                 y.as_ref(),
                 z.as_ref().map(|z| z.as_ref()),
-                &options,
                 &control.cancel,
             )
         })?;
         control.report(1, 1);
-        Ok(result)
-    })?;
-    Ok((result.pvalue, result.statistic))
+        Ok(out)
+    })
 }
 
 /// One Fisher-z partial-correlation test; returns (pvalue, statistic).

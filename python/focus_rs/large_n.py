@@ -193,6 +193,28 @@ def choose_route(
     return "subsample"
 
 
+# What threshold="auto" stands for on the large-n routes (every row used): alpha
+# AUTO_LARGE_N_ALPHA * min(1, AUTO_LARGE_N_REFERENCE_ROWS / n). A null cell's p-value is uniform at
+# any n, so a fixed alpha keeps its false edges per sweep as n grows, while a true edge's p-value
+# falls fast once the test has power: shrinking alpha like 1 / n removes false edges at a vanishing
+# cost in power. At and below 2000 rows (where alpha 0.01 was measured best) it is alpha 0.01; the
+# exact and subsample routes keep the core's `auto` (alpha 0.01) at every n (docs/STRUCTURE.md).
+AUTO_LARGE_N_ALPHA = 0.01
+AUTO_LARGE_N_REFERENCE_ROWS = 2000
+
+
+def large_n_auto_level(n_rows: int) -> float:
+    """The level of threshold="auto" on a large-n route over n_rows rows."""
+    return AUTO_LARGE_N_ALPHA * min(1.0, AUTO_LARGE_N_REFERENCE_ROWS / max(int(n_rows), 1))
+
+
+def large_n_threshold(threshold_rule: str, threshold_level: float | None, n_rows: int) -> tuple[str, float | None]:
+    """The threshold a large-n route applies: "auto" resolved to its n-aware alpha, others unchanged."""
+    if threshold_rule == "auto":
+        return "alpha", large_n_auto_level(n_rows)
+    return threshold_rule, threshold_level
+
+
 def _sweep_result(
     pvalues: np.ndarray,
     statistics: np.ndarray,
@@ -202,9 +224,11 @@ def _sweep_result(
     threshold_level: float | None,
 ) -> dict[str, Any]:
     """The raw result of a one-sweep large-n route (as `_core.discover`'s, plus the `inflation`
-    and `effective_samples` matrices); the mask thresholds the p-values with the sweep's rule."""
+    and `effective_samples` matrices); the mask thresholds the p-values with the sweep's rule
+    (`large_n_threshold`)."""
     pvalues = np.ascontiguousarray(pvalues)
-    thr = float(_core.choose_threshold(np.ascontiguousarray(pvalues.ravel()), threshold_rule, threshold_level))
+    rule, level = large_n_threshold(threshold_rule, threshold_level, n_rows)
+    thr = float(_core.choose_threshold(np.ascontiguousarray(pvalues.ravel()), rule, level))
     mask = pvalues <= thr
     return {
         "pvalues": pvalues,

@@ -322,6 +322,9 @@ def discover_structure(
             "(or 'auto' above max_samples)"
         )
     record["large_n"] = route
+    if route in ("block", "residual") and options.threshold_rule[0] == "auto":
+        # The large-n routes resolve "auto" with the row count; the record says what was applied.
+        record["threshold"] = "auto=" + check.threshold_label(*_large_n.large_n_threshold("auto", None, n_rows))
     # large-n route: end
 
     bar = None

@@ -325,8 +325,9 @@ def fmt(values: Sequence[float], digits: int = 2) -> str:
 def accuracy_table(records: list[dict[str, Any]]) -> list[str]:
     """Per dataset sweep (and residual-route sweep): seconds, load, rows, mask accuracy per kind."""
     lines = [
-        "| group | dataset | rows used | seed | route | s | load | edges | accuracy (exact) | accuracy (effective) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| group | dataset | rows used | seed | route | s | load | p* | edges | accuracy (exact) "
+        "| accuracy (effective) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in records:
         if r["group"] not in ("datasets", "residual"):
@@ -335,7 +336,8 @@ def accuracy_table(records: list[dict[str, Any]]) -> list[str]:
         acc = {k: f"{np.mean(mask == np.asarray(t, dtype=bool)):.3f}" for k, t in r["truths"].items()}
         lines.append(
             f"| {r['group']} | {r['name']} | {r['rows_used']} | {r['seed']} | {r['route']} | {r['seconds']:.1f} | "
-            f"{r['load_before'][0]:.1f} | {int(mask.sum())} | {acc.get('exact', '-')} | {acc.get('effective', '-')} |"
+            f"{r['load_before'][0]:.1f} | {r['threshold']:.3g} | {int(mask.sum())} | {acc.get('exact', '-')} | "
+            f"{acc.get('effective', '-')} |"
         )
     return lines
 

@@ -196,7 +196,9 @@ def fisher_z_test(x: Any, y: Any, z: Any = None) -> KCIResult:
 
 
 def auto_threshold_rule() -> tuple[str, float | None]:
-    """What `threshold="auto"` currently stands for, as (rule, level), e.g. ("alpha", 0.01)."""
+    """What `threshold="auto"` currently stands for on the exact and subsample routes, as (rule,
+    level), e.g. ("alpha", 0.01). The large-n routes resolve it with the row count n:
+    `focus_rs.large_n.large_n_auto_level(n)`."""
     rule, level = _core.auto_threshold_rule()
     return str(rule), (None if level is None else float(level))
 

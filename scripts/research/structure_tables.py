@@ -290,6 +290,17 @@ def cell_counts(mask: np.ndarray, truth: np.ndarray) -> tuple[int, int, float]:
     return false_edges, missed, float(np.mean(mask == truth))
 
 
+def distinct_truths(record: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The record's true masks by kind, a kind equal to an earlier one left out (the car's
+    "effective" mask is its "exact" one)."""
+    out: dict[str, np.ndarray] = {}
+    for kind, truth in record["truths"].items():
+        truth_b = np.asarray(truth, dtype=bool)
+        if not any(np.array_equal(truth_b, other) for other in out.values()):
+            out[kind] = truth_b
+    return out
+
+
 def apply_rules(record: dict[str, Any]) -> dict[str, dict[str, tuple[int, int, float]]]:
     """kind -> rule -> (false, missed, accuracy) of every rule on the record's p-values."""
     import focus_rs
@@ -298,9 +309,8 @@ def apply_rules(record: dict[str, Any]) -> dict[str, dict[str, tuple[int, int, f
     out: dict[str, dict[str, tuple[int, int, float]]] = {}
     rules = rules_for(int(record["n"]), pvalues.size)
     masks = {label: pvalues <= focus_rs.choose_threshold(pvalues, rule) for label, rule in rules.items()}
-    for kind, truth in record["truths"].items():
-        truth_b = np.asarray(truth, dtype=bool)
-        out[kind] = {label: cell_counts(mask, truth_b) for label, mask in masks.items()}
+    for kind, truth in distinct_truths(record).items():
+        out[kind] = {label: cell_counts(mask, truth) for label, mask in masks.items()}
     return out
 
 
@@ -317,8 +327,10 @@ def mean_interval(values: Sequence[float]) -> tuple[float, float, float, float]:
     return mean, std, mean - half, mean + half
 
 
-def fmt(values: Sequence[float], digits: int = 2) -> str:
+def fmt(values: Sequence[float], digits: int = 2, upper: float = np.inf) -> str:
+    """mean +- std [95% interval], the interval clipped to the values' range [0, upper]."""
     mean, std, low, high = mean_interval(values)
+    low, high = max(low, 0.0), min(high, upper)
     return f"{mean:.{digits}f} +- {std:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
@@ -333,7 +345,8 @@ def accuracy_table(records: list[dict[str, Any]]) -> list[str]:
         if r["group"] not in ("datasets", "residual"):
             continue
         mask = np.asarray(r["mask"], dtype=bool)
-        acc = {k: f"{np.mean(mask == np.asarray(t, dtype=bool)):.3f}" for k, t in r["truths"].items()}
+        acc = {k: f"{np.mean(mask == t):.3f}" for k, t in distinct_truths(r).items()}
+        acc.setdefault("effective", "= exact" if "effective" in r["truths"] else "-")
         lines.append(
             f"| {r['group']} | {r['name']} | {r['rows_used']} | {r['seed']} | {r['route']} | {r['seconds']:.1f} | "
             f"{r['load_before'][0]:.1f} | {r['threshold']:.3g} | {int(mask.sum())} | {acc.get('exact', '-')} | "
@@ -349,21 +362,23 @@ def accuracy_summary(records: list[dict[str, Any]]) -> list[str]:
         if r["group"] not in ("datasets", "residual"):
             continue
         mask = np.asarray(r["mask"], dtype=bool)
-        for kind, truth in r["truths"].items():
+        for kind, truth in distinct_truths(r).items():
             key = (r["group"], r["name"], int(r["rows_used"]), kind)
-            groups.setdefault(key, []).append(float(np.mean(mask == np.asarray(truth, dtype=bool))))
+            groups.setdefault(key, []).append(float(np.mean(mask == truth)))
     lines = [
         "| group | dataset | rows | mask | seeds | accuracy mean +- std [95% CI] | seeds at 1.000 |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for (group, name, rows, kind), acc in groups.items():
         perfect = sum(a == 1.0 for a in acc)
-        lines.append(f"| {group} | {name} | {rows} | {kind} | {len(acc)} | {fmt(acc, 3)} | {perfect} |")
+        lines.append(f"| {group} | {name} | {rows} | {kind} | {len(acc)} | {fmt(acc, 3, upper=1.0)} | {perfect} |")
     return lines
 
 
-def threshold_table(records: list[dict[str, Any]]) -> list[str]:
-    """Per (system, n, mask kind) and rule: false and missed edges per sweep and accuracy over seeds."""
+def rule_groups(
+    records: list[dict[str, Any]],
+) -> tuple[dict[tuple[str, int, str], list[dict[str, tuple[int, int, float]]]], dict[tuple[str, int, str], str]]:
+    """(system, n, mask kind) -> per-seed rule counts, and the route of each group."""
     groups: dict[tuple[str, int, str], list[dict[str, tuple[int, int, float]]]] = {}
     route: dict[tuple[str, int, str], str] = {}
     for r in records:
@@ -371,6 +386,37 @@ def threshold_table(records: list[dict[str, Any]]) -> list[str]:
             key = (f"{r['group']}:{r['name']}", int(r["rows_used"]), kind)
             groups.setdefault(key, []).append(by_rule)
             route[key] = r["route"]
+    return groups, route
+
+
+def threshold_summary(records: list[dict[str, Any]]) -> list[str]:
+    """One row per (system, n, mask kind), one column per rule: accuracy mean +- std over seeds and the
+    mean false (F) and missed (M) edges per sweep; the best mean accuracy in bold."""
+    groups, route = rule_groups(records)
+    labels = list(next(iter(groups.values()))[0]) if groups else []
+    lines = [
+        "| system | n | route | mask | seeds | " + " | ".join(labels) + " |",
+        "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in labels) + " |",
+    ]
+    for key, sweeps in sorted(groups.items()):
+        system, n, kind = key
+        means = {label: float(np.mean([s[label][2] for s in sweeps])) for label in labels}
+        best = max(means.values())
+        cells = []
+        for label in labels:
+            acc = [s[label][2] for s in sweeps]
+            text = f"{np.mean(acc):.3f} +- {np.std(acc, ddof=1) if len(acc) > 1 else 0.0:.3f}"
+            text = f"**{text}**" if np.isclose(means[label], best) else text
+            false_e = np.mean([s[label][0] for s in sweeps])
+            missed = np.mean([s[label][1] for s in sweeps])
+            cells.append(f"{text} (F {false_e:.1f}, M {missed:.1f})")
+        lines.append(f"| {system} | {n} | {route[key]} | {kind} | {len(sweeps)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def threshold_table(records: list[dict[str, Any]]) -> list[str]:
+    """Per (system, n, mask kind) and rule: false and missed edges per sweep and accuracy over seeds."""
+    groups, route = rule_groups(records)
     lines = [
         "| system | n | route | mask | seeds | rule | false edges | missed edges | accuracy |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -385,7 +431,7 @@ def threshold_table(records: list[dict[str, Any]]) -> list[str]:
             star = " **best**" if np.isclose(np.mean(acc), best) else ""
             lines.append(
                 f"| {system} | {n} | {route[key]} | {kind} | {len(sweeps)} | {label} | {fmt(false_e)} | "
-                f"{fmt(missed)} | {fmt(acc, 3)}{star} |"
+                f"{fmt(missed)} | {fmt(acc, 3, upper=1.0)}{star} |"
             )
     return lines
 
@@ -405,7 +451,7 @@ def pooled_table(records: list[dict[str, Any]]) -> list[str]:
         for label in sweeps[0]:
             lines.append(
                 f"| {band} | {len(sweeps)} | {label} | {fmt([s[label][0] for s in sweeps])} | "
-                f"{fmt([s[label][1] for s in sweeps])} | {fmt([s[label][2] for s in sweeps], 3)} |"
+                f"{fmt([s[label][1] for s in sweeps])} | {fmt([s[label][2] for s in sweeps], 3, upper=1.0)} |"
             )
     return lines
 
@@ -416,10 +462,13 @@ def report(out: Path, markdown: Path | None) -> str:
         "## Sweeps (one row per sweep)",
         *accuracy_table(records),
         "",
-        "## Accuracy over seeds (the sweep's own mask, threshold auto)",
+        "## Accuracy over seeds (the sweep's own mask, threshold auto; 95% t intervals clipped to [0, 1])",
         *accuracy_summary(records),
         "",
-        "## Threshold rules on the same p-values (per sweep: mean +- std [95% t interval] over seeds)",
+        "## Threshold rules on the same p-values (accuracy mean +- std over seeds; F, M: false, missed edges)",
+        *threshold_summary(records),
+        "",
+        "## The same, per rule (per sweep: mean +- std [95% t interval] over seeds)",
         *threshold_table(records),
         "",
         "## Pooled over systems and datasets (exact masks)",

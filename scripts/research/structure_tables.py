@@ -446,12 +446,19 @@ def pooled_table(records: list[dict[str, Any]]) -> list[str]:
             continue
         band = "n <= 2000 (exact sweep)" if int(r["rows_used"]) <= PRESET_MAX_SAMPLES else "n > 2000 (residual)"
         bands.setdefault(band, []).append(by_kind["exact"])
-    lines = ["| n | sweeps | rule | false edges | missed edges | accuracy |", "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| n | sweeps | rule | false edges | missed edges | accuracy | accuracy - alpha 0.01's (paired) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for band, sweeps in sorted(bands.items()):
         for label in sweeps[0]:
+            # Same p-values under every rule: the per-sweep difference is the fair comparison.
+            diff = [s[label][2] - s["alpha 0.01"][2] for s in sweeps]
+            mean, _, low, high = mean_interval(diff)
             lines.append(
                 f"| {band} | {len(sweeps)} | {label} | {fmt([s[label][0] for s in sweeps])} | "
-                f"{fmt([s[label][1] for s in sweeps])} | {fmt([s[label][2] for s in sweeps], 3, upper=1.0)} |"
+                f"{fmt([s[label][1] for s in sweeps])} | {fmt([s[label][2] for s in sweeps], 3, upper=1.0)} | "
+                f"{mean:+.3f} [{low:+.3f}, {high:+.3f}] |"
             )
     return lines
 

@@ -72,10 +72,7 @@ impl<'z> Conditioner<'z> {
 
     /// The centred target kernel (low-rank unless exact) at this test's precision.
     pub(crate) fn target_kernel(&self, ys: MatRef<'_, f64>) -> CenteredKernel {
-        match self.target_kernel_cancellable(ys, &AtomicBool::new(false)) {
-            Ok(k) => k,
-            Err(_) => unreachable!("a flag that is never set cannot interrupt"),
-        }
+        crate::error::uninterruptible(|cancel| self.target_kernel_cancellable(ys, cancel))
     }
 
     /// [`Conditioner::target_kernel`] polling `cancel` inside the width rule and the full
@@ -198,10 +195,9 @@ pub(crate) fn centered_target_kernel(
     theta: f64,
     allow_factor: bool,
 ) -> CenteredKernel {
-    match centered_target_kernel_cancellable(ys, theta, allow_factor, &AtomicBool::new(false)) {
-        Ok(k) => k,
-        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
-    }
+    crate::error::uninterruptible(|cancel| {
+        centered_target_kernel_cancellable(ys, theta, allow_factor, cancel)
+    })
 }
 
 /// [`centered_target_kernel`] polling `cancel` inside the full kernel's build.

@@ -32,3 +32,12 @@ pub fn check_cancel(cancel: &std::sync::atomic::AtomicBool) -> Result<()> {
         Ok(())
     }
 }
+
+/// The value of a cancellable computation run with a flag that is never set: the plain entry
+/// point of a `*_cancellable` function whose only error is [`FocusError::Interrupted`].
+pub fn uninterruptible<T>(job: impl FnOnce(&std::sync::atomic::AtomicBool) -> Result<T>) -> T {
+    match job(&std::sync::atomic::AtomicBool::new(false)) {
+        Ok(value) => value,
+        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
+    }
+}

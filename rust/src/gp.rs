@@ -228,10 +228,7 @@ pub fn fit_bytes(m: usize, d_z: usize) -> u64 {
 /// Panics if `hyper.lengthscales.len() != z.ncols()`; call [`GpHyper::validate`] first on
 /// hyperparameters that did not come from [`fit_gp_hyper`] on the same z.
 pub fn ard_kernel(z: MatRef<'_, f64>, hyper: &GpHyper) -> Mat<f64> {
-    match ard_kernel_cancellable(z, hyper, &std::sync::atomic::AtomicBool::new(false)) {
-        Ok(k) => k,
-        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
-    }
+    crate::error::uninterruptible(|cancel| ard_kernel_cancellable(z, hyper, cancel))
 }
 
 /// [`ard_kernel`] polling `cancel` before every column (n d_z multiply-adds and n exps each).

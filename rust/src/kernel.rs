@@ -115,10 +115,7 @@ fn sq_dist(x: MatRef<'_, f64>, a: usize, b: usize) -> f64 {
 
 /// Gaussian kernel matrix `exp(-theta/2 ||x_a - x_b||^2)` (n x n, symmetric, unit diagonal).
 pub fn gaussian_kernel(x: MatRef<'_, f64>, theta: f64) -> Mat<f64> {
-    match gaussian_kernel_cancellable(x, theta, &AtomicBool::new(false)) {
-        Ok(k) => k,
-        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
-    }
+    crate::error::uninterruptible(|cancel| gaussian_kernel_cancellable(x, theta, cancel))
 }
 
 /// [`gaussian_kernel`] that stops with [`FocusError::Interrupted`] soon after `cancel` is set:
@@ -209,10 +206,7 @@ pub fn empirical_theta_kci(n: usize, d_z: usize) -> f64 {
 /// `x` (a seeded subsample of 1000 rows when n > 1000), theta = 1 / (2 md^2). All rows equal
 /// (no non-zero distance): theta = 1 (the kernel is constant anyway).
 pub fn median_theta(x: MatRef<'_, f64>, seed: u64) -> f64 {
-    match median_theta_cancellable(x, seed, &AtomicBool::new(false)) {
-        Ok(theta) => theta,
-        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
-    }
+    crate::error::uninterruptible(|cancel| median_theta_cancellable(x, seed, cancel))
 }
 
 /// [`median_theta`] polling `cancel` before every row's distances (up to 1000 rows against
@@ -257,10 +251,7 @@ pub fn median_theta_cancellable(x: MatRef<'_, f64>, seed: u64, cancel: &AtomicBo
 /// that the units push beyond f64 (data near 1e-160 or 1e160) comes back as inf or 0, the width
 /// rule's own answer there.
 pub fn median_theta_as_given(x: MatRef<'_, f64>, seed: u64) -> f64 {
-    match median_theta_as_given_cancellable(x, seed, &AtomicBool::new(false)) {
-        Ok(theta) => theta,
-        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
-    }
+    crate::error::uninterruptible(|cancel| median_theta_as_given_cancellable(x, seed, cancel))
 }
 
 /// [`median_theta_as_given`] polling `cancel` as [`median_theta_cancellable`] does.

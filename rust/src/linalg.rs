@@ -357,10 +357,7 @@ pub enum JitteredFactor {
 /// delta = 1e-12 tr K: a centred kernel is singular, and the jitter moves R K R by at most
 /// delta, about 1e-12 relative. When the factorisation fails, K comes back unchanged.
 pub fn jittered_factor(k: Mat<f64>) -> JitteredFactor {
-    match jittered_factor_cancellable(k, &AtomicBool::new(false)) {
-        Ok(factored) => factored,
-        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
-    }
+    crate::error::uninterruptible(|cancel| jittered_factor_cancellable(k, cancel))
 }
 
 /// [`jittered_factor`] polling `cancel` between the factorisation's panels; once it is set,
@@ -682,10 +679,7 @@ fn fuse_lower_column(ca: &[f64], cb: &[f64], [s_off, s_diag, q_off, q_diag]: [&m
 /// As [`fused_pair_sums`] with B = P P^T given by its factor P (n x r), without forming B:
 /// column s of B's lower triangle is accumulated in a buffer (r axpys), then fused with A.
 pub fn fused_factor_sums(a: &Mat<f64>, p: &Mat<f64>) -> (f64, f64, f64) {
-    match fused_factor_sums_cancellable(a, p, &AtomicBool::new(false)) {
-        Ok(sums) => sums,
-        Err(_) => unreachable!("a flag that is never set cannot interrupt"),
-    }
+    crate::error::uninterruptible(|cancel| fused_factor_sums_cancellable(a, p, cancel))
 }
 
 /// [`fused_factor_sums`] polling `cancel` before every column (n r multiply-adds each: the

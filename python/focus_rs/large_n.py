@@ -324,11 +324,11 @@ RESIDUAL_GP_MAX_ITER = 100
 # Fewest rows of the residual route (10 rows per batch mean at the most batches).
 RESIDUAL_MIN_ROWS = 10 * RESIDUAL_MAX_BATCHES
 # Whether large_n="auto" takes the residual route above max_samples (kci_test: above
-# KCI_TEST_EXACT_LIMIT). Off: with these settings three null cells at 20,000 rows are in range
-# at 200 repeats in docs/LARGE_N.md (single-index 0.070, nonlinear |z| = 3 0.050 and |z| = 6
-# 0.055), but the heavy-tailed, discrete-z, serially dependent and 100,000-row cells and the
-# car sweep's accuracy are not measured with them. Turning it on changes every pipeline mask
-# above max_samples rows.
+# KCI_TEST_EXACT_LIMIT). Off: with these settings every null cell at 20,000 rows is in range in
+# docs/LARGE_N.md (0.025-0.070 at 200 repeats, single-index included), but the 100,000-row car
+# sweep finds 7 of its 14 edges (no cosine feature: only dependence in the residuals'
+# covariance is seen) and the 100,000-row nulls are not measured. Turning it on changes every
+# pipeline mask above max_samples rows.
 AUTO_RESIDUAL_ROUTE = False
 
 

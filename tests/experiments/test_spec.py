@@ -111,6 +111,11 @@ def test_shipped_specs_load_with_the_required_seeds():
         assert min(table2.methods[method].seeds) >= 100  # never the tuning seeds 0-2
     table1 = load_spec(root / "table1.toml")
     assert table1.kind == "structure" and set(table1.methods) == {"focus", "lncm", "focus-kci", "focus-condition"}
+    table1_large = load_spec(root / "table1_large.toml")
+    assert set(table1_large.methods) == set(table1.methods) and min(table1_large.sizes) > max(table1.sizes)
+    # The exact test is O(n^3): a FOCUS cell at these sizes must take a large-n route.
+    assert table1_large.methods["focus"].options["large_n"] == "residual"
+    assert table1_large.methods["focus-condition"].options["max_samples"] <= max(table1.sizes)
     generalisation = load_spec(root / "generalisation.toml")
     kinds = [ref.make["kind"] for ref in generalisation.datasets]
     assert len(kinds) >= 5 and all(k.startswith("mixed-") for k in kinds)

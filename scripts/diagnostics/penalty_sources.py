@@ -86,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
         out["compare"] = {
             "run": str(args.compare),
             "penalty_on_run_rollouts": {name: b.summary() for name, b in same.items()},
-            "penalty_ratio_compare_over_run": float(same["compare"].total.mean() / max(same["run"].total.mean(), 1e-12)),
+            "penalty_ratio_compare_over_run": float(
+                same["compare"].total.mean() / max(same["run"].total.mean(), 1e-12)
+            ),
             "model_error_on_run_rollouts": model_error_along_rollouts(other.model, trace, run.env_id),
             "own_rollouts": other_report,
         }

@@ -6,7 +6,9 @@ torch thread and fixed seeds, nothing trained:
 * ``curve``: the learning curve from ``metrics.csv`` (peak, when it was first reached, the final
   epoch, the critic's mean Q per epoch): a late drop or never learned.
 * ``episodes``: the final policy in the real env (deterministic, reset seeds ``seed``, ``seed +
-  1``, ...): returns, arrivals and, for the car, where it ends and how far its heading winds.
+  1``, ...; with ``--final-eval`` the resets of the run's own last evaluation instead, so the
+  episodes are those behind its recorded final score, which the replay checks): returns,
+  arrivals and, for the car, where it ends and how far its heading winds.
 * ``model_error``: the run's world model against the env's noise-free dynamics, one step and
   ``--steps`` steps open loop (the trajectory's own actions), on the episodes' states and on
   dataset trajectories; and how far the episodes' states lie from the data.
@@ -51,6 +53,7 @@ from focus_rs.algos.diagnostics import (
 from focus_rs.algos.mopo import median_data_penalty
 from focus_rs.data import TransitionDataset, load_dataset
 from focus_rs.envs import make_env, termination_fn
+from focus_rs.utils.seeding import derive_seed, spawn_seeds
 from focus_rs.utils.threads import pinned_torch_threads
 from focus_rs.world_models import EnsembleDynamics, holdout_strata, split_holdout
 
@@ -93,13 +96,37 @@ def learning_curve(run_dir: Path) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------------
 # (b), (e) the policy in the real env
-def real_episodes(run: SavedRun, episodes: int, seed: int) -> list[dict[str, Any]]:
-    """Deterministic episodes of the final policy: states (T + 1, n_s), actions, rewards, arrival."""
+def final_evaluation_resets(run: SavedRun) -> list[int]:
+    """The env reset seeds of the run's last evaluation, drawn as the MOPO loop draws them: the
+    epoch's seed ``derive_seed(seed, "eval", epochs - 1)``, then one per episode as
+    `evaluate_policy` spawns them."""
+    mopo = run.config["mopo"]
+    epoch_seed = derive_seed(int(run.config["seed"]), "eval", int(mopo["epochs"]) - 1)
+    return spawn_seeds(epoch_seed, int(mopo["eval_episodes"]), "evaluate_policy")
+
+
+def replayed_final_evaluation(run_dir: Path, eps: list[dict[str, Any]], resets: list[int]) -> dict[str, Any]:
+    """The replayed final evaluation against the last row of ``metrics.csv``: the same episodes
+    give the same mean return, so a mismatch says the replay is not the run's evaluation."""
+    with (run_dir / "metrics.csv").open(newline="") as f:
+        recorded = float(list(csv.DictReader(f))[-1]["eval_return_mean"])
+    replayed = float(np.mean([e["rewards"].sum() for e in eps]))
+    return {
+        "reset_seeds": resets,
+        "return_mean": replayed,
+        "recorded_return_mean": recorded,
+        "reproduces_recorded": bool(np.isclose(replayed, recorded, rtol=1e-9, atol=1e-9)),
+    }
+
+
+def real_episodes(run: SavedRun, resets: list[int]) -> list[dict[str, Any]]:
+    """Deterministic episodes of the final policy, one per reset seed: states (T + 1, n_s),
+    actions, rewards, arrival."""
     env = make_env(run.env_id)
     out = []
     try:
-        for k in range(episodes):
-            obs, _ = env.reset(seed=seed + k)
+        for reset in resets:
+            obs, _ = env.reset(seed=reset)
             states, actions, rewards, terminated, done = [np.asarray(obs, np.float64)], [], [], False, False
             while not done:
                 act = run.agent.act(np.asarray(obs, np.float32), deterministic=True)
@@ -130,6 +157,8 @@ def behaviour(run: SavedRun, eps: list[dict[str, Any]], data: TransitionDataset)
         "terminated": int(sum(e["terminated"] for e in eps)),
         "count": len(eps),
         "length_mean": float(np.mean([len(e["rewards"]) for e in eps])),
+        "returns": returns.tolist(),
+        "lengths": [len(e["rewards"]) for e in eps],
     }
     if run.env_id == CAR:
         from focus_rs.envs.car_driving import goal_distance
@@ -146,9 +175,52 @@ def behaviour(run: SavedRun, eps: list[dict[str, Any]], data: TransitionDataset)
                 "dataset_heading_range": [lo, hi],
                 "heading_outside_dataset": float(((heading < lo) | (heading > hi)).mean()),
                 "mean_speed": float(np.concatenate([e["states"][1:, 1] for e in eps]).mean()),
+                "heading_range_per_episode": [
+                    [float(e["states"][:, 0].min()), float(e["states"][:, 0].max())] for e in eps
+                ],
             }
         )
     return out
+
+
+@torch.inference_mode()
+def episode_values(run: SavedRun, eps: list[dict[str, Any]]) -> dict[str, Any]:
+    """The critic on each analysed episode's own states against the discounted return from there.
+
+    Unlike `value_overestimation` (its own episodes from reset seeds 0, 1, ...) this reads the
+    episodes above, so with ``--final-eval`` the critic is checked on the episodes behind the
+    recorded score, split into those that ended (arrived) and those that ran to the time limit
+    (whose tail after the limit is missing, so their return reads low).
+    """
+    gamma = run.agent.config.gamma
+    q_start, g_start, gap = [], [], []
+    for e in eps:
+        rewards = e["rewards"]
+        discounted = np.zeros(len(rewards))
+        running = 0.0
+        for t in range(len(rewards) - 1, -1, -1):
+            running = rewards[t] + gamma * running
+            discounted[t] = running
+        obs = np.asarray(e["states"][:-1], np.float32)
+        act = torch.as_tensor(run.agent.act(obs, deterministic=True), dtype=torch.float32, device=run.agent.device)
+        q1, q2 = run.agent.critic(torch.as_tensor(obs, device=run.agent.device), act)
+        q = torch.min(q1, q2).cpu().numpy().astype(np.float64)
+        q_start.append(float(q[0]))
+        g_start.append(float(discounted[0]))
+        gap.append(float((q - discounted).mean()))
+    ended = np.array([e["terminated"] for e in eps])
+
+    def part(select: np.ndarray) -> dict[str, float] | None:
+        if not select.any():
+            return None
+        return {
+            "episodes": int(select.sum()),
+            "q_start_mean": float(np.mean(np.asarray(q_start)[select])),
+            "discounted_return_start_mean": float(np.mean(np.asarray(g_start)[select])),
+            "q_minus_return_mean": float(np.mean(np.asarray(gap)[select])),
+        }
+
+    return {"q_start": q_start, "discounted_return_start": g_start, "ended": part(ended), "not_ended": part(~ended)}
 
 
 def episode_rows(eps: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
@@ -382,9 +454,10 @@ def holdout_split(run: SavedRun, data: TransitionDataset, reported_mse: list[flo
 
 # ------------------------------------------------------------------------------------------------
 def analyse(
-    run_dir: Path, run: SavedRun, data: TransitionDataset, episodes: int, seed: int, steps: int
+    run_dir: Path, run: SavedRun, data: TransitionDataset, episodes: int, seed: int, steps: int, final_eval: bool
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    eps = real_episodes(run, episodes, seed)
+    resets = final_evaluation_resets(run) if final_eval else [seed + k for k in range(episodes)]
+    eps = real_episodes(run, resets)
     visited_obs, visited_act = episode_rows(eps)
     ep_starts, ep_acts = episode_segments(eps, steps)
     ds_starts, ds_acts = dataset_segments(data, steps, DATASET_ROWS)
@@ -401,12 +474,17 @@ def analyse(
         "run": str(run_dir),
         # An experiment's cell name says the method (e.g. true-mask), which the config's algo does not.
         "cell": json.loads(cell_file.read_text())["cell"] if cell_file.is_file() else run_dir.name,
+        # An experiment's run directories sit in a folder named after it; it tells apart the same
+        # cell of two experiments (e.g. a remedy and the table it pairs with).
+        "experiment": run_dir.resolve().parent.name,
         "algo": str(run.config["algo"]),
         "seed": int(run.config["seed"]),
         "dataset": run.dataset,
         "final_normalized_mean": result.get("final_normalized_mean"),
         "curve": learning_curve(run_dir),
         "episodes": behaviour(run, eps, data),
+        "episode_values": episode_values(run, eps),
+        **({"final_evaluation": replayed_final_evaluation(run_dir, eps, resets)} if final_eval else {}),
         "model_error": {
             "episodes": open_loop_error(run.model, run.env_id, ep_starts, ep_acts),
             "dataset": open_loop_error(run.model, run.env_id, ds_starts, ds_acts),
@@ -450,8 +528,15 @@ def _row(cells: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def cell_labels(reports: list[dict[str, Any]]) -> list[str]:
+    """Each run's cell name, prefixed by its experiment where two runs share a cell name."""
+    names = [r["cell"] for r in reports]
+    return [f"{r['experiment']}/{r['cell']}" if names.count(r["cell"]) > 1 else r["cell"] for r in reports]
+
+
 def markdown(reports: list[dict[str, Any]]) -> str:
     """Two tables: what each run's policy does and meets, and the selection criteria."""
+    labels = cell_labels(reports)
     head = [
         "cell",
         "final (peak, epoch)",
@@ -467,7 +552,7 @@ def markdown(reports: list[dict[str, Any]]) -> str:
         "rollouts' last heading out of data; Q there / at starts",
     ]
     lines = [_row(head), _row(["---"] * len(head))]
-    for r in reports:
+    for label, r in zip(labels, reports, strict=True):
         c, ep, me, pen, ro = r["curve"], r["episodes"], r["model_error"], r["penalty"], r["rollouts"]
         q = c["q_mean"]
         q_cells = " / ".join(f"{q[i]:.0f}" for i in (9, 19, -1)) if len(q) >= 20 else f"{q[-1]:.0f}" if q else "-"
@@ -476,7 +561,7 @@ def markdown(reports: list[dict[str, Any]]) -> str:
         lines.append(
             _row(
                 [
-                    r["cell"],
+                    label,
                     f"{c['final']:.1f} ({c['peak']:.1f}, {c['peak_epoch']})",
                     q_cells,
                     f"{ep['terminated']}/{ep['count']}",
@@ -504,12 +589,12 @@ def markdown(reports: list[dict[str, Any]]) -> str:
         "fit epochs (steps)",
     ]
     lines += ["", _row(crit_head), _row(["---"] * len(crit_head))]
-    for r in reports:
+    for label, r in zip(labels, reports, strict=True):
         k = r["criterion"]
         lines.append(
             _row(
                 [
-                    r["cell"],
+                    label,
                     f"{r['curve']['final']:.1f}",
                     f"{k['model_return']:.2f}",
                     f"{k['model_return_penalized']:.2f}",
@@ -521,10 +606,19 @@ def markdown(reports: list[dict[str, Any]]) -> str:
                 ]
             )
         )
+    unreplayed = [
+        label
+        for label, r in zip(labels, reports, strict=True)
+        if not r.get("final_evaluation", {}).get("reproduces_recorded", True)
+    ]
+    if unreplayed:
+        lines += ["", "The replayed final evaluation does not give the recorded return for: " + ", ".join(unreplayed)]
     return "\n".join(lines)
 
 
-def measure(dirs: list[Path], episodes: int, seed: int, steps: int) -> list[dict[str, Any]] | None:
+def measure(
+    dirs: list[Path], episodes: int, seed: int, steps: int, final_eval: bool = False
+) -> list[dict[str, Any]] | None:
     """Every run's report (None, after an error line on stderr, when a directory is not a finished run)."""
     for d in dirs:
         if not (d / "resolved.json").is_file() or not (d / "fit_report.json").is_file():
@@ -539,7 +633,7 @@ def measure(dirs: list[Path], episodes: int, seed: int, steps: int) -> list[dict
     reports, visited, visited_eps = [], {}, {}
     for d, run in runs.items():
         data = datasets[run.dataset]
-        report, eps = analyse(d, run, data, episodes, seed, steps)
+        report, eps = analyse(d, run, data, episodes, seed, steps, final_eval)
         reports.append(report)
         visited[d] = episode_rows(eps)
         visited_eps[d] = eps
@@ -582,6 +676,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=10, help="real-env episodes per run (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="first env reset seed; also seeds the model rollouts")
     parser.add_argument("--steps", type=int, default=5, help="open-loop steps of the k-step model error")
+    parser.add_argument(
+        "--final-eval",
+        action="store_true",
+        help="replay each run's own last evaluation (its reset seeds and episode count) instead of "
+        "--episodes episodes from --seed; --episodes still sets the critic-versus-return episodes",
+    )
     parser.add_argument("--json", default=None, help="also write the full report here")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.steps < 1:
@@ -589,7 +689,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # One torch thread, as the runs themselves use: the same floats on any machine.
     with pinned_torch_threads(1):
-        reports = measure([Path(p) for p in args.runs], args.episodes, args.seed, args.steps)
+        reports = measure([Path(p) for p in args.runs], args.episodes, args.seed, args.steps, args.final_eval)
     if reports is None:
         return 2
     finals = [r["final_normalized_mean"] for r in reports]
@@ -604,7 +704,14 @@ def main(argv: list[str] | None = None) -> int:
             # Lower validation error should mean a better return: correlate its negative.
             "minus_elite_holdout_mse": agreement([-r["elite_holdout_mse"] for r in reports], finals),
         }
-    out = {"episodes": args.episodes, "seed": args.seed, "steps": args.steps, "summary": summary, "runs": reports}
+    out = {
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "steps": args.steps,
+        "final_eval": args.final_eval,
+        "summary": summary,
+        "runs": reports,
+    }
     text = json.dumps(out, indent=1)
     if args.json is not None:
         Path(args.json).write_text(text + "\n")

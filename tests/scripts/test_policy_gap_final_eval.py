@@ -1,0 +1,103 @@
+"""scripts/diagnostics/policy_gap.py --final-eval on a tiny run it makes itself: the replayed episodes
+are the run's own last evaluation (their mean return is the recorded one), a replay that does not
+match is reported, and two experiments' copies of one cell are told apart."""
+
+import csv
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch", reason="needs the rl extra (torch), which scripts/test.sh installs")
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "scripts" / "diagnostics" / "policy_gap.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location(SCRIPT.stem, SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    import focus_rs
+    from focus_rs.data import make_dataset, save_dataset
+
+    ds = make_dataset("car", "random", size=1500, seed=0)
+    root = tmp_path_factory.mktemp("runs")
+    path = root / "car.npz"
+    save_dataset(ds, str(path))
+    out = root / "table" / "mopo__car__s3"
+    focus_rs.train(
+        dataset=ds,
+        seed=3,
+        out=str(out),
+        progress=False,
+        algo="mopo",
+        world_model={"max_gradient_steps": 5},
+        mopo={"epochs": 2, "steps_per_epoch": 20, "rollout_freq": 20, "rollout_batch_size": 100, "eval_episodes": 3},
+    )
+    resolved = json.loads((out / "resolved.json").read_text())
+    resolved["config"]["dataset"] = str(path)  # an in-memory dataset has no id to reload by
+    (out / "resolved.json").write_text(json.dumps(resolved))
+    return out
+
+
+def test_final_eval_replays_the_runs_last_evaluation(tiny_run, tmp_path):
+    module = load_script()
+    report_path = tmp_path / "gap.json"
+    argv = [str(tiny_run), "--final-eval", "--episodes", "1", "--steps", "2", "--json", str(report_path)]
+    assert module.main(argv) == 0
+    run = json.loads(report_path.read_text())["runs"][0]
+    replay = run["final_evaluation"]
+    with (tiny_run / "metrics.csv").open(newline="") as f:
+        recorded = float(list(csv.DictReader(f))[-1]["eval_return_mean"])
+    assert replay["reproduces_recorded"] is True and replay["return_mean"] == pytest.approx(recorded, rel=1e-9)
+    # The run's eval_episodes (3), not --episodes (1), and not the resets 0, 1, 2.
+    assert len(replay["reset_seeds"]) == 3 and replay["reset_seeds"] != [0, 1, 2]
+    assert run["episodes"]["count"] == 3 and len(run["episodes"]["returns"]) == 3
+    values = run["episode_values"]
+    assert len(values["q_start"]) == 3
+    split = [part["episodes"] for part in (values["ended"], values["not_ended"]) if part is not None]
+    assert sum(split) == 3
+
+    # Without --final-eval the episodes start from --seed, and no replay is claimed.
+    assert module.main([str(tiny_run), "--episodes", "1", "--steps", "2", "--json", str(report_path)]) == 0
+    plain = json.loads(report_path.read_text())["runs"][0]
+    assert "final_evaluation" not in plain and plain["episodes"]["count"] == 1
+
+
+def test_a_replay_that_misses_the_recorded_return_is_reported_and_experiments_are_told_apart(
+    tiny_run, tmp_path, capsys
+):
+    module = load_script()
+    # The same cell in two experiments' folders; the second one's recorded return is altered.
+    copies = []
+    for experiment in ("table", "remedy"):
+        copy = tmp_path / experiment / tiny_run.name
+        shutil.copytree(tiny_run, copy)
+        copies.append(copy)
+    metrics = copies[1] / "metrics.csv"
+    with metrics.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    rows[-1]["eval_return_mean"] = str(float(rows[-1]["eval_return_mean"]) + 1.0)
+    with metrics.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    report_path = tmp_path / "gap.json"
+    argv = [str(c) for c in copies] + ["--final-eval", "--episodes", "1", "--steps", "2", "--json", str(report_path)]
+    assert module.main(argv) == 0
+    table, remedy = json.loads(report_path.read_text())["runs"]
+    assert table["final_evaluation"]["reproduces_recorded"] is True
+    assert remedy["final_evaluation"]["reproduces_recorded"] is False
+    assert (table["experiment"], remedy["experiment"]) == ("table", "remedy")
+    printed = capsys.readouterr().out
+    assert f"| table/{tiny_run.name} |" in printed and f"| remedy/{tiny_run.name} |" in printed
+    assert f"does not give the recorded return for: remedy/{tiny_run.name}" in printed

@@ -175,6 +175,15 @@ def behaviour(run: SavedRun, eps: list[dict[str, Any]], data: TransitionDataset)
                 "dataset_heading_range": [lo, hi],
                 "heading_outside_dataset": float(((heading < lo) | (heading > hi)).mean()),
                 "mean_speed": float(np.concatenate([e["states"][1:, 1] for e in eps]).mean()),
+                # Arrival needs the next position within the goal radius: an episode that did not
+                # arrive either never came near or passed the goal just outside it.
+                "closest_goal_distance": [float(goal_distance(e["states"]).min()) for e in eps],
+                "closest_goal_step": [int(np.argmin(goal_distance(e["states"]))) for e in eps],
+                # Whether the heading left the data's range before or after the closest approach
+                # tells a policy that winds and so misses from one that misses and then winds.
+                "first_step_heading_outside_dataset": [
+                    _first_true((e["states"][:, 0] < lo) | (e["states"][:, 0] > hi)) for e in eps
+                ],
                 "heading_range_per_episode": [
                     [float(e["states"][:, 0].min()), float(e["states"][:, 0].max())] for e in eps
                 ],
@@ -221,6 +230,11 @@ def episode_values(run: SavedRun, eps: list[dict[str, Any]]) -> dict[str, Any]:
         }
 
     return {"q_start": q_start, "discounted_return_start": g_start, "ended": part(ended), "not_ended": part(~ended)}
+
+
+def _first_true(flags: np.ndarray) -> int | None:
+    hits = np.flatnonzero(flags)
+    return int(hits[0]) if hits.size else None
 
 
 def episode_rows(eps: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:

@@ -61,7 +61,13 @@ def test_final_eval_replays_the_runs_last_evaluation(tiny_run, tmp_path):
     assert replay["reproduces_recorded"] is True and replay["return_mean"] == pytest.approx(recorded, rel=1e-9)
     # The run's eval_episodes (3), not --episodes (1), and not the resets 0, 1, 2.
     assert len(replay["reset_seeds"]) == 3 and replay["reset_seeds"] != [0, 1, 2]
-    assert run["episodes"]["count"] == 3 and len(run["episodes"]["returns"]) == 3
+    episodes = run["episodes"]
+    assert episodes["count"] == 3 and len(episodes["returns"]) == 3
+    for closest, step, length in zip(
+        episodes["closest_goal_distance"], episodes["closest_goal_step"], episodes["lengths"], strict=True
+    ):
+        assert closest >= 0 and 0 <= step <= length
+    assert len(episodes["first_step_heading_outside_dataset"]) == 3
     values = run["episode_values"]
     assert len(values["q_start"]) == 3
     split = [part["episodes"] for part in (values["ended"], values["not_ended"]) if part is not None]

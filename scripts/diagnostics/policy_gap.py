@@ -376,6 +376,30 @@ def heading_probe(run: SavedRun, data: TransitionDataset, models: dict[str, Ense
     return out
 
 
+@torch.inference_mode()
+def goal_probe(run: SavedRun, distance: float = 1.0, speed: float = 0.4, count: int = 36) -> dict[str, float]:
+    """The critic at ``count`` car states ``distance`` from the goal, driving away from it and toward it.
+
+    The world model pays no arrival bonus (it predicts about the progress reward on the arrival
+    transitions), so in the model rollouts arriving is only a termination: its worth over
+    passing the goal is the value the critic gives the states just past it, driving away
+    (``q_away_mean``; termination's value is 0). A critic that holds those states less
+    negative gives the policy less reason to enter the goal radius rather than pass beside it.
+    """
+    from focus_rs.envs.car_driving import GOAL
+
+    angles = np.linspace(-np.pi, np.pi, count, endpoint=False)
+    out: dict[str, float] = {}
+    for name, heading in (("away", angles), ("toward", np.angle(np.exp(1j * (angles + np.pi))))):
+        obs = np.zeros((count, 6), np.float64)
+        obs[:, 0] = heading
+        obs[:, 1] = speed
+        obs[:, 2], obs[:, 3] = speed * np.cos(heading), speed * np.sin(heading)
+        obs[:, 4], obs[:, 5] = GOAL[0] + distance * np.cos(angles), GOAL[1] + distance * np.sin(angles)
+        out[f"q_{name}_mean"] = _critic_value(run, obs)
+    return out
+
+
 # ------------------------------------------------------------------------------------------------
 # (e) rollouts in the model as MOPO makes them
 def model_rollouts(run: SavedRun, data: TransitionDataset, seed: int, starts: int) -> dict[str, Any]:
@@ -676,6 +700,7 @@ def measure(
         }
         if run.env_id == CAR:
             report["heading_probe"] = heading_probe(run, data, {str(o): runs[o].model for o in group})
+            report["goal_probe"] = goal_probe(run)
         report["criterion"] = criterion(run, run.model, data)
         report["criterion_in_group_models"] = {
             str(o): criterion(run, runs[o].model, data)["model_return"] for o in group if o != d

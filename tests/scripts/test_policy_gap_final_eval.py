@@ -1,6 +1,7 @@
 """scripts/diagnostics/policy_gap.py --final-eval on a tiny run it makes itself: the replayed episodes
 are the run's own last evaluation (their mean return is the recorded one), a replay that does not
-match is reported, and two experiments' copies of one cell are told apart."""
+match is reported, two experiments' copies of one cell are told apart, and the goal probe reads the
+critic where the policy passes beside the goal."""
 
 import csv
 import importlib.util
@@ -107,3 +108,24 @@ def test_a_replay_that_misses_the_recorded_return_is_reported_and_experiments_ar
     printed = capsys.readouterr().out
     assert f"| table/{tiny_run.name} |" in printed and f"| remedy/{tiny_run.name} |" in printed
     assert f"does not give the recorded return for: remedy/{tiny_run.name}" in printed
+
+
+def test_the_goal_probe_reads_the_critic_just_past_the_goal_driving_away_and_toward_it(tiny_run, monkeypatch):
+    import numpy as np
+
+    from focus_rs.algos.diagnostics import load_run
+    from focus_rs.envs.car_driving import GOAL
+
+    module = load_script()
+    seen = []
+    monkeypatch.setattr(module, "_critic_value", lambda run, obs: seen.append(np.array(obs)) or float(len(seen)))
+    probe = module.goal_probe(load_run(tiny_run), distance=1.0, speed=0.4, count=12)
+    assert probe == {"q_away_mean": 1.0, "q_toward_mean": 2.0}
+    for obs, sign in zip(seen, (1.0, -1.0), strict=True):
+        offset = obs[:, 4:6] - GOAL
+        np.testing.assert_allclose(np.hypot(offset[:, 0], offset[:, 1]), 1.0)
+        velocity = obs[:, 2:4]
+        np.testing.assert_allclose(velocity, 0.4 * np.stack([np.cos(obs[:, 0]), np.sin(obs[:, 0])], 1))
+        # Away: the velocity points along the offset from the goal; toward: against it.
+        np.testing.assert_allclose((offset * velocity).sum(axis=1), sign * 0.4, atol=1e-12)
+        assert np.all(np.abs(obs[:, 0]) <= np.pi)  # inside the data's heading range

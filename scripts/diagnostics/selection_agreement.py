@@ -187,7 +187,7 @@ def _fmt_agree(a: dict[str, Any]) -> str:
     if a["rho"] is None:
         return "-"
     if a["ci95"] is None:
-        return f"{a['rho']:.2f} (p {a['p']:.2g}; no interval at |rho| = 1)"
+        return f"{a['rho']:.2f} (p {a['p']:.2g}; no interval at rho = +-1)"
     return f"{a['rho']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}] (p {a['p']:.2g})"
 
 

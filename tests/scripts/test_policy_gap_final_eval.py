@@ -4,54 +4,39 @@ match is reported, two experiments' copies of one cell are told apart, and the g
 critic where the policy passes beside the goal."""
 
 import csv
-import importlib.util
 import json
 import shutil
-from pathlib import Path
 
 import pytest
 
 pytest.importorskip("torch", reason="needs the rl extra (torch), which scripts/test.sh installs")
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "diagnostics" / "policy_gap.py"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location(SCRIPT.stem, SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
+    """A two-epoch MOPO run on a saved car dataset, in a folder named like an experiment's."""
     import focus_rs
     from focus_rs.data import make_dataset, save_dataset
 
-    ds = make_dataset("car", "random", size=1500, seed=0)
     root = tmp_path_factory.mktemp("runs")
-    path = root / "car.npz"
-    save_dataset(ds, str(path))
+    save_dataset(make_dataset("car", "random", size=1500, seed=0), str(root / "car.npz"))
+    tiny = {"epochs": 2, "steps_per_epoch": 20, "rollout_freq": 20, "rollout_batch_size": 100, "eval_episodes": 3}
     out = root / "table" / "mopo__car__s3"
+    # Trained from the file's path, so resolved.json names a dataset the script can reload.
     focus_rs.train(
-        dataset=ds,
+        dataset=str(root / "car.npz"),
+        algo="mopo",
         seed=3,
         out=str(out),
         progress=False,
-        algo="mopo",
         world_model={"max_gradient_steps": 5},
-        mopo={"epochs": 2, "steps_per_epoch": 20, "rollout_freq": 20, "rollout_batch_size": 100, "eval_episodes": 3},
+        mopo=tiny,
     )
-    resolved = json.loads((out / "resolved.json").read_text())
-    resolved["config"]["dataset"] = str(path)  # an in-memory dataset has no id to reload by
-    (out / "resolved.json").write_text(json.dumps(resolved))
     return out
 
 
-def test_final_eval_replays_the_runs_last_evaluation(tiny_run, tmp_path):
-    module = load_script()
+def test_final_eval_replays_the_runs_last_evaluation(tiny_run, tmp_path, diagnostic):
+    module = diagnostic("policy_gap")
     report_path = tmp_path / "gap.json"
     argv = [str(tiny_run), "--final-eval", "--episodes", "1", "--steps", "2", "--json", str(report_path)]
     assert module.main(argv) == 0
@@ -81,9 +66,9 @@ def test_final_eval_replays_the_runs_last_evaluation(tiny_run, tmp_path):
 
 
 def test_a_replay_that_misses_the_recorded_return_is_reported_and_experiments_are_told_apart(
-    tiny_run, tmp_path, capsys
+    tiny_run, tmp_path, capsys, diagnostic
 ):
-    module = load_script()
+    module = diagnostic("policy_gap")
     # The same cell in two experiments' folders; the second one's recorded return is altered.
     copies = []
     for experiment in ("table", "remedy"):
@@ -110,13 +95,15 @@ def test_a_replay_that_misses_the_recorded_return_is_reported_and_experiments_ar
     assert f"does not give the recorded return for: remedy/{tiny_run.name}" in printed
 
 
-def test_the_goal_probe_reads_the_critic_just_past_the_goal_driving_away_and_toward_it(tiny_run, monkeypatch):
+def test_the_goal_probe_reads_the_critic_just_past_the_goal_driving_away_and_toward_it(
+    tiny_run, monkeypatch, diagnostic
+):
     import numpy as np
 
     from focus_rs.algos.diagnostics import load_run
     from focus_rs.envs.car_driving import GOAL
 
-    module = load_script()
+    module = diagnostic("policy_gap")
     seen = []
     monkeypatch.setattr(module, "_critic_value", lambda run, obs: seen.append(np.array(obs)) or float(len(seen)))
     probe = module.goal_probe(load_run(tiny_run), distance=1.0, speed=0.4, count=12)

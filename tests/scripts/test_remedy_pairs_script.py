@@ -1,24 +1,12 @@
 """scripts/diagnostics/remedy_pairs.py on result files it writes itself: pairs by method and seed,
 paired differences with their bootstrap interval and exact tests, and bad input refused by name."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import stats
-
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "diagnostics" / "remedy_pairs.py"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location(SCRIPT.stem, SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def write_cell(folder: Path, method: str, seed: int, curve: list[float]) -> None:
@@ -46,8 +34,8 @@ def result_dirs(tmp_path):
     return remedy, table
 
 
-def test_pairs_cells_by_method_and_seed_and_tests_the_fresh_seeds_differences(result_dirs, tmp_path):
-    module = load_script()
+def test_pairs_cells_by_method_and_seed_and_tests_the_fresh_seeds_differences(result_dirs, tmp_path, diagnostic):
+    module = diagnostic("remedy_pairs")
     remedy, table = result_dirs
     out = tmp_path / "pairs.json"
     argv = [str(remedy), str(table), "--seeds", "1", "2", "3", "--last", "2", "--dip", "95", "--json", str(out)]
@@ -77,8 +65,8 @@ def test_pairs_cells_by_method_and_seed_and_tests_the_fresh_seeds_differences(re
     assert focus["paired_last_mean"]["differences"] == [-10.0, -10.5, -11.0]
 
 
-def test_seeds_without_a_pair_are_named_and_bad_directories_refused(result_dirs, tmp_path, capsys):
-    module = load_script()
+def test_seeds_without_a_pair_are_named_and_bad_directories_refused(result_dirs, tmp_path, capsys, diagnostic):
+    module = diagnostic("remedy_pairs")
     remedy, table = result_dirs
     out = tmp_path / "pairs.json"
     assert module.main([str(remedy), str(table), "--seeds", "1", "7", "--json", str(out)]) == 0

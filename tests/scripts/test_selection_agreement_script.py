@@ -1,29 +1,16 @@
 """scripts/diagnostics/selection_agreement.py's statistics on numbers it is given: Spearman's rho
 with its Fisher-z interval, and the epoch a run's own criterion would pick."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 from scipy import stats
 
 pytest.importorskip("torch", reason="needs the rl extra (torch), which scripts/test.sh installs")
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "diagnostics" / "selection_agreement.py"
 
-
-def load_script():
-    spec = importlib.util.spec_from_file_location(SCRIPT.stem, SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_spearman_interval_is_fishers_z_with_the_bonett_wright_error():
-    module = load_script()
+def test_spearman_interval_is_fishers_z_with_the_bonett_wright_error(diagnostic):
+    module = diagnostic("selection_agreement")
     x = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]
     y = [2.0, 1.0, 4.0, 3.0, 6.0, 8.0, 5.0, 7.0]
     out = module.spearman_interval(x, y)
@@ -39,8 +26,8 @@ def test_spearman_interval_is_fishers_z_with_the_bonett_wright_error():
     assert perfect["rho"] == pytest.approx(1.0) and perfect["ci95"] is None
 
 
-def test_within_run_picks_the_epoch_of_the_largest_model_return():
-    module = load_script()
+def test_within_run_picks_the_epoch_of_the_largest_model_return(diagnostic):
+    module = diagnostic("selection_agreement")
     rows = [
         {"model_return": str(m), "eval_normalized_mean": str(r)}
         for m, r in ((1.0, 10.0), (5.0, 60.0), (3.0, 99.0), (2.0, 70.0))

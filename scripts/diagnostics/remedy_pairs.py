@@ -154,7 +154,7 @@ def markdown(groups: dict[str, Any], last: int, dip: float) -> str:
             ci = p["mean_ci95"]
             lines.append(
                 f"| {name} | {score} | {' '.join(map(str, group['fresh_seeds']))} | "
-                f"{', '.join(f'{d:+.1f}' for d in p['differences'])} | {p['mean']:+.1f} "
+                f"{', '.join(f'{d:+.2f}' for d in p['differences'])} | {p['mean']:+.1f} "
                 f"[{_fmt(ci[0]) if ci else '-'}, {_fmt(ci[1]) if ci else '-'}] | {p['positive']} / {p['negative']} | "
                 f"{_fmt(p['wilcoxon_p'], 3)} | {_fmt(p['sign_test_p'], 3)} |"
             )

@@ -662,6 +662,11 @@ def measure(
         if not (d / "resolved.json").is_file() or not (d / "fit_report.json").is_file():
             print(f"error: {d} is not a finished run directory (resolved.json, fit_report.json)", file=sys.stderr)
             return None
+        # A run still training has its world model and a checkpoint but no final policy yet; its
+        # checkpoint's agent is an unfinished policy, not the one the run reports.
+        if not (d / "policy.pt").is_file():
+            print(f"error: {d} has no policy.pt: the run has not finished training", file=sys.stderr)
+            return None
     runs = {d: load_run(d) for d in dirs}
     datasets: dict[str, TransitionDataset] = {}
     for run in runs.values():

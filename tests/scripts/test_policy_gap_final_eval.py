@@ -116,3 +116,14 @@ def test_the_goal_probe_reads_the_critic_just_past_the_goal_driving_away_and_tow
         # Away: the velocity points along the offset from the goal; toward: against it.
         np.testing.assert_allclose((offset * velocity).sum(axis=1), sign * 0.4, atol=1e-12)
         assert np.all(np.abs(obs[:, 0]) <= np.pi)  # inside the data's heading range
+
+
+def test_a_run_still_training_is_refused_by_name(tiny_run, tmp_path, capsys, diagnostic):
+    module = diagnostic("policy_gap")
+    # What a run directory holds mid-training: everything but the final policy.
+    unfinished = tmp_path / "remedy" / tiny_run.name
+    shutil.copytree(tiny_run, unfinished)
+    (unfinished / "policy.pt").unlink()
+    assert (unfinished / "checkpoints" / "last.pt").is_file()
+    assert module.main([str(tiny_run), str(unfinished), "--episodes", "1"]) == 2
+    assert f"{unfinished} has no policy.pt: the run has not finished training" in capsys.readouterr().err

@@ -103,8 +103,8 @@ pub struct Structure {
 fn matrices_per_worker(test: &CiTest) -> usize {
     match test {
         CiTest::FisherZ => 0,
-        CiTest::Kci(o) if o.exact_reference => 10,
-        CiTest::Kci(_) => 6,
+        CiTest::Kci(o) if o.exact_reference => kci::EXACT_PATH_MATRICES,
+        CiTest::Kci(_) => kci::FAST_PATH_MATRICES,
     }
 }
 

@@ -174,6 +174,11 @@ impl RegressedInput {
     pub(crate) fn shared_regression(&self) -> Option<&RegressionOperator> {
         self.shared.as_ref()
     }
+
+    /// A, the R it was built with freed (once the targets are regressed, the null needs A only).
+    pub(crate) fn into_a(self) -> Mat<f64> {
+        self.a
+    }
 }
 
 /// A centred kernel, either as the full matrix or as a factor Q with K~ ~= Q Q^T.
@@ -200,7 +205,7 @@ pub(crate) fn centered_target_kernel(
     })
 }
 
-/// [`centered_target_kernel`] polling `cancel` inside the full kernel's build.
+/// [`centered_target_kernel`] polling `cancel` inside the factor's and the full kernel's builds.
 pub(crate) fn centered_target_kernel_cancellable(
     ys: MatRef<'_, f64>,
     theta: f64,
@@ -210,9 +215,13 @@ pub(crate) fn centered_target_kernel_cancellable(
     let n = ys.nrows();
     if allow_factor {
         let max_rank = TARGET_FACTOR_MAX_RANK.min(n / 4);
-        if let Some(mut g) =
-            kernel::pivoted_cholesky_gaussian(ys, theta, TARGET_FACTOR_RTOL * n as f64, max_rank)
-        {
+        if let Some(mut g) = kernel::pivoted_cholesky_gaussian_cancellable(
+            ys,
+            theta,
+            TARGET_FACTOR_RTOL * n as f64,
+            max_rank,
+            cancel,
+        )? {
             kernel::center_columns_in_place(&mut g);
             return Ok(CenteredKernel::Factor(g));
         }
@@ -254,7 +263,7 @@ impl Regressed {
 }
 
 /// R K~ R for a centred kernel in either representation (`exact`: see
-/// [`RegressionOperator::sandwich`]).
+/// [`RegressionOperator::sandwich`]); a full K~ is copied, as it is shared.
 pub(crate) fn regressed(
     r: &RegressionOperator,
     k: &CenteredKernel,
@@ -269,6 +278,19 @@ pub(crate) fn regressed(
     })
 }
 
+/// [`regressed`] for a kernel that no other test needs (consumed: no copy of a full K~).
+pub(crate) fn regressed_owned(
+    r: &RegressionOperator,
+    k: CenteredKernel,
+    exact: bool,
+    cancel: &AtomicBool,
+) -> Result<Regressed> {
+    Ok(match k {
+        CenteredKernel::Full(k) => Regressed::Full(r.sandwich_cancellable(k, exact, cancel)?),
+        CenteredKernel::Factor(q) => Regressed::Factor(r.apply(q.as_ref())),
+    })
+}
+
 /// Largest number of GP targets. The reference uses min(400, n/4); the fit's cost grows
 /// linearly with the number of target columns (measured with gp.rs at 400 fit rows, d_z = 6:
 /// 0.43 s for 1 column, 3.1 s for 50, 11 s for 300), and the leading eigenvectors carry the
@@ -276,20 +298,55 @@ pub(crate) fn regressed(
 /// measured cases (n = 500, |z| = 3).
 const GP_MAX_TARGETS: usize = 20;
 /// Rank cap of the pivoted-Cholesky factor whose eigenvectors give the GP targets.
-const GP_FACTOR_MAX_RANK: usize = 600;
+pub(crate) const GP_FACTOR_MAX_RANK: usize = 600;
+
+/// The order of a dense n^3 problem that costs as much as `rows` x `inner` x `inner`
+/// multiply-adds (what [`linalg::run_interruptible`] weighs against a thread's start).
+fn cubic_order(rows: usize, inner: usize) -> usize {
+    ((rows as f64) * (inner as f64) * (inner as f64)).cbrt() as usize
+}
 
 /// GP regression targets for a centred kernel as the reference: eigenvectors of K~ with
 /// eigenvalue > 1e-5 of the largest (top min(400, n/4)), scaled by sqrt(w) * 2 sqrt(n) / sqrt(w_0).
 /// Computed from a pivoted-Cholesky factor of the uncentred kernel instead of an n x n
 /// eigendecomposition (same leading eigenpairs up to the factor's residual).
 pub fn gp_targets(data: MatRef<'_, f64>, theta: f64) -> Result<Mat<f64>> {
+    gp_targets_cancellable(data, theta, &AtomicBool::new(false))
+}
+
+/// [`gp_targets`] polling `cancel` before every column of the pivoted-Cholesky factor; its
+/// Gram matrix (n r^2 multiply-adds) and eigendecomposition run through
+/// [`linalg::run_interruptible`].
+pub fn gp_targets_cancellable(
+    data: MatRef<'_, f64>,
+    theta: f64,
+    cancel: &AtomicBool,
+) -> Result<Mat<f64>> {
     let n = data.nrows();
-    let (mut g, _) =
-        kernel::pivoted_cholesky_partial(data, theta, 1e-8 * n as f64, GP_FACTOR_MAX_RANK.min(n));
+    let (mut g, _) = kernel::pivoted_cholesky_partial_cancellable(
+        data,
+        theta,
+        1e-8 * n as f64,
+        GP_FACTOR_MAX_RANK.min(n),
+        cancel,
+    )?;
     kernel::center_columns_in_place(&mut g);
-    let gram = linalg::matmul(g.transpose(), g.as_ref());
-    let (vals, vecs) =
-        linalg::symmetric_eigen(gram.as_ref(), true, "the GP target factor Gram matrix")?;
+    let order = cubic_order(n, g.ncols());
+    let (g, gram) = linalg::run_interruptible(
+        order,
+        "the Gram matrix of the GP target factor",
+        cancel,
+        move || {
+            let gram = linalg::matmul(g.transpose(), g.as_ref());
+            Ok((g, gram))
+        },
+    )?;
+    let (vals, vecs) = linalg::symmetric_eigen_cancellable(
+        gram,
+        true,
+        "the GP target factor Gram matrix",
+        cancel,
+    )?;
     let u = vecs.expect("vectors requested");
     let r = vals.len();
     let w0 = vals.last().copied().unwrap_or(0.0);
@@ -330,7 +387,8 @@ pub(crate) fn index_coefficients(
 }
 
 /// [`index_coefficients`] polling `cancel` between the panels of the d x d factorisation (d^3 / 3
-/// multiply-adds: half a minute for a z of 10,000 columns).
+/// multiply-adds: half a minute for a z of 10,000 columns); the Gram matrix z^T z (n d^2) runs
+/// through [`linalg::run_interruptible`] on a copy of z.
 pub(crate) fn index_coefficients_cancellable(
     zs: MatRef<'_, f64>,
     target: faer::ColRef<'_, f64>,
@@ -341,7 +399,13 @@ pub(crate) fn index_coefficients_cancellable(
         return Ok(None);
     }
     let mean_t = (0..n).map(|i| target[i]).sum::<f64>() / n as f64;
-    let mut gram = linalg::matmul(zs.transpose(), zs);
+    let z_owned = zs.to_owned();
+    let mut gram = linalg::run_interruptible(
+        cubic_order(n, d),
+        "the z Gram matrix of the GP index fit",
+        cancel,
+        move || Ok(linalg::matmul(z_owned.transpose(), z_owned.as_ref())),
+    )?;
     let ridge = GP_INDEX_RIDGE * (0..d).map(|k| gram[(k, k)]).sum::<f64>() / d as f64;
     for k in 0..d {
         gram[(k, k)] += ridge.max(1e-300);
@@ -389,6 +453,28 @@ fn with_index_column(
     })))
 }
 
+/// Peak bytes of one side's GP regression on n rows and `d_z` conditioning columns beyond its
+/// n x n matrices (those the caller counts): the target factor (the pivoted columns and their
+/// copy as a matrix, n x r each, r = min(n, 600)) with its r x r Gram matrix, eigenvectors and
+/// the decomposition's scratch; under `index_feature` the d_z x d_z Gram matrix of the index
+/// fit and the copy of z it is formed from; z with the index column and its length-scaled copy
+/// (n x (d_z + 1) each); the hyperparameter fit's subsample and pairwise arrays
+/// ([`gp::fit_bytes`]). Summed, though the phases do not overlap, so it bounds the peak.
+pub(crate) fn gp_regression_bytes(n: usize, d_z: usize, g: &GpOptions) -> u64 {
+    let index = g.index_feature && d_z >= 2;
+    let d_fit = d_z + usize::from(index);
+    let (n64, d64, r) = (n as u64, d_z as u64, n.min(GP_FACTOR_MAX_RANK) as u64);
+    let m = n.min(g.max_fit_samples);
+    let targets = 2 * n64 * r + 3 * r * r;
+    let index_fit = if index { d64 * d64 + n64 * d64 } else { 0 };
+    let inputs = 2 * n64 * (d_fit as u64) + (m as u64) * (d_fit as u64);
+    targets
+        .saturating_add(index_fit)
+        .saturating_add(inputs)
+        .saturating_mul(8)
+        .saturating_add(gp::fit_bytes(m, d_fit))
+}
+
 /// R K~ R with R = eps (Kz + eps I)^-1 from GP hyperparameters fitted to the targets of `data`.
 pub(crate) fn gp_regressed(
     data: MatRef<'_, f64>,
@@ -398,7 +484,7 @@ pub(crate) fn gp_regressed(
     allow_factor: bool,
     cancel: &AtomicBool,
 ) -> Result<Regressed> {
-    let targets = gp_targets(data, theta)?;
+    let targets = gp_targets_cancellable(data, theta, cancel)?;
     let z_index = if gp_opts.index_feature {
         with_index_column(zs, targets.col(0), cancel)?
     } else {

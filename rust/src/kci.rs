@@ -10,9 +10,8 @@
 //!   (they count in its d_z; a z of constant columns only gives the conditional test with
 //!   R = I up to epsilon), dropped under the other rules (when every column of z is constant
 //!   the test is then the unconditional one); see [`WidthRule::keeps_constant_z_columns`].
-use crate::conditioner::{Conditioner, Regressed};
+use crate::conditioner::{regressed_owned, Conditioner, Regressed};
 use crate::error::{FocusError, Result};
-use crate::gp;
 use crate::kernel::{self, center_in_place, gaussian_kernel_cancellable};
 use crate::linalg::{self, fused_pair_sums};
 use crate::null::{gamma_pvalue, spectral_pvalue, truncate_spectrum};
@@ -83,16 +82,27 @@ pub fn kci_test_cancellable(
     }
 }
 
+/// Live n x n matrices of one test (or one sweep worker's test) on the fast path.
+pub const FAST_PATH_MATRICES: usize = 6;
+/// Live n x n matrices on the exact-reference path: A, B, their eigen-reconstructions, and the
+/// copy, eigenvectors and scratch of the decomposition under way (R is shared with the
+/// detached products, not copied).
+pub const EXACT_PATH_MATRICES: usize = 9;
+
 /// Peak bytes of one test on n rows with `d_z` conditioning columns: its live n x n matrices
-/// (6, or 10 on the exact-reference path, whose eigendecompositions work on a copy of A) and,
-/// under the GP rule, the hyperparameter fit's pairwise arrays (see [`gp::fit_bytes`]).
+/// ([`FAST_PATH_MATRICES`] or [`EXACT_PATH_MATRICES`]) and, under the GP rule, what the GP
+/// regression adds (see [`crate::conditioner::gp_regression_bytes`]: the d_z x d_z Gram matrix
+/// of the index fit, the fit's pairwise arrays, the target factor).
 pub fn test_bytes(n: usize, d_z: usize, opts: &KciOptions) -> u64 {
-    let n_mats = if opts.exact_reference { 10 } else { 6 };
+    let n_mats = if opts.exact_reference {
+        EXACT_PATH_MATRICES
+    } else {
+        FAST_PATH_MATRICES
+    };
     let matrices = crate::resources::bytes_for(n, n_mats, 1);
     match opts.width.resolved() {
         WidthRule::Gp(g) if d_z > 0 => {
-            let index_column = usize::from(g.index_feature && d_z >= 2);
-            matrices.saturating_add(gp::fit_bytes(n.min(g.max_fit_samples), d_z + index_column))
+            matrices.saturating_add(crate::conditioner::gp_regression_bytes(n, d_z, &g))
         }
         _ => matrices,
     }
@@ -275,6 +285,7 @@ fn truncated_reconstruction(m: Mat<f64>, what: &str, cancel: &AtomicBool) -> Res
     let max = vals.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     let keep: Vec<usize> = (0..vals.len()).filter(|&k| vals[k] > max * 1e-5).collect();
     let scaled = Mat::from_fn(n, keep.len(), |i, c| v[(i, keep[c])] * vals[keep[c]].sqrt());
+    drop(v);
     linalg::outer_gram_cancellable(scaled, cancel)
 }
 
@@ -298,13 +309,15 @@ pub(crate) fn conditional_zscored(
             || conditioner.target_kernel_cancellable(ys, cancel),
         );
         let (input, ky) = (input?, ky?);
+        // One test: the target kernel is this test's alone, so it is consumed, not copied.
         let b = match input.shared_regression() {
-            Some(r) => conditioner.regress_kernel(r, &ky, cancel)?,
+            Some(r) => regressed_owned(r, ky, opts.exact_reference, cancel)?,
             None => conditioner.regress_target(Some(&input), ys, cancel)?,
         };
         (input, b)
     };
-    conditional_from_ab(&input.a, &b, opts, opts.seed, cancel)
+    // R is freed before the null's eigendecompositions (one n x n matrix less at the peak).
+    conditional_from_ab(&input.into_a(), &b, opts, opts.seed, cancel)
 }
 
 #[cfg(test)]
@@ -366,6 +379,39 @@ mod tests {
             "{pf:?} {pl:?}"
         );
         assert!((pf.pvalue - pl.pvalue).abs() < 1e-6, "{pf:?} {pl:?}");
+    }
+
+    #[test]
+    fn the_exact_path_counts_nine_matrices_and_the_fast_path_six() {
+        let exact = KciOptions {
+            width: WidthRule::Empirical,
+            exact_reference: true,
+            ..KciOptions::default()
+        };
+        let fast = KciOptions {
+            exact_reference: false,
+            ..exact.clone()
+        };
+        let per_matrix = 1000 * 1000 * 8;
+        assert_eq!(test_bytes(1000, 3, &exact), 9 * per_matrix);
+        assert_eq!(test_bytes(1000, 3, &fast), 6 * per_matrix);
+    }
+
+    /// The index fit's z^T z is d_z x d_z: on 5 rows and 10,000 columns it is the test's
+    /// largest matrix by far (800 MB), and the guard counts it.
+    #[test]
+    fn the_gp_guard_counts_the_index_gram_of_a_wide_z() {
+        let gp = |index_feature| KciOptions {
+            width: WidthRule::Gp(GpOptions {
+                index_feature,
+                ..GpOptions::default()
+            }),
+            ..KciOptions::default()
+        };
+        let gram = 10_000u64 * 10_000 * 8;
+        assert!(test_bytes(5, 10_000, &gp(true)) >= gram);
+        // Without the index the z copies and the pairwise arrays remain (a few MB).
+        assert!(test_bytes(5, 10_000, &gp(false)) < gram / 100);
     }
 
     #[test]

@@ -281,8 +281,21 @@ pub fn pivoted_cholesky_gaussian(
     tol: f64,
     max_rank: usize,
 ) -> Option<Mat<f64>> {
-    let (g, converged) = pivoted_cholesky_partial(x, theta, tol, max_rank);
-    converged.then_some(g)
+    crate::error::uninterruptible(|cancel| {
+        pivoted_cholesky_gaussian_cancellable(x, theta, tol, max_rank, cancel)
+    })
+}
+
+/// [`pivoted_cholesky_gaussian`] polling `cancel` before every column of the factor.
+pub fn pivoted_cholesky_gaussian_cancellable(
+    x: MatRef<'_, f64>,
+    theta: f64,
+    tol: f64,
+    max_rank: usize,
+    cancel: &AtomicBool,
+) -> Result<Option<Mat<f64>>> {
+    let (g, converged) = pivoted_cholesky_partial_cancellable(x, theta, tol, max_rank, cancel)?;
+    Ok(converged.then_some(g))
 }
 
 /// As [`pivoted_cholesky_gaussian`] but always returns the factor built so far, with a flag
@@ -293,6 +306,21 @@ pub fn pivoted_cholesky_partial(
     tol: f64,
     max_rank: usize,
 ) -> (Mat<f64>, bool) {
+    crate::error::uninterruptible(|cancel| {
+        pivoted_cholesky_partial_cancellable(x, theta, tol, max_rank, cancel)
+    })
+}
+
+/// [`pivoted_cholesky_partial`] polling `cancel` before every column of the factor (n (d +
+/// rank) multiply-adds and n exps each: the 600 columns of a GP target factor on 10,000 rows
+/// take seconds in all).
+pub fn pivoted_cholesky_partial_cancellable(
+    x: MatRef<'_, f64>,
+    theta: f64,
+    tol: f64,
+    max_rank: usize,
+    cancel: &AtomicBool,
+) -> Result<(Mat<f64>, bool)> {
     let n = x.nrows();
     let mut diag = vec![1.0f64; n];
     let mut cols: Vec<Vec<f64>> = Vec::new();
@@ -304,8 +332,9 @@ pub fn pivoted_cholesky_partial(
             break;
         }
         if cols.len() >= max_rank.min(n) {
-            return (Mat::from_fn(n, cols.len(), |r, c| cols[c][r]), false);
+            return Ok((columns_to_mat(n, cols), false));
         }
+        check_cancel(cancel)?;
         let (p, &dp) = diag
             .iter()
             .enumerate()
@@ -329,7 +358,17 @@ pub fn pivoted_cholesky_partial(
         diag[p] = 0.0;
         cols.push(g);
     }
-    (Mat::from_fn(n, cols.len(), |r, c| cols[c][r]), true)
+    Ok((columns_to_mat(n, cols), true))
+}
+
+/// The n x r matrix of `cols` (each n long), each column freed once copied, so that the factor
+/// is never held twice in full.
+fn columns_to_mat(n: usize, cols: Vec<Vec<f64>>) -> Mat<f64> {
+    let mut out = Mat::<f64>::zeros(n, cols.len());
+    for (c, col) in cols.into_iter().enumerate() {
+        out.col_as_slice_mut(c).copy_from_slice(&col);
+    }
+    out
 }
 
 /// The data checks every test makes before any work: x, y (and z) have the same number of

@@ -8,6 +8,7 @@ use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 /// Clears the upper halves of the vector registers (`vzeroupper`) when the CPU has AVX.
 ///
@@ -161,11 +162,12 @@ fn product(
 /// 1.33 n^3 multiply-adds with the Cholesky route below (K's factor n^3/6, L^-1 C n^3/6, L^-T
 /// n^3/2, E E^T n^3/2), against 2 n^3 for an explicit inverse and a symmetric sandwich.
 pub struct RegressionOperator {
-    chol: Mat<f64>,
+    /// Shared, so that a detached job (see [`run_interruptible`]) reads it without a copy.
+    chol: Arc<Mat<f64>>,
     eps: f64,
     /// The explicit R, formed on first use only (the exact path and the fallback need it, once
-    /// for A and again for B on the exact path).
-    full: std::cell::OnceCell<Mat<f64>>,
+    /// for A and again for B on the exact path); shared with the detached products as `chol`.
+    full: std::cell::OnceCell<Arc<Mat<f64>>>,
 }
 
 impl RegressionOperator {
@@ -178,7 +180,7 @@ impl RegressionOperator {
     /// [`RegressionOperator::new`] polling `cancel` between the factorisation's panels.
     pub fn new_cancellable(k: Mat<f64>, eps: f64, what: &str, cancel: &AtomicBool) -> Result<Self> {
         Ok(Self {
-            chol: regularised_cholesky_cancellable(k, eps, what, cancel)?,
+            chol: Arc::new(regularised_cholesky_cancellable(k, eps, what, cancel)?),
             eps,
             full: std::cell::OnceCell::new(),
         })
@@ -194,24 +196,29 @@ impl RegressionOperator {
 
     /// The explicit symmetric R (computed once, then kept).
     pub fn full(&self) -> &Mat<f64> {
-        self.full.get_or_init(|| self.explicit())
+        self.full.get_or_init(|| Arc::new(self.explicit()))
     }
 
     fn explicit(&self) -> Mat<f64> {
-        explicit_inverse(self.chol.as_ref(), self.eps)
+        explicit_inverse(self.factor(), self.eps)
     }
 
-    /// [`RegressionOperator::full`] through [`run_interruptible`] (on a copy of the factor)
+    /// L, the lower Cholesky factor of K + eps I.
+    fn factor(&self) -> MatRef<'_, f64> {
+        Mat::as_ref(&self.chol)
+    }
+
+    /// [`RegressionOperator::full`] through [`run_interruptible`] (the job shares the factor)
     /// when R is not formed yet.
-    fn full_cancellable(&self, cancel: &AtomicBool) -> Result<&Mat<f64>> {
+    fn full_cancellable(&self, cancel: &AtomicBool) -> Result<Arc<Mat<f64>>> {
         if let Some(r) = self.full.get() {
-            return Ok(r);
+            return Ok(Arc::clone(r));
         }
-        let (chol, eps) = (self.chol.clone(), self.eps);
+        let (chol, eps) = (Arc::clone(&self.chol), self.eps);
         let r = run_interruptible(chol.nrows(), "the explicit R", cancel, move || {
-            Ok(explicit_inverse(chol.as_ref(), eps))
+            Ok(explicit_inverse(Mat::as_ref(&chol), eps))
         })?;
-        Ok(self.full.get_or_init(|| r))
+        Ok(Arc::clone(self.full.get_or_init(|| Arc::new(r))))
     }
 
     /// R K R for a symmetric positive semi-definite K (consumed).
@@ -287,15 +294,15 @@ impl RegressionOperator {
     }
 
     /// [`RegressionOperator::explicit_sandwich`] through [`run_interruptible`] (the forming of
-    /// R, then the two n^3 products on a copy of R).
+    /// R, then the two n^3 products; the job shares R, it does not copy it).
     pub fn explicit_sandwich_cancellable(
         &self,
         k: Mat<f64>,
         cancel: &AtomicBool,
     ) -> Result<Mat<f64>> {
-        let r = self.full_cancellable(cancel)?.clone();
+        let r = self.full_cancellable(cancel)?;
         run_interruptible(k.nrows(), "the product R K R", cancel, move || {
-            Ok(sandwich(r.as_ref(), k.as_ref()))
+            Ok(sandwich(Mat::as_ref(&r), k.as_ref()))
         })
     }
 
@@ -308,7 +315,7 @@ impl RegressionOperator {
             solve_lower_triangular_in_place, solve_upper_triangular_in_place,
         };
         let n = c.nrows();
-        let l = self.chol.as_ref();
+        let l = self.factor();
         column_blocks_mut(c, PARALLEL_BLOCK)
             .into_par_iter()
             .for_each(|(j0, mut block)| {

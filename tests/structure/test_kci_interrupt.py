@@ -233,3 +233,30 @@ def test_sigint_inside_the_gp_index_fit_of_a_wide_z_stops_at_once():
         AT_SHARES,
     )
     _assert_stopped(waits, whole, _bound(whole))
+
+
+# GP target factors: begin
+def test_sigint_inside_the_gp_target_factor_stops_at_once():
+    """Under the GP rule each side's regression targets come from a pivoted-Cholesky factor of its
+    kernel (up to 600 columns, each n distances on all of the side's columns), then that factor's
+    Gram matrix and eigendecomposition. With 1500 columns of x and one of z, x's factor is most of
+    the test: a build that does not poll inside it runs on to the end of the test (measured: 6 to
+    9.5 s after the signal, of a 9 s test), this one stops within a column."""
+    waits, whole = _interrupt(
+        """
+        n = 800
+        z = rng.normal(size=(n, 1))
+        x = rng.normal(size=(n, 1500))
+        y = np.sin(z) + 0.3 * rng.normal(size=(n, 1))
+        """,
+        """
+        whole = seconds(x, y, z, kernel_width="gp")
+        print(f"timed {whole:.4f}", flush=True)
+        """,
+        'kci_test(x, y, z, kernel_width="gp")',
+        [lambda whole, share=share: share * whole for share in (0.1, 0.2, 0.3)],
+    )
+    _assert_stopped(waits, whole, _bound(whole))
+
+
+# GP target factors: end

@@ -1,0 +1,75 @@
+"""The memory guard counts every allocation of a test that grows faster than the data (n x n
+matrices, the GP fit's pairwise arrays, the GP index fit's d_z x d_z Gram matrix) before any work,
+so a test that would not fit is refused with TooLargeError instead of aborting the interpreter.
+
+The memory figure is injected (FOCUS_RS_MEMORY_BYTES), so the checks do not depend on the host;
+the one probe under a real address-space limit runs in a subprocess.
+"""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from focus_rs import TooLargeError, kci_test
+
+MATRIX_BYTES_1000 = 1000 * 1000 * 8
+
+
+def _budget_for(need: float) -> str:
+    """An injected memory figure whose usable part (the guard keeps a fifth back) is `need` bytes."""
+    return str(int(need / 0.8))
+
+
+def test_the_gp_index_fit_of_a_wide_z_counts_its_gram_matrix(monkeypatch):
+    # Eight rows and 6000 columns of z: the index fit's z^T z is 6000 x 6000 (288 MB), by far the
+    # test's largest allocation; the n x n matrices and the fit's pairwise arrays are a few MB.
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(8, 6000))
+    x, y = z[:, :1] + rng.normal(size=(8, 1)), rng.normal(size=(8, 1))
+    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", _budget_for(200e6))
+    with pytest.raises(TooLargeError, match="6000 conditioning columns"):
+        kci_test(x, y, z, kernel_width="gp")
+    # The same data under a fixed width build no such matrix and fit in the same figure.
+    assert 0.0 <= kci_test(x, y, z, kernel_width="empirical").pvalue <= 1.0
+
+
+def test_the_exact_route_counts_nine_matrices(monkeypatch):
+    # R is shared with the detached products, not copied: nine n x n matrices at the peak. A
+    # figure that holds nine and a half runs the test; one that holds eight and a half refuses it.
+    rng = np.random.default_rng(1)
+    x, y, z = rng.normal(size=(1000, 1)), rng.normal(size=(1000, 1)), rng.normal(size=(1000, 1))
+    options = dict(kernel_width="empirical", exact_reference=True, n_jobs=1)
+    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", _budget_for(9.5 * MATRIX_BYTES_1000))
+    assert 0.0 <= kci_test(x, y, z, **options).pvalue <= 1.0
+    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", _budget_for(8.5 * MATRIX_BYTES_1000))
+    with pytest.raises(TooLargeError, match="1000 rows"):
+        kci_test(x, y, z, **options)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the limit through /proc and getrlimit")
+def test_a_wide_gp_z_under_an_address_space_limit_is_refused_by_the_guard():
+    # Under `ulimit -v` the 512 MB Gram matrix of the index fit cannot be allocated: the guard
+    # must refuse first (its message names the limit), not leave the allocation to fail inside
+    # the core (an abort, or an allocation panic turned into a vaguer TooLargeError).
+    script = (
+        "import numpy as np, focus_rs\n"
+        "rng = np.random.default_rng(0)\n"
+        "z = rng.normal(size=(8, 8000))\n"
+        "try:\n"
+        "    focus_rs.kci_test(z[:, :1], rng.normal(size=(8, 1)), z, kernel_width='gp')\n"
+        "except focus_rs.TooLargeError as error:\n"
+        "    print('TooLargeError', error)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "FOCUS_RS_MEMORY_BYTES"}
+    done = subprocess.run(
+        ["bash", "-c", f'ulimit -v 600000 && exec {sys.executable} -c "$0"', script],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert "TooLargeError" in done.stdout and "ulimit -v" in done.stdout, done.stdout

@@ -72,6 +72,8 @@ r = np.random.default_rng(0)
 w = r.normal(size=(60, 3))
 focus_rs.kci_test(w[:, 0], w[:, 1], w[:, 2], n_jobs=1)
 focus_rs.discover_structure(w[:, :2], w[:, 2:], w[:, :2], n_jobs=1)
+if "BENCH_MEMORY_FIGURE" in os.environ:
+    os.environ["FOCUS_RS_MEMORY_BYTES"] = os.environ["BENCH_MEMORY_FIGURE"]
 
 
 def field(name):
@@ -93,7 +95,7 @@ def run(case: str, memory: str | None) -> str:
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     env.pop("FOCUS_RS_MEMORY_BYTES", None)
     if memory is not None:
-        env["FOCUS_RS_MEMORY_BYTES"] = memory
+        env["BENCH_MEMORY_FIGURE"] = memory
     done = subprocess.run(
         [sys.executable, "-c", RUN.format(case=case)], capture_output=True, text=True, env=env, timeout=900
     )

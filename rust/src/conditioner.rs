@@ -274,7 +274,7 @@ pub(crate) fn regressed(
         CenteredKernel::Full(k) => {
             Regressed::Full(r.sandwich_cancellable(k.clone(), exact, cancel)?)
         }
-        CenteredKernel::Factor(q) => Regressed::Factor(r.apply(q.as_ref())),
+        CenteredKernel::Factor(q) => Regressed::Factor(r.apply_cancellable(q.clone(), cancel)?),
     })
 }
 
@@ -287,7 +287,7 @@ pub(crate) fn regressed_owned(
 ) -> Result<Regressed> {
     Ok(match k {
         CenteredKernel::Full(k) => Regressed::Full(r.sandwich_cancellable(k, exact, cancel)?),
-        CenteredKernel::Factor(q) => Regressed::Factor(r.apply(q.as_ref())),
+        CenteredKernel::Factor(q) => Regressed::Factor(r.apply_cancellable(q, cancel)?),
     })
 }
 
@@ -503,7 +503,8 @@ pub(crate) fn gp_regressed(
     match centered_target_kernel_cancellable(data, theta, allow_factor, cancel)? {
         // R Q by two triangular solves: no n x n inverse.
         CenteredKernel::Factor(q) => Ok(Regressed::Factor(
-            RegressionOperator::new_cancellable(kz, eps, WHAT, cancel)?.apply(q.as_ref()),
+            RegressionOperator::new_cancellable(kz, eps, WHAT, cancel)?
+                .apply_cancellable(q, cancel)?,
         )),
         CenteredKernel::Full(k) => {
             // The z factor and K's jittered factor are independent rayon tasks.

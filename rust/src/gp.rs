@@ -339,7 +339,9 @@ fn column_offset(n: usize, j: usize) -> usize {
 fn pairwise_sq_diffs(z: MatRef<'_, f64>) -> SqDiffs {
     let (n, d_z) = (z.nrows(), z.ncols());
     let npairs = n * n.saturating_sub(1) / 2;
-    let mut per_dim = vec![Vec::with_capacity(npairs); d_z];
+    // One allocation of exactly npairs per dimension (`vec![v; d]` would clone v without its
+    // capacity, and each array would then grow by doubling).
+    let mut per_dim: Vec<Vec<f64>> = (0..d_z).map(|_| Vec::with_capacity(npairs)).collect();
     for (k, dim) in per_dim.iter_mut().enumerate() {
         let col = z.col(k);
         for j in 0..n {

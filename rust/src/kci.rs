@@ -38,8 +38,10 @@ pub fn kci_test(
 /// columns of the kernel builds, median widths and factor sums, the spectral null's draws and
 /// the GP optimiser's steps; the eigendecompositions and the exact route's explicit products
 /// run on a detached thread that is left to finish on its own (see
-/// [`linalg::run_interruptible`]). Not polled: the pivoted-Cholesky factors (of the target
-/// kernel, rank <= 200, and of the GP targets, rank <= 600) and the solves R Q with them.
+/// [`linalg::run_interruptible`]), as do the GP targets' and the index fit's Gram matrices and
+/// the targets' eigendecomposition. The pivoted-Cholesky factors (of the target kernel, rank <=
+/// 200, and of the GP targets, rank <= 600) poll before every column; the solves R Q with the
+/// target factor run through [`linalg::run_interruptible`].
 pub fn kci_test_cancellable(
     x: MatRef<'_, f64>,
     y: MatRef<'_, f64>,
@@ -86,20 +88,26 @@ pub fn kci_test_cancellable(
 pub const FAST_PATH_MATRICES: usize = 6;
 /// Live n x n matrices on the exact-reference path: A, B, their eigen-reconstructions, and the
 /// copy, eigenvectors and scratch of the decomposition under way (R is shared with the
-/// detached products, not copied).
-pub const EXACT_PATH_MATRICES: usize = 9;
+/// detached products, not copied). Measured: a peak of 9.0 to 9.8 matrices at n = 1500 over
+/// repeated runs (the allocator keeps some freed matrices resident), so 10 bounds it.
+pub const EXACT_PATH_MATRICES: usize = 10;
+/// Memory of one test that does not grow with its arrays: the worker and detached threads'
+/// stacks and allocator arenas (which keep some freed blocks resident) and the small buffers.
+/// Measured above the counted arrays: 3 to 5 MiB on GP tests of 8 to 1500 rows, up to 21 MiB
+/// on the exact-reference route at 1200 rows.
+pub const TEST_OVERHEAD_BYTES: u64 = 32 << 20;
 
 /// Peak bytes of one test on n rows with `d_z` conditioning columns: its live n x n matrices
-/// ([`FAST_PATH_MATRICES`] or [`EXACT_PATH_MATRICES`]) and, under the GP rule, what the GP
-/// regression adds (see [`crate::conditioner::gp_regression_bytes`]: the d_z x d_z Gram matrix
-/// of the index fit, the fit's pairwise arrays, the target factor).
+/// ([`FAST_PATH_MATRICES`] or [`EXACT_PATH_MATRICES`]), [`TEST_OVERHEAD_BYTES`] and, under the
+/// GP rule, what the GP regression adds (see [`crate::conditioner::gp_regression_bytes`]: the
+/// d_z x d_z Gram matrix of the index fit, the fit's pairwise arrays, the target factor).
 pub fn test_bytes(n: usize, d_z: usize, opts: &KciOptions) -> u64 {
     let n_mats = if opts.exact_reference {
         EXACT_PATH_MATRICES
     } else {
         FAST_PATH_MATRICES
     };
-    let matrices = crate::resources::bytes_for(n, n_mats, 1);
+    let matrices = crate::resources::bytes_for(n, n_mats, 1).saturating_add(TEST_OVERHEAD_BYTES);
     match opts.width.resolved() {
         WidthRule::Gp(g) if d_z > 0 => {
             matrices.saturating_add(crate::conditioner::gp_regression_bytes(n, d_z, &g))
@@ -253,6 +261,8 @@ pub(crate) fn conditional_from_ab(
         NullDistribution::Gamma => gamma_pvalue(stat, mean, 2.0 * var_half),
         NullDistribution::Spectral { samples } => {
             let ab = hadamard(&ak, &bk);
+            // The decomposition copies its input: free the reconstructions before it.
+            drop((ak, bk));
             let (eig, _) = linalg::symmetric_eigen_cancellable(ab, false, "A_k o B_k", cancel)?;
             let w = truncate_spectrum(eig, 1e-5, a.nrows());
             spectral_pvalue(&w, stat, 1.0, samples, seed, cancel)?
@@ -382,7 +392,7 @@ mod tests {
     }
 
     #[test]
-    fn the_exact_path_counts_nine_matrices_and_the_fast_path_six() {
+    fn the_exact_path_counts_ten_matrices_and_the_fast_path_six() {
         let exact = KciOptions {
             width: WidthRule::Empirical,
             exact_reference: true,
@@ -393,8 +403,14 @@ mod tests {
             ..exact.clone()
         };
         let per_matrix = 1000 * 1000 * 8;
-        assert_eq!(test_bytes(1000, 3, &exact), 9 * per_matrix);
-        assert_eq!(test_bytes(1000, 3, &fast), 6 * per_matrix);
+        assert_eq!(
+            test_bytes(1000, 3, &exact),
+            10 * per_matrix + TEST_OVERHEAD_BYTES
+        );
+        assert_eq!(
+            test_bytes(1000, 3, &fast),
+            6 * per_matrix + TEST_OVERHEAD_BYTES
+        );
     }
 
     /// The index fit's z^T z is d_z x d_z: on 5 rows and 10,000 columns it is the test's

@@ -194,6 +194,22 @@ impl RegressionOperator {
         out
     }
 
+    /// [`RegressionOperator::apply`] (`p` consumed, solved in place) through
+    /// [`run_interruptible`]: the two triangular solves (n^2 r multiply-adds, seconds at n =
+    /// 6000 and r = 200) are one faer call each, with no step boundary to poll at.
+    pub fn apply_cancellable(&self, p: Mat<f64>, cancel: &AtomicBool) -> Result<Mat<f64>> {
+        let (chol, eps) = (Arc::clone(&self.chol), self.eps);
+        let (n, r) = (p.nrows() as f64, p.ncols() as f64);
+        // The order of the n^3 problem of the same cost.
+        let order = (n * n * r).cbrt() as usize;
+        run_interruptible(order, "the solves R P", cancel, move || {
+            let mut out = p;
+            cholesky_solve_in_place(&chol, &mut out);
+            scale_in_place(&mut out, eps);
+            Ok(out)
+        })
+    }
+
     /// The explicit symmetric R (computed once, then kept).
     pub fn full(&self) -> &Mat<f64> {
         self.full.get_or_init(|| Arc::new(self.explicit()))
@@ -591,7 +607,10 @@ const DETACHED_POLL: std::time::Duration = std::time::Duration::from_millis(10);
 /// (the same sequential faer calls as on the calling thread, so the same bits) while the
 /// caller waits on it and polls the flag. Once interrupted, the caller returns at once and the
 /// abandoned job keeps one core busy, and holds its matrices, until it ends; its result is
-/// then dropped. A panic on that thread is carried back to the caller, as if it had run there.
+/// then dropped (measured: an eigendecomposition of n = 2000 without vectors, interrupted at
+/// random points of a spectral test, went on for 0.15 to 0.66 s of CPU and ended within 1.6 s
+/// of the return, two cores at load 9). Threads are never killed: faer's state would be left
+/// half-written. A panic on that thread is carried back to the caller, as if it had run there.
 pub fn run_interruptible<T, F>(order: usize, what: &str, cancel: &AtomicBool, job: F) -> Result<T>
 where
     T: Send + 'static,
@@ -628,7 +647,7 @@ where
 /// `cancel` is set, through [`run_interruptible`]: faer's tridiagonal reduction is one
 /// unblocked loop of rank-2 updates and its tridiagonal eigensolvers (QR, divide and conquer)
 /// are private to faer, so there is no step boundary to poll at. After Ctrl-C the abandoned
-/// decomposition runs on to its end (n = 2000 without vectors: about 2 s of one core).
+/// decomposition runs on to its end (n = 2000 without vectors: under a second of one core).
 pub fn symmetric_eigen_cancellable(
     m: Mat<f64>,
     vectors: bool,

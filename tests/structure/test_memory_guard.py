@@ -15,8 +15,6 @@ import pytest
 
 from focus_rs import TooLargeError, kci_test
 
-MATRIX_BYTES_1000 = 1000 * 1000 * 8
-
 
 def _budget_for(need: float) -> str:
     """An injected memory figure whose usable part (the guard keeps a fifth back) is `need` bytes."""
@@ -36,17 +34,43 @@ def test_the_gp_index_fit_of_a_wide_z_counts_its_gram_matrix(monkeypatch):
     assert 0.0 <= kci_test(x, y, z, kernel_width="empirical").pvalue <= 1.0
 
 
-def test_the_exact_route_counts_nine_matrices(monkeypatch):
-    # R is shared with the detached products, not copied: nine n x n matrices at the peak. A
-    # figure that holds nine and a half runs the test; one that holds eight and a half refuses it.
-    rng = np.random.default_rng(1)
-    x, y, z = rng.normal(size=(1000, 1)), rng.normal(size=(1000, 1)), rng.normal(size=(1000, 1))
-    options = dict(kernel_width="empirical", exact_reference=True, n_jobs=1)
-    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", _budget_for(9.5 * MATRIX_BYTES_1000))
-    assert 0.0 <= kci_test(x, y, z, **options).pvalue <= 1.0
-    monkeypatch.setenv("FOCUS_RS_MEMORY_BYTES", _budget_for(8.5 * MATRIX_BYTES_1000))
-    with pytest.raises(TooLargeError, match="1000 rows"):
-        kci_test(x, y, z, **options)
+PEAK_CHILD = """
+import os, re, numpy as np, focus_rs
+rng = np.random.default_rng(1)
+x, y, z = rng.normal(size=(1200, 1)), rng.normal(size=(1200, 1)), rng.normal(size=(1200, 2))
+options = dict(kernel_width="empirical", exact_reference=True, n_jobs=1)
+focus_rs.kci_test(x[:60], y[:60], z[:60], **options)  # the core's code and threads, before measuring
+
+
+def field(name):
+    return next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith(name))
+
+
+os.environ["FOCUS_RS_MEMORY_BYTES"] = "1"
+try:
+    focus_rs.kci_test(x, y, z, **options)
+except focus_rs.TooLargeError as error:
+    estimate = float(re.search(r"needs about ([0-9.]+) GiB", str(error)).group(1)) * 2**30
+del os.environ["FOCUS_RS_MEMORY_BYTES"]
+before = field("VmRSS:")
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")  # resets the peak resident set to the current one
+focus_rs.kci_test(x, y, z, **options)
+print(estimate, field("VmHWM:") - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the peak resident set through /proc")
+def test_the_exact_route_needs_no_more_than_the_guard_counts():
+    # The exact-reference route's explicit R, R K R products and eigen-reconstructions: the
+    # growth of the peak resident set stays under the guard's figure (measured: 99 to 122 MiB
+    # against 10 matrices of 1200 x 1200 and the fixed overhead, 142 MiB; the build that copied
+    # R for its detached products and counted 10 matrices alone: 146 MiB against 113).
+    env = {k: v for k, v in os.environ.items() if k != "FOCUS_RS_MEMORY_BYTES"}
+    done = subprocess.run([sys.executable, "-c", PEAK_CHILD], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    estimate, peak = (float(v) for v in done.stdout.split())
+    assert peak <= estimate, f"peak {peak / 2**20:.1f} MiB above the guard's {estimate / 2**20:.1f} MiB"
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the limit through /proc and getrlimit")

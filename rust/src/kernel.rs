@@ -281,9 +281,8 @@ pub fn pivoted_cholesky_gaussian(
     tol: f64,
     max_rank: usize,
 ) -> Option<Mat<f64>> {
-    crate::error::uninterruptible(|cancel| {
-        pivoted_cholesky_gaussian_cancellable(x, theta, tol, max_rank, cancel)
-    })
+    let (g, converged) = pivoted_cholesky_partial(x, theta, tol, max_rank);
+    converged.then_some(g)
 }
 
 /// [`pivoted_cholesky_gaussian`] polling `cancel` before every column of the factor.

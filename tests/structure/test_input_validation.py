@@ -1,10 +1,6 @@
 """Bad input to kci_test / discover_structure: clear errors naming the array and the problem;
 accepted variants (non-contiguous, float32, int, 1-D, zero action columns) give the same answer."""
 
-import os
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
@@ -142,30 +138,6 @@ def test_too_large_says_so_and_suggests_max_samples(monkeypatch):
     with pytest.raises(TooLargeError, match="1000 conditioning columns"):
         kci_test(states[:400, 0], states[:400, 1], z, kernel_width="gp")
     assert kci_test(states[:400, 0], states[:400, 1], z, kernel_width="empirical").pvalue > 0
-
-
-def test_an_address_space_limit_gives_too_large_instead_of_an_abort():
-    # Under `ulimit -v` the allocation itself would fail and abort the interpreter (SIGABRT):
-    # the guard reads RLIMIT_AS and refuses first.
-    script = (
-        "import numpy as np, focus_rs\n"
-        "rng = np.random.default_rng(0)\n"
-        "x, y, z = rng.normal(size=(400, 1)), rng.normal(size=(400, 1)), rng.normal(size=(400, 1000))\n"
-        "try:\n"
-        "    focus_rs.kci_test(x, y, z, kernel_width='gp')\n"
-        "except focus_rs.TooLargeError as error:\n"
-        "    print('TooLargeError', error)\n"
-    )
-    env = {k: v for k, v in os.environ.items() if k != "FOCUS_RS_MEMORY_BYTES"}
-    done = subprocess.run(
-        ["bash", "-c", f'ulimit -v 500000 && exec {sys.executable} -c "$0"', script],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
-    )
-    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
-    assert "TooLargeError" in done.stdout and "ulimit -v" in done.stdout, done.stdout
 
 
 @pytest.mark.parametrize(

@@ -73,23 +73,29 @@ def test_the_exact_route_needs_no_more_than_the_guard_counts():
     assert peak <= estimate, f"peak {peak / 2**20:.1f} MiB above the guard's {estimate / 2**20:.1f} MiB"
 
 
+# (rows, z columns, `ulimit -v` in KiB): the GP fit's pairwise arrays of a 1000-wide z (0.6 GB),
+# and the index fit's Gram matrix of an 8000-wide z (512 MB), each beyond what the limit leaves.
+ADDRESS_SPACE_CASES = [(400, 1000, 500_000), (8, 8000, 600_000)]
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the limit through /proc and getrlimit")
-def test_a_wide_gp_z_under_an_address_space_limit_is_refused_by_the_guard():
-    # Under `ulimit -v` the 512 MB Gram matrix of the index fit cannot be allocated: the guard
-    # must refuse first (its message names the limit), not leave the allocation to fail inside
-    # the core (an abort, or an allocation panic turned into a vaguer TooLargeError).
+@pytest.mark.parametrize("rows, z_columns, limit_kib", ADDRESS_SPACE_CASES)
+def test_an_address_space_limit_gives_too_large_instead_of_an_abort(rows, z_columns, limit_kib):
+    # Under `ulimit -v` the allocation itself would fail inside the core: an abort (SIGABRT), or
+    # an allocation panic turned into a vaguer TooLargeError. The guard reads RLIMIT_AS and
+    # refuses first, its message naming the limit.
     script = (
         "import numpy as np, focus_rs\n"
         "rng = np.random.default_rng(0)\n"
-        "z = rng.normal(size=(8, 8000))\n"
+        f"z = rng.normal(size=({rows}, {z_columns}))\n"
         "try:\n"
-        "    focus_rs.kci_test(z[:, :1], rng.normal(size=(8, 1)), z, kernel_width='gp')\n"
+        f"    focus_rs.kci_test(z[:, :1], rng.normal(size=({rows}, 1)), z, kernel_width='gp')\n"
         "except focus_rs.TooLargeError as error:\n"
         "    print('TooLargeError', error)\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "FOCUS_RS_MEMORY_BYTES"}
     done = subprocess.run(
-        ["bash", "-c", f'ulimit -v 600000 && exec {sys.executable} -c "$0"', script],
+        ["bash", "-c", f'ulimit -v {limit_kib} && exec {sys.executable} -c "$0"', script],
         capture_output=True,
         text=True,
         env=env,

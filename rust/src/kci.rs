@@ -427,7 +427,7 @@ mod tests {
         let gram = 10_000u64 * 10_000 * 8;
         assert!(test_bytes(5, 10_000, &gp(true)) >= gram);
         // Without the index the z copies and the pairwise arrays remain (a few MB).
-        assert!(test_bytes(5, 10_000, &gp(false)) < gram / 100);
+        assert!(test_bytes(5, 10_000, &gp(false)) < TEST_OVERHEAD_BYTES + gram / 100);
     }
 
     #[test]

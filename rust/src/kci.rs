@@ -10,9 +10,8 @@
 //!   (they count in its d_z; a z of constant columns only gives the conditional test with
 //!   R = I up to epsilon), dropped under the other rules (when every column of z is constant
 //!   the test is then the unconditional one); see [`WidthRule::keeps_constant_z_columns`].
-use crate::conditioner::{Conditioner, Regressed};
+use crate::conditioner::{regressed_owned, Conditioner, Regressed};
 use crate::error::{FocusError, Result};
-use crate::gp;
 use crate::kernel::{self, center_in_place, gaussian_kernel_cancellable};
 use crate::linalg::{self, fused_pair_sums};
 use crate::null::{gamma_pvalue, spectral_pvalue, truncate_spectrum};
@@ -39,8 +38,10 @@ pub fn kci_test(
 /// columns of the kernel builds, median widths and factor sums, the spectral null's draws and
 /// the GP optimiser's steps; the eigendecompositions and the exact route's explicit products
 /// run on a detached thread that is left to finish on its own (see
-/// [`linalg::run_interruptible`]). Not polled: the pivoted-Cholesky factors (of the target
-/// kernel, rank <= 200, and of the GP targets, rank <= 600) and the solves R Q with them.
+/// [`linalg::run_interruptible`]), as do the GP targets' and the index fit's Gram matrices and
+/// the targets' eigendecomposition. The pivoted-Cholesky factors (of the target kernel, rank <=
+/// 200, and of the GP targets, rank <= 600) poll before every column; the solves R Q with the
+/// target factor run through [`linalg::run_interruptible`].
 pub fn kci_test_cancellable(
     x: MatRef<'_, f64>,
     y: MatRef<'_, f64>,
@@ -83,16 +84,33 @@ pub fn kci_test_cancellable(
     }
 }
 
+/// Live n x n matrices of one test (or one sweep worker's test) on the fast path.
+pub const FAST_PATH_MATRICES: usize = 6;
+/// Live n x n matrices on the exact-reference path: A, B, their eigen-reconstructions, and the
+/// copy, eigenvectors and scratch of the decomposition under way (R is shared with the
+/// detached products, not copied). Measured: a peak of 9.0 to 9.8 matrices at n = 1500 over
+/// repeated runs (the allocator keeps some freed matrices resident), so 10 bounds it.
+pub const EXACT_PATH_MATRICES: usize = 10;
+/// Memory of one test that does not grow with its arrays: the worker and detached threads'
+/// stacks and allocator arenas (which keep some freed blocks resident) and the small buffers.
+/// Measured above the counted arrays: 3 to 5 MiB on GP tests of 8 to 1500 rows, up to 21 MiB
+/// on the exact-reference route at 1200 rows.
+pub const TEST_OVERHEAD_BYTES: u64 = 32 << 20;
+
 /// Peak bytes of one test on n rows with `d_z` conditioning columns: its live n x n matrices
-/// (6, or 10 on the exact-reference path, whose eigendecompositions work on a copy of A) and,
-/// under the GP rule, the hyperparameter fit's pairwise arrays (see [`gp::fit_bytes`]).
+/// ([`FAST_PATH_MATRICES`] or [`EXACT_PATH_MATRICES`]), [`TEST_OVERHEAD_BYTES`] and, under the
+/// GP rule, what the GP regression adds (see [`crate::conditioner::gp_regression_bytes`]: the
+/// d_z x d_z Gram matrix of the index fit, the fit's pairwise arrays, the target factor).
 pub fn test_bytes(n: usize, d_z: usize, opts: &KciOptions) -> u64 {
-    let n_mats = if opts.exact_reference { 10 } else { 6 };
-    let matrices = crate::resources::bytes_for(n, n_mats, 1);
+    let n_mats = if opts.exact_reference {
+        EXACT_PATH_MATRICES
+    } else {
+        FAST_PATH_MATRICES
+    };
+    let matrices = crate::resources::bytes_for(n, n_mats, 1).saturating_add(TEST_OVERHEAD_BYTES);
     match opts.width.resolved() {
         WidthRule::Gp(g) if d_z > 0 => {
-            let index_column = usize::from(g.index_feature && d_z >= 2);
-            matrices.saturating_add(gp::fit_bytes(n.min(g.max_fit_samples), d_z + index_column))
+            matrices.saturating_add(crate::conditioner::gp_regression_bytes(n, d_z, &g))
         }
         _ => matrices,
     }
@@ -243,6 +261,8 @@ pub(crate) fn conditional_from_ab(
         NullDistribution::Gamma => gamma_pvalue(stat, mean, 2.0 * var_half),
         NullDistribution::Spectral { samples } => {
             let ab = hadamard(&ak, &bk);
+            // The decomposition copies its input: free the reconstructions before it.
+            drop((ak, bk));
             let (eig, _) = linalg::symmetric_eigen_cancellable(ab, false, "A_k o B_k", cancel)?;
             let w = truncate_spectrum(eig, 1e-5, a.nrows());
             spectral_pvalue(&w, stat, 1.0, samples, seed, cancel)?
@@ -275,6 +295,7 @@ fn truncated_reconstruction(m: Mat<f64>, what: &str, cancel: &AtomicBool) -> Res
     let max = vals.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     let keep: Vec<usize> = (0..vals.len()).filter(|&k| vals[k] > max * 1e-5).collect();
     let scaled = Mat::from_fn(n, keep.len(), |i, c| v[(i, keep[c])] * vals[keep[c]].sqrt());
+    drop(v);
     linalg::outer_gram_cancellable(scaled, cancel)
 }
 
@@ -298,13 +319,15 @@ pub(crate) fn conditional_zscored(
             || conditioner.target_kernel_cancellable(ys, cancel),
         );
         let (input, ky) = (input?, ky?);
+        // One test: the target kernel is this test's alone, so it is consumed, not copied.
         let b = match input.shared_regression() {
-            Some(r) => conditioner.regress_kernel(r, &ky, cancel)?,
+            Some(r) => regressed_owned(r, ky, opts.exact_reference, cancel)?,
             None => conditioner.regress_target(Some(&input), ys, cancel)?,
         };
         (input, b)
     };
-    conditional_from_ab(&input.a, &b, opts, opts.seed, cancel)
+    // R is freed before the null's eigendecompositions (one n x n matrix less at the peak).
+    conditional_from_ab(&input.into_a(), &b, opts, opts.seed, cancel)
 }
 
 #[cfg(test)]
@@ -366,6 +389,45 @@ mod tests {
             "{pf:?} {pl:?}"
         );
         assert!((pf.pvalue - pl.pvalue).abs() < 1e-6, "{pf:?} {pl:?}");
+    }
+
+    #[test]
+    fn the_exact_path_counts_ten_matrices_and_the_fast_path_six() {
+        let exact = KciOptions {
+            width: WidthRule::Empirical,
+            exact_reference: true,
+            ..KciOptions::default()
+        };
+        let fast = KciOptions {
+            exact_reference: false,
+            ..exact.clone()
+        };
+        let per_matrix = 1000 * 1000 * 8;
+        assert_eq!(
+            test_bytes(1000, 3, &exact),
+            10 * per_matrix + TEST_OVERHEAD_BYTES
+        );
+        assert_eq!(
+            test_bytes(1000, 3, &fast),
+            6 * per_matrix + TEST_OVERHEAD_BYTES
+        );
+    }
+
+    /// The index fit's z^T z is d_z x d_z: on 5 rows and 10,000 columns it is the test's
+    /// largest matrix by far (800 MB), and the guard counts it.
+    #[test]
+    fn the_gp_guard_counts_the_index_gram_of_a_wide_z() {
+        let gp = |index_feature| KciOptions {
+            width: WidthRule::Gp(GpOptions {
+                index_feature,
+                ..GpOptions::default()
+            }),
+            ..KciOptions::default()
+        };
+        let gram = 10_000u64 * 10_000 * 8;
+        assert!(test_bytes(5, 10_000, &gp(true)) >= gram);
+        // Without the index the z copies and the pairwise arrays remain (a few MB).
+        assert!(test_bytes(5, 10_000, &gp(false)) < TEST_OVERHEAD_BYTES + gram / 100);
     }
 
     #[test]

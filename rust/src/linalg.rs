@@ -8,6 +8,7 @@ use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 /// Clears the upper halves of the vector registers (`vzeroupper`) when the CPU has AVX.
 ///
@@ -161,11 +162,12 @@ fn product(
 /// 1.33 n^3 multiply-adds with the Cholesky route below (K's factor n^3/6, L^-1 C n^3/6, L^-T
 /// n^3/2, E E^T n^3/2), against 2 n^3 for an explicit inverse and a symmetric sandwich.
 pub struct RegressionOperator {
-    chol: Mat<f64>,
+    /// Shared, so that a detached job (see [`run_interruptible`]) reads it without a copy.
+    chol: Arc<Mat<f64>>,
     eps: f64,
     /// The explicit R, formed on first use only (the exact path and the fallback need it, once
-    /// for A and again for B on the exact path).
-    full: std::cell::OnceCell<Mat<f64>>,
+    /// for A and again for B on the exact path); shared with the detached products as `chol`.
+    full: std::cell::OnceCell<Arc<Mat<f64>>>,
 }
 
 impl RegressionOperator {
@@ -178,7 +180,7 @@ impl RegressionOperator {
     /// [`RegressionOperator::new`] polling `cancel` between the factorisation's panels.
     pub fn new_cancellable(k: Mat<f64>, eps: f64, what: &str, cancel: &AtomicBool) -> Result<Self> {
         Ok(Self {
-            chol: regularised_cholesky_cancellable(k, eps, what, cancel)?,
+            chol: Arc::new(regularised_cholesky_cancellable(k, eps, what, cancel)?),
             eps,
             full: std::cell::OnceCell::new(),
         })
@@ -192,26 +194,47 @@ impl RegressionOperator {
         out
     }
 
+    /// [`RegressionOperator::apply`] (`p` consumed, solved in place) through
+    /// [`run_interruptible`]: the two triangular solves (n^2 r multiply-adds, seconds at n =
+    /// 6000 and r = 200) are one faer call each, with no step boundary to poll at.
+    pub fn apply_cancellable(&self, p: Mat<f64>, cancel: &AtomicBool) -> Result<Mat<f64>> {
+        let (chol, eps) = (Arc::clone(&self.chol), self.eps);
+        let (n, r) = (p.nrows() as f64, p.ncols() as f64);
+        // The order of the n^3 problem of the same cost.
+        let order = (n * n * r).cbrt() as usize;
+        run_interruptible(order, "the solves R P", cancel, move || {
+            let mut out = p;
+            cholesky_solve_in_place(&chol, &mut out);
+            scale_in_place(&mut out, eps);
+            Ok(out)
+        })
+    }
+
     /// The explicit symmetric R (computed once, then kept).
     pub fn full(&self) -> &Mat<f64> {
-        self.full.get_or_init(|| self.explicit())
+        self.full.get_or_init(|| Arc::new(self.explicit()))
     }
 
     fn explicit(&self) -> Mat<f64> {
-        explicit_inverse(self.chol.as_ref(), self.eps)
+        explicit_inverse(self.factor(), self.eps)
     }
 
-    /// [`RegressionOperator::full`] through [`run_interruptible`] (on a copy of the factor)
+    /// L, the lower Cholesky factor of K + eps I.
+    fn factor(&self) -> MatRef<'_, f64> {
+        Mat::as_ref(&self.chol)
+    }
+
+    /// [`RegressionOperator::full`] through [`run_interruptible`] (the job shares the factor)
     /// when R is not formed yet.
-    fn full_cancellable(&self, cancel: &AtomicBool) -> Result<&Mat<f64>> {
+    fn full_cancellable(&self, cancel: &AtomicBool) -> Result<Arc<Mat<f64>>> {
         if let Some(r) = self.full.get() {
-            return Ok(r);
+            return Ok(Arc::clone(r));
         }
-        let (chol, eps) = (self.chol.clone(), self.eps);
+        let (chol, eps) = (Arc::clone(&self.chol), self.eps);
         let r = run_interruptible(chol.nrows(), "the explicit R", cancel, move || {
-            Ok(explicit_inverse(chol.as_ref(), eps))
+            Ok(explicit_inverse(Mat::as_ref(&chol), eps))
         })?;
-        Ok(self.full.get_or_init(|| r))
+        Ok(Arc::clone(self.full.get_or_init(|| Arc::new(r))))
     }
 
     /// R K R for a symmetric positive semi-definite K (consumed).
@@ -287,15 +310,15 @@ impl RegressionOperator {
     }
 
     /// [`RegressionOperator::explicit_sandwich`] through [`run_interruptible`] (the forming of
-    /// R, then the two n^3 products on a copy of R).
+    /// R, then the two n^3 products; the job shares R, it does not copy it).
     pub fn explicit_sandwich_cancellable(
         &self,
         k: Mat<f64>,
         cancel: &AtomicBool,
     ) -> Result<Mat<f64>> {
-        let r = self.full_cancellable(cancel)?.clone();
+        let r = self.full_cancellable(cancel)?;
         run_interruptible(k.nrows(), "the product R K R", cancel, move || {
-            Ok(sandwich(r.as_ref(), k.as_ref()))
+            Ok(sandwich(Mat::as_ref(&r), k.as_ref()))
         })
     }
 
@@ -308,7 +331,7 @@ impl RegressionOperator {
             solve_lower_triangular_in_place, solve_upper_triangular_in_place,
         };
         let n = c.nrows();
-        let l = self.chol.as_ref();
+        let l = self.factor();
         column_blocks_mut(c, PARALLEL_BLOCK)
             .into_par_iter()
             .for_each(|(j0, mut block)| {
@@ -584,7 +607,10 @@ const DETACHED_POLL: std::time::Duration = std::time::Duration::from_millis(10);
 /// (the same sequential faer calls as on the calling thread, so the same bits) while the
 /// caller waits on it and polls the flag. Once interrupted, the caller returns at once and the
 /// abandoned job keeps one core busy, and holds its matrices, until it ends; its result is
-/// then dropped. A panic on that thread is carried back to the caller, as if it had run there.
+/// then dropped (measured: an eigendecomposition of n = 2000 without vectors, interrupted at
+/// random points of a spectral test, went on for 0.15 to 0.66 s of CPU and ended within 1.6 s
+/// of the return, two cores at load 9). Threads are never killed: faer's state would be left
+/// half-written. A panic on that thread is carried back to the caller, as if it had run there.
 pub fn run_interruptible<T, F>(order: usize, what: &str, cancel: &AtomicBool, job: F) -> Result<T>
 where
     T: Send + 'static,
@@ -621,7 +647,7 @@ where
 /// `cancel` is set, through [`run_interruptible`]: faer's tridiagonal reduction is one
 /// unblocked loop of rank-2 updates and its tridiagonal eigensolvers (QR, divide and conquer)
 /// are private to faer, so there is no step boundary to poll at. After Ctrl-C the abandoned
-/// decomposition runs on to its end (n = 2000 without vectors: about 2 s of one core).
+/// decomposition runs on to its end (n = 2000 without vectors: under a second of one core).
 pub fn symmetric_eigen_cancellable(
     m: Mat<f64>,
     vectors: bool,

@@ -2,6 +2,11 @@
 
     python benches/bench_large_n.py [--dataset focus_rs/car-random-v0] [--rows 100000] [--n-jobs 2]
                                     [--routes residual block subsample] [--backend local] [--episodes]
+    python benches/bench_large_n.py --routes residual residual:statistic=hotelling,z_weights=0,x_cosines=0
+
+A route `residual:KEY=VALUE,...` runs the residual route with those settings in place of the defaults
+(keys: statistic, z_weights, x_cosines, extra_features; the last line above is the route before the
+standardised sum, the z weights and the x cosine).
 
 Runs the 7 x 6 car sweep of `discover_structure` on the dataset's first --rows transitions once
 per route, each in its own process (so peak RSS is that route's), and prints seconds, the ratio
@@ -47,10 +52,39 @@ def load_transitions(dataset: str, rows: int):
     return ds.observations[:rows], ds.actions[:rows], ds.next_observations[:rows], ds.metadata.get("env_id"), starts
 
 
-def run_one(args: argparse.Namespace, route: str) -> dict:
-    import focus_rs
+# Residual-route settings a route spec may set, and the focus_rs.large_n default each replaces.
+RESIDUAL_SETTINGS = {
+    "statistic": ("RESIDUAL_STATISTIC", str),
+    "z_weights": ("RESIDUAL_Z_WEIGHTS", lambda v: v not in ("0", "false", "False")),
+    "x_cosines": ("RESIDUAL_X_COSINES", int),
+    "extra_features": ("RESIDUAL_EXTRA_FEATURES", int),
+}
+
+
+def apply_route_settings(spec: str) -> str:
+    """Sets the residual-route defaults named in `spec` ("residual:key=value,...") in this
+    process and returns the route name."""
+    from focus_rs import large_n
+
+    route, _, settings = spec.partition(":")
+    for item in filter(None, settings.split(",")):
+        key, _, value = item.partition("=")
+        if route != "residual" or key not in RESIDUAL_SETTINGS:
+            raise SystemExit(
+                f"unknown route setting {item!r} in {spec!r} (residual keys: {', '.join(RESIDUAL_SETTINGS)})"
+            )
+        name, parse = RESIDUAL_SETTINGS[key]
+        setattr(large_n, name, parse(value))
+    return route
+
+
+def run_one(args: argparse.Namespace, spec: str) -> dict:
     import numpy as np
+
+    import focus_rs
     from focus_rs.envs import true_mask
+
+    route = apply_route_settings(spec)
 
     s, a, nxt, env_id, starts = load_transitions(args.dataset, args.rows)
     start = time.perf_counter()
@@ -67,7 +101,7 @@ def run_one(args: argparse.Namespace, route: str) -> dict:
     secs = time.perf_counter() - start
     truth = true_mask(env_id or "focus_rs/CarDriving-v0", kind="exact")
     return {
-        "route": route,
+        "route": spec,
         "rows": int(s.shape[0]),
         "seconds": secs,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -115,7 +149,8 @@ def main() -> None:
         results.append(json.loads(out))
     base = next((r["seconds"] for r in results if r["route"] == "subsample"), None)
     print(
-        "| route | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges | blocks/batches x rows | min ESS |"
+        "| route | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges | blocks/batches x rows "
+        "| min ESS |"
     )
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:

@@ -323,6 +323,22 @@ RESIDUAL_RIDGE_SCALE = 1.0
 RESIDUAL_GP_MAX_ITER = 100
 # Fewest rows of the residual route (10 rows per batch mean at the most batches).
 RESIDUAL_MIN_ROWS = 10 * RESIDUAL_MAX_BATCHES
+# How the batch means of the product columns make one test: "sum" (the sum of the squared
+# per-column t statistics against a Satterthwaite-scaled F; no inverse covariance, so a small
+# regression bias along a low-variance direction of correlated columns counts only by its own
+# t statistic) or "hotelling" (the mean vector weighed by the inverse batch covariance, F(p, b - p)).
+# With one product column both are the same t test.
+RESIDUAL_STATISTIC = "sum"
+RESIDUAL_STATISTICS = ("sum", "hotelling")
+# Whether every product column is also multiplied by tanh of each z column (the weighted
+# generalised covariance measure): a dependence whose sign changes with z (the car's action
+# turns the heading, which moves v_x' one way or the other depending on the heading in z)
+# averages out of the plain product of the residuals.
+RESIDUAL_Z_WEIGHTS = True
+# Fixed features cos(s u), s = 1..RESIDUAL_X_COSINES, of the tested input's z-score u (x side
+# only: one more regression per sweep input): an effect even in the input (the car's speed
+# falls with |action|) has no covariance with the input's own residual.
+RESIDUAL_X_COSINES = 1
 # Whether large_n="auto" takes the residual route above max_samples (kci_test: above
 # KCI_TEST_EXACT_LIMIT). Off: with these settings every null cell at 20,000 rows is in range in
 # docs/LARGE_N.md (0.025-0.070 at 200 repeats, single-index included), but the 100,000-row car
@@ -353,10 +369,20 @@ class ResidualSettings(TypedDict):
     ridge_scale: float
     gp_max_iter: int
     episode_starts: list[int] | None
+    statistic: str
+    z_weights: bool
+    x_cosines: int
 
 
 # Smallest value of each integer setting (the core checks the same bounds).
-_SETTING_MINIMUM = {"landmarks": 10, "pilot_size": 20, "max_batches": 10, "extra_features": 0, "gp_max_iter": 1}
+_SETTING_MINIMUM = {
+    "landmarks": 10,
+    "pilot_size": 20,
+    "max_batches": 10,
+    "extra_features": 0,
+    "gp_max_iter": 1,
+    "x_cosines": 0,
+}
 
 
 def residual_landmarks(n_rows: int) -> int:
@@ -366,17 +392,23 @@ def residual_landmarks(n_rows: int) -> int:
 
 
 def residual_settings(
-    n_rows: int, episode_starts: np.ndarray | None = None, ridge_scale: float | None = None, **overrides: int
+    n_rows: int,
+    episode_starts: np.ndarray | None = None,
+    ridge_scale: float | None = None,
+    statistic: str | None = None,
+    z_weights: bool | None = None,
+    **overrides: int,
 ) -> ResidualSettings:
     """The residual route's settings at n_rows: the defaults above, `overrides` (landmarks,
-    pilot_size, max_batches, extra_features, gp_max_iter) checked here, and the checked episode
-    starts."""
+    pilot_size, max_batches, extra_features, gp_max_iter, x_cosines), `statistic` and `z_weights` checked
+    here, and the checked episode starts."""
     values = {
         "landmarks": residual_landmarks(n_rows),
         "pilot_size": RESIDUAL_PILOT_SIZE,
         "max_batches": RESIDUAL_MAX_BATCHES,
         "extra_features": RESIDUAL_EXTRA_FEATURES,
         "gp_max_iter": RESIDUAL_GP_MAX_ITER,
+        "x_cosines": RESIDUAL_X_COSINES,
     }
     for name, value in overrides.items():
         if name not in values:
@@ -390,6 +422,11 @@ def residual_settings(
         ridge_scale=RESIDUAL_RIDGE_SCALE if ridge_scale is None else check.positive_float("ridge_scale", ridge_scale),
         gp_max_iter=values["gp_max_iter"],
         episode_starts=None if episode_starts is None else [int(t) for t in episode_starts],
+        statistic=RESIDUAL_STATISTIC
+        if statistic is None
+        else check.choice("statistic", statistic, RESIDUAL_STATISTICS),
+        z_weights=RESIDUAL_Z_WEIGHTS if z_weights is None else check.boolean("z_weights", z_weights),
+        x_cosines=values["x_cosines"],
     )
 
 
@@ -402,6 +439,8 @@ def residual_test(
     n_jobs: int | None = None,
     episode_starts: Any = None,
     ridge_scale: float | None = None,
+    statistic: str | None = None,
+    z_weights: bool | None = None,
     **overrides: int,
 ) -> ResidualTest:
     """The residual test of x and y given z on validated float64 (n, d) matrices (z may be None).
@@ -411,7 +450,7 @@ def residual_test(
     """
     check.check_min_rows(x.shape[0], RESIDUAL_MIN_ROWS, what="the residual route")
     episodes = check_episode_starts(episode_starts, x.shape[0])
-    settings = residual_settings(x.shape[0], episodes, ridge_scale, **overrides)
+    settings = residual_settings(x.shape[0], episodes, ridge_scale, statistic, z_weights, **overrides)
     row = _core.large_n_residual_test(x, y, z, seed, settings, n_jobs=n_jobs)
     return ResidualTest(float(row[0]), float(row[1]), float(row[2]), int(row[3]), int(row[4]))
 

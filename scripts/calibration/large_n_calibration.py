@@ -113,8 +113,9 @@ def scenario_triple(rng: np.random.Generator, n: int, d_z: int, scenario: str, d
 
 BLOCK_SIZE: int | None = None
 METHOD = "residual"
-# Residual-route setting overrides (--landmarks, --pilot-size, --extra-features).
-OVERRIDES: dict[str, int] = {}
+# Residual-route setting overrides (--landmarks, --pilot-size, --extra-features, --x-cosines,
+# --statistic, --no-z-weights).
+OVERRIDES: dict[str, int | str | bool] = {}
 
 
 def pvalue(x, y, z, n: int, seed: int, episode_starts=None) -> tuple[float, float, int]:
@@ -247,6 +248,11 @@ def main() -> None:
     parser.add_argument(
         "--extra-features", type=int, default=None, help="residual route: random Fourier features per side"
     )
+    parser.add_argument("--x-cosines", type=int, default=None, help="residual route: cos(s u) features of x")
+    parser.add_argument(
+        "--statistic", choices=large_n.RESIDUAL_STATISTICS, default=None, help="residual route: batch statistic"
+    )
+    parser.add_argument("--no-z-weights", action="store_true", help="residual route: the unweighted products only")
     parser.add_argument(
         "--scenario",
         nargs="+",
@@ -263,6 +269,12 @@ def main() -> None:
         OVERRIDES["pilot_size"] = args.pilot_size
     if args.extra_features is not None:
         OVERRIDES["extra_features"] = args.extra_features
+    if args.x_cosines is not None:
+        OVERRIDES["x_cosines"] = args.x_cosines
+    if args.statistic is not None:
+        OVERRIDES["statistic"] = args.statistic
+    if args.no_z_weights:
+        OVERRIDES["z_weights"] = False
     print(f"load average: {load_average()}")
     print(
         "| cell | route | n | repeats | rejection rate [95% CI] | median tau | median batches | s/test |\n"

@@ -233,3 +233,29 @@ def test_sigint_inside_the_gp_index_fit_of_a_wide_z_stops_at_once():
         AT_SHARES,
     )
     _assert_stopped(waits, whole, _bound(whole))
+
+
+# The large-n residual route at 100,000 rows: every step of a sweep input polls (before each GP
+# likelihood evaluation, every 1024-row chunk of the Nystrom normal equations and of the residual
+# pass), so a stop takes a fraction of a second wherever the signal lands; a sweep that polled
+# only between inputs would run on for the rest of an input (tens of seconds at this size).
+RESIDUAL_STOP_SECONDS = 1.25
+
+
+def test_sigint_inside_a_residual_route_sweep_stops_at_once():
+    waits, _ = _interrupt(
+        """
+        from focus_rs import discover_structure
+
+        n = 100_000
+        s = rng.normal(size=(n, 3))
+        a = rng.uniform(-1, 1, size=(n, 1))
+        nxt = np.tanh(s) + 0.5 * a + 0.3 * rng.normal(size=(n, 3))
+        """,
+        # No uninterrupted sweep is timed (minutes at this size): the signals land 2, 4 and 7 s in,
+        # inside the first input's GP fits and Nystrom passes.
+        'print("timed 0", flush=True)',
+        'discover_structure(s, a, nxt, large_n="residual", n_jobs=1, seed=0)',
+        [lambda _: 2.0, lambda _: 4.0, lambda _: 7.0],
+    )
+    _assert_stopped(waits, 0.0, RESIDUAL_STOP_SECONDS)

@@ -5,7 +5,7 @@
 //! `large_n_aggregate`; `large_n_discover` runs the three locally in one call.
 use super::{invalid_option, run_guarded, run_one_test, to_mat, worker_pool};
 use crate::error::FocusError as CoreError;
-use crate::large_n::residual::{self, ResidualOptions, ResidualResult};
+use crate::large_n::residual::{self, BatchStatistic, ResidualOptions, ResidualResult};
 use crate::large_n::{self, BlockOptions, ProblemFit, SideFit, SweepData};
 use crate::Target;
 use numpy::ndarray::{Array2, Array3};
@@ -322,10 +322,14 @@ struct ResidualSettings {
     ridge_scale: f64,
     gp_max_iter: usize,
     episode_starts: Option<Vec<usize>>,
+    /// "sum" (the standardised sum) or "hotelling".
+    statistic: String,
+    z_weights: bool,
+    x_cosines: usize,
 }
 
 impl ResidualSettings {
-    fn options(self, seed: u64) -> ResidualOptions {
+    fn options(self, py: Python<'_>, seed: u64) -> PyResult<ResidualOptions> {
         let mut o = ResidualOptions::new(seed);
         o.landmarks = self.landmarks;
         o.pilot_size = self.pilot_size;
@@ -334,7 +338,19 @@ impl ResidualSettings {
         o.ridge_scale = self.ridge_scale;
         o.gp.max_iter = self.gp_max_iter;
         o.episode_starts = self.episode_starts;
-        o
+        o.statistic = match self.statistic.as_str() {
+            "sum" => BatchStatistic::StandardisedSum,
+            "hotelling" => BatchStatistic::Hotelling,
+            other => {
+                return Err(invalid_option(
+                    py,
+                    format!("statistic must be 'sum' or 'hotelling', got {other:?}"),
+                ))
+            }
+        };
+        o.z_weights = self.z_weights;
+        o.x_cosines = self.x_cosines;
+        Ok(o)
     }
 }
 
@@ -360,9 +376,9 @@ fn large_n_residual_test(
     settings: ResidualSettings,
     n_jobs: Option<usize>,
 ) -> PyResult<[f64; 5]> {
-    let opts = settings.options(seed);
-    let r = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z, _cancel| {
-        residual::residual_test(x, y, z, &opts)
+    let opts = settings.options(py, seed)?;
+    let r = run_one_test(py, &x, &y, z.as_ref(), n_jobs, move |x, y, z, cancel| {
+        residual::residual_test_cancellable(x, y, z, &opts, cancel)
     })?;
     Ok(residual_row(&r))
 }
@@ -380,7 +396,7 @@ fn large_n_residual_sweep<'py>(
     n_jobs: Option<usize>,
     progress: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
-    let opts = settings.options(seed);
+    let opts = settings.options(py, seed)?;
     let mats = sweep.convert(py)?;
     let n_x = mats.s.ncols() + mats.a.ncols();
     let mut input_list = Vec::with_capacity(inputs.len());
@@ -404,7 +420,9 @@ fn large_n_residual_sweep<'py>(
             if control.cancel.load(Ordering::Relaxed) {
                 return Err(CoreError::Interrupted);
             }
-            out.push(pool.install(|| residual::residual_sweep_input(&data, i, &opts))?);
+            out.push(pool.install(|| {
+                residual::residual_sweep_input_cancellable(&data, i, &opts, &control.cancel)
+            })?);
             let d = done.fetch_add(1, Ordering::Relaxed) + 1;
             control.report(d, total);
         }
@@ -439,7 +457,7 @@ fn _large_n_residual_side_for_tests<'py>(
     tag: u64,
     settings: ResidualSettings,
 ) -> PyResult<FeaturesAndResiduals<'py>> {
-    let opts = settings.options(seed);
+    let opts = settings.options(py, seed)?;
     let (u, z) = (to_mat(&u), to_mat(&z));
     let (feats, resid) = run_guarded(py, 1, None, move |_control| {
         let (us, _) = crate::kernel::zscore(u.as_ref());

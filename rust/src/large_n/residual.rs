@@ -28,7 +28,7 @@
 //! Determinism: every reduction runs in row order inside one task; the two folds and the sides
 //! are independent rayon tasks, so the p-value does not depend on the thread count.
 use super::{index_map, mix, pilot_rows, take_rows, SideFit};
-use crate::error::{FocusError, Result};
+use crate::error::{check_cancel, FocusError, Result};
 use crate::gp::{self, GpHyper, GpOptions};
 use crate::kernel;
 use crate::linalg;
@@ -38,6 +38,7 @@ use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
+use std::sync::atomic::AtomicBool;
 
 /// Contiguous chunks per fold (the folds alternate chunk by chunk).
 pub const FOLD_CHUNKS: usize = 10;
@@ -73,6 +74,30 @@ pub struct ResidualOptions {
     /// First row of each episode (sorted, starting at 0), when the rows are time steps of
     /// independent episodes laid end to end: the batches are then made of whole episodes.
     pub episode_starts: Option<Vec<usize>>,
+    /// How the batch means of the product columns are combined into one test.
+    pub statistic: BatchStatistic,
+    /// Multiply every product column by bounded functions of each z column (tanh of its
+    /// z-score) as well as by 1: the weighted generalised covariance measure. Under the null
+    /// E[rx ry | z] is the product of the two regression errors for every z, so any weight of z
+    /// keeps the mean second order, and the weights see dependence whose sign changes with z
+    /// (an effect of x that is multiplied by a function of z averages out of the plain product).
+    pub z_weights: bool,
+    /// Fixed features cos(s u), s = 1..x_cosines, of each z-scored column u of the x side (the
+    /// tested input) only: an effect of x that is even in x (the car's speed falls with |a|) has
+    /// no covariance with x's own residual. One more regression per input, not per target.
+    pub x_cosines: usize,
+}
+
+/// The combination of the batch means of the p product columns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchStatistic {
+    /// Hotelling T^2: the mean vector weighed by the inverse batch covariance, F(p, b - p).
+    Hotelling,
+    /// The sum of the squared per-column t statistics, sum_c b mean_c^2 / var_c, against a
+    /// scaled F(nu, b - 1) whose nu matches the variance of the weighted chi-square that the
+    /// batch-means correlation implies. No inverse covariance: a small regression bias along a
+    /// low-variance direction of correlated columns weighs only by its own t statistic.
+    StandardisedSum,
 }
 
 impl ResidualOptions {
@@ -86,6 +111,9 @@ impl ResidualOptions {
             gp: GpOptions::default(),
             seed,
             episode_starts: None,
+            statistic: BatchStatistic::StandardisedSum,
+            z_weights: true,
+            x_cosines: 1,
         }
     }
 
@@ -165,8 +193,9 @@ pub fn fold_of_rows(n: usize) -> Vec<u8> {
     (0..n).map(|t| ((t / chunk) % 2) as u8).collect()
 }
 
-/// u's columns followed by `extra` seeded random Fourier features (u already z-scored).
-pub fn side_features(u: MatRef<'_, f64>, extra: usize, seed: u64) -> Mat<f64> {
+/// u's columns followed by `extra` seeded random Fourier features and then cos(s u_k) for
+/// s = 1..cosines and each column k (u already z-scored).
+pub fn side_features(u: MatRef<'_, f64>, extra: usize, cosines: usize, seed: u64) -> Mat<f64> {
     let (n, d) = (u.nrows(), u.ncols());
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut w = Mat::<f64>::zeros(d, extra);
@@ -177,9 +206,12 @@ pub fn side_features(u: MatRef<'_, f64>, extra: usize, seed: u64) -> Mat<f64> {
         }
         b[a] = rng.random::<f64>() * std::f64::consts::TAU;
     }
-    Mat::from_fn(n, d + extra, |r, c| {
+    Mat::from_fn(n, d + extra + cosines * d, |r, c| {
         if c < d {
             u[(r, c)]
+        } else if c >= d + extra {
+            let (s, k) = ((c - d - extra) / d, (c - d - extra) % d);
+            ((s + 1) as f64 * u[(r, k)]).cos()
         } else {
             let a = c - d;
             let s: f64 = (0..d).map(|k| u[(r, k)] * w[(k, a)]).sum::<f64>() + b[a];
@@ -194,6 +226,7 @@ fn fit_regression(
     targets: MatRef<'_, f64>,
     rows: &[usize],
     gp_opts: &GpOptions,
+    cancel: &AtomicBool,
 ) -> Result<SideFit> {
     let zp = take_rows(z, rows);
     let tp = take_rows(targets, rows);
@@ -211,7 +244,7 @@ fn fit_regression(
         index: index.clone(),
     };
     let inputs = shell.kernel_inputs(zp.as_ref());
-    let hyper = gp::fit_gp_hyper(inputs.as_ref(), tp.as_ref(), gp_opts)?;
+    let hyper = gp::fit_gp_hyper_cancellable(inputs.as_ref(), tp.as_ref(), gp_opts, cancel)?;
     if !(hyper.noise_variance > 0.0 && hyper.noise_variance.is_finite()) {
         return Err(FocusError::Numerical(format!(
             "GP fit returned a noise variance of {}",
@@ -233,16 +266,28 @@ fn scaled_cross_kernel(a: MatRef<'_, f64>, b: MatRef<'_, f64>, signal: f64) -> M
     })
 }
 
+/// The Nystrom regression of one feature column: landmarks, ridge and the landmarks' seed.
+#[derive(Clone, Copy)]
+struct Nystrom {
+    landmarks: usize,
+    ridge: f64,
+    seed: u64,
+}
+
 /// Out-of-fold residuals of `targets` (n x q) regressed on z by Nystrom kernel ridge.
 fn cross_fit_residuals(
     z: MatRef<'_, f64>,
     targets: MatRef<'_, f64>,
     fit: &SideFit,
     folds: &[u8],
-    landmarks: usize,
-    ridge: f64,
-    seed: u64,
+    nystrom: &Nystrom,
+    cancel: &AtomicBool,
 ) -> Result<Mat<f64>> {
+    let Nystrom {
+        landmarks,
+        ridge,
+        seed,
+    } = *nystrom;
     let (n, q) = (targets.nrows(), targets.ncols());
     let inputs = fit.kernel_inputs(z);
     fit.hyper.validate(inputs.ncols())?;
@@ -273,6 +318,7 @@ fn cross_fit_residuals(
             let mut gram = Mat::<f64>::zeros(m, m);
             let mut rhs = Mat::<f64>::zeros(m, q);
             for chunk in train.chunks(STREAM_ROWS) {
+                check_cancel(cancel)?;
                 let k = scaled_cross_kernel(
                     take_rows(scaled.as_ref(), chunk).as_ref(),
                     land.as_ref(),
@@ -294,6 +340,7 @@ fn cross_fit_residuals(
             linalg::cholesky_solve_in_place(&gram, &mut rhs);
             let mut resid = Mat::<f64>::zeros(test.len(), q);
             for (ci, chunk) in test.chunks(STREAM_ROWS).enumerate() {
+                check_cancel(cancel)?;
                 let k = scaled_cross_kernel(
                     take_rows(scaled.as_ref(), chunk).as_ref(),
                     land.as_ref(),
@@ -337,8 +384,27 @@ pub fn side_residuals(
     opts: &ResidualOptions,
     tag: u64,
 ) -> Result<SideResiduals> {
+    side_residuals_cancellable(u, z, opts, tag, &AtomicBool::new(false))
+}
+
+/// [`side_residuals`] that returns [`FocusError::Interrupted`] soon after `cancel` is set
+/// (polled before each GP fit and every chunk of the Nystrom passes).
+pub fn side_residuals_cancellable(
+    u: MatRef<'_, f64>,
+    z: MatRef<'_, f64>,
+    opts: &ResidualOptions,
+    tag: u64,
+    cancel: &AtomicBool,
+) -> Result<SideResiduals> {
     let n = u.nrows();
-    let feats = side_features(u, opts.extra_features, mix(opts.seed, 0xFEA7 ^ tag));
+    // Tag 0 is the x side (the tested input); the targets get only the random features.
+    let cosines = if tag == 0 { opts.x_cosines } else { 0 };
+    let feats = side_features(
+        u,
+        opts.extra_features,
+        cosines,
+        mix(opts.seed, 0xFEA7 ^ tag),
+    );
     let (feats, _) = kernel::zscore(feats.as_ref());
     if z.ncols() == 0 {
         return Ok(SideResiduals {
@@ -361,15 +427,18 @@ pub fn side_residuals(
                 max_fit_samples: opts.gp.max_fit_samples.max(opts.pilot_size),
                 ..opts.gp.clone()
             };
-            let fit = fit_regression(z, col, &rows, &gp_opts)?;
+            let fit = fit_regression(z, col, &rows, &gp_opts, cancel)?;
             cross_fit_residuals(
                 z,
                 col,
                 &fit,
                 &folds,
-                opts.landmarks,
-                opts.ridge_scale * fit.hyper.noise_variance,
-                mix(opts.seed, 0x1A ^ tag),
+                &Nystrom {
+                    landmarks: opts.landmarks,
+                    ridge: opts.ridge_scale * fit.hyper.noise_variance,
+                    seed: mix(opts.seed, 0x1A ^ tag),
+                },
+                cancel,
             )
         })
         .collect();
@@ -450,32 +519,54 @@ fn autocorr_time(r: MatRef<'_, f64>, row_var: &[f64], bounds: &[usize], scaled: 
     tau.max(1.0)
 }
 
-/// Products of every x-residual column with every y-residual column (n x q_x q_y).
-fn products(rx: MatRef<'_, f64>, ry: MatRef<'_, f64>) -> Mat<f64> {
+/// Products of every x-residual column with every y-residual column and every weight column
+/// (n x q_x q_y k; `weights` None: one weight of 1).
+fn products(
+    rx: MatRef<'_, f64>,
+    ry: MatRef<'_, f64>,
+    weights: Option<MatRef<'_, f64>>,
+) -> Mat<f64> {
     let qy = ry.ncols();
-    Mat::from_fn(rx.nrows(), rx.ncols() * qy, |t, c| {
-        rx[(t, c / qy)] * ry[(t, c % qy)]
+    let pairs = rx.ncols() * qy;
+    let k = weights.map_or(1, |w| w.ncols());
+    Mat::from_fn(rx.nrows(), pairs * k, |t, c| {
+        let (pair, w) = (c % pairs, c / pairs);
+        let prod = rx[(t, pair / qy)] * ry[(t, pair % qy)];
+        match weights {
+            Some(wm) => prod * wm[(t, w)],
+            None => prod,
+        }
     })
 }
 
-/// The batch-means Hotelling test of E[R] = 0 (see the module documentation). With
-/// `episode_starts` holding at least p + MIN_EXTRA_BATCHES episodes the batches are whole
-/// episodes (sums over independent episodes need no autocorrelation ladder); otherwise they are
-/// contiguous and the ladder sets their length.
-pub fn batch_hotelling(
+/// The weight columns of the weighted products: 1, then tanh of each z column (z-scored), so
+/// that one far row of a heavy-tailed z cannot dominate a batch mean.
+fn z_weight_columns(z: MatRef<'_, f64>) -> Mat<f64> {
+    Mat::from_fn(z.nrows(), 1 + z.ncols(), |t, c| {
+        if c == 0 {
+            1.0
+        } else {
+            z[(t, c - 1)].tanh()
+        }
+    })
+}
+
+/// The batch layout of the rows of `r`: (bounds, scaled, tau). With `episode_starts` holding at
+/// least `min_batches` episodes the batches are whole episodes (sums over independent episodes
+/// need no autocorrelation ladder); otherwise they are contiguous and the ladder sets their length.
+fn batch_layout(
     r: MatRef<'_, f64>,
     max_batches: usize,
     episode_starts: Option<&[usize]>,
-) -> Result<ResidualResult> {
+    min_batches: usize,
+) -> (Vec<usize>, bool, f64) {
     let (n, p) = (r.nrows(), r.ncols());
-    let min_batches = p + MIN_EXTRA_BATCHES;
     let mut row_var = vec![0.0; p];
     for c in 0..p {
         let mu: f64 = (0..n).map(|t| r[(t, c)]).sum::<f64>() / n as f64;
         row_var[c] = (0..n).map(|t| (r[(t, c)] - mu).powi(2)).sum::<f64>() / (n as f64 - 1.0);
     }
-    let episodes = episode_starts.filter(|s| s.len() >= min_batches);
-    let (bounds, scaled, tau) = match episodes {
+    match episode_starts.filter(|s| s.len() >= min_batches) {
         Some(starts) => {
             let ends: Vec<usize> = starts.iter().skip(1).copied().chain([n]).collect();
             let b = max_batches.max(min_batches).min(ends.len());
@@ -495,9 +586,12 @@ pub fn batch_hotelling(
             }
             (bounds, false, tau)
         }
-    };
-    let b = bounds.len() - 1;
-    let means = batch_stats(r, &bounds, scaled);
+    }
+}
+
+/// Per-column means of the batch statistics and their batch covariance (p x p).
+fn batch_moments(means: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
+    let (b, p) = (means.nrows(), means.ncols());
     let mut mu = vec![0.0; p];
     for c in 0..p {
         mu[c] = (0..b).map(|k| means[(k, c)]).sum::<f64>() / b as f64;
@@ -513,6 +607,38 @@ pub fn batch_hotelling(
             cov[(j, i)] = s;
         }
     }
+    (mu, cov)
+}
+
+/// The batch-means test of E[R] = 0 with the chosen statistic (see the module documentation).
+/// With one column both statistics are the same t test, F(1, b - 1), and the Hotelling path
+/// computes it.
+pub fn batch_test(
+    r: MatRef<'_, f64>,
+    max_batches: usize,
+    episode_starts: Option<&[usize]>,
+    statistic: BatchStatistic,
+) -> Result<ResidualResult> {
+    match statistic {
+        BatchStatistic::StandardisedSum if r.ncols() > 1 => {
+            batch_standardised_sum(r, max_batches, episode_starts)
+        }
+        _ => batch_hotelling(r, max_batches, episode_starts),
+    }
+}
+
+/// The batch-means Hotelling test of E[R] = 0: batches as in [`batch_layout`] with at least
+/// p + MIN_EXTRA_BATCHES of them.
+pub fn batch_hotelling(
+    r: MatRef<'_, f64>,
+    max_batches: usize,
+    episode_starts: Option<&[usize]>,
+) -> Result<ResidualResult> {
+    let p = r.ncols();
+    let (bounds, scaled, tau) = batch_layout(r, max_batches, episode_starts, p + MIN_EXTRA_BATCHES);
+    let b = bounds.len() - 1;
+    let means = batch_stats(r, &bounds, scaled);
+    let (mu, cov) = batch_moments(means.as_ref());
     let (vals, vecs) = linalg::symmetric_eigen(cov.as_ref(), true, "the batch-means covariance")?;
     let vecs = vecs.ok_or_else(|| FocusError::Numerical("eigenvectors missing".into()))?;
     let top = vals.iter().cloned().fold(0.0_f64, f64::max);
@@ -545,6 +671,61 @@ pub fn batch_hotelling(
     })
 }
 
+/// The standardised-sum test of E[R] = 0: T = sum_c t_c^2 with t_c = sqrt(b) mean_c / sd_c over
+/// the b batch statistics (batches as in [`batch_layout`], at least 1 + MIN_EXTRA_BATCHES).
+///
+/// Null: with normal batch means each t_c^2 is F(1, b - 1) and the columns are correlated
+/// through the batch-means correlation C. For large b, T is sum_k lambda_k chi^2_1 with lambda
+/// the eigenvalues of C (mean p, variance 2 tr C^2); T / p is referred to F(nu, b - 1) with
+/// nu = p^2 / tr C^2 (Satterthwaite's matched variance; the F's shared denominator carries the
+/// small-b spread of the variance estimates, and its mean d2 / (d2 - 2) is that of each t_c^2).
+/// tr C^2 uses r^2 - (1 - r^2) / (b - 2) for each off-diagonal r^2, which removes most of the
+/// upward bias of a squared sample correlation (b - 2 is its residual degrees of freedom).
+/// Columns whose batch variance is below COVARIANCE_RTOL of the largest are dropped.
+pub fn batch_standardised_sum(
+    r: MatRef<'_, f64>,
+    max_batches: usize,
+    episode_starts: Option<&[usize]>,
+) -> Result<ResidualResult> {
+    let (bounds, scaled, tau) = batch_layout(r, max_batches, episode_starts, 1 + MIN_EXTRA_BATCHES);
+    let b = bounds.len() - 1;
+    let means = batch_stats(r, &bounds, scaled);
+    let (mu, cov) = batch_moments(means.as_ref());
+    let p = r.ncols();
+    let top = (0..p).map(|c| cov[(c, c)]).fold(0.0_f64, f64::max);
+    if !(top > 0.0) || !top.is_finite() {
+        return Ok(ResidualResult {
+            autocorr_time: tau,
+            batches: b,
+            ..ResidualResult::INDEPENDENT
+        });
+    }
+    let kept: Vec<usize> = (0..p)
+        .filter(|&c| cov[(c, c)] > COVARIANCE_RTOL * top)
+        .collect();
+    let bf = b as f64;
+    let mut stat = 0.0;
+    let mut trace_c2 = 0.0;
+    for (a, &i) in kept.iter().enumerate() {
+        stat += bf * mu[i] * mu[i] / cov[(i, i)];
+        trace_c2 += 1.0;
+        for &j in &kept[..a] {
+            let r2 = cov[(i, j)] * cov[(i, j)] / (cov[(i, i)] * cov[(j, j)]);
+            trace_c2 += 2.0 * (r2 - (1.0 - r2) / (bf - 2.0)).max(0.0);
+        }
+    }
+    let dof = kept.len();
+    let nu = (dof * dof) as f64 / trace_c2;
+    let pvalue = f_survival(stat / dof as f64, nu, bf - 1.0);
+    Ok(ResidualResult {
+        pvalue,
+        statistic: stat,
+        autocorr_time: tau,
+        batches: b,
+        dof,
+    })
+}
+
 /// P(F >= f) for F ~ F(d1, d2): the regularised incomplete beta I_{d2 / (d2 + d1 f)}(d2/2, d1/2).
 pub fn f_survival(f: f64, d1: f64, d2: f64) -> f64 {
     if !(f > 0.0) || !f.is_finite() {
@@ -563,29 +744,39 @@ pub fn residual_tests(
     targets: &[Option<MatRef<'_, f64>>],
     z: MatRef<'_, f64>,
     opts: &ResidualOptions,
+    cancel: &AtomicBool,
 ) -> Result<Vec<ResidualResult>> {
     opts.check(x.nrows())?;
     let (rx, ry) = rayon::join(
-        || side_residuals(x, z, opts, 0),
+        || side_residuals_cancellable(x, z, opts, 0, cancel),
         || {
             targets
                 .par_iter()
                 .enumerate()
                 .map(|(j, t)| match t {
                     None => Ok(None),
-                    Some(y) => side_residuals(*y, z, opts, 1 + j as u64).map(Some),
+                    Some(y) => {
+                        side_residuals_cancellable(*y, z, opts, 1 + j as u64, cancel).map(Some)
+                    }
                 })
                 .collect::<Vec<Result<Option<SideResiduals>>>>()
         },
     );
     let rx = rx?;
+    let weights = (opts.z_weights && z.ncols() > 0).then(|| z_weight_columns(z));
     ry.into_iter()
         .map(|side| match side? {
             None => Ok(ResidualResult::INDEPENDENT),
-            Some(side) => batch_hotelling(
-                products(rx.resid.as_ref(), side.resid.as_ref()).as_ref(),
+            Some(side) => batch_test(
+                products(
+                    rx.resid.as_ref(),
+                    side.resid.as_ref(),
+                    weights.as_ref().map(|w| w.as_ref()),
+                )
+                .as_ref(),
                 opts.max_batches,
                 opts.episode_starts.as_deref(),
+                opts.statistic,
             ),
         })
         .collect()
@@ -597,6 +788,17 @@ pub fn residual_test(
     y: MatRef<'_, f64>,
     z: Option<MatRef<'_, f64>>,
     opts: &ResidualOptions,
+) -> Result<ResidualResult> {
+    residual_test_cancellable(x, y, z, opts, &AtomicBool::new(false))
+}
+
+/// [`residual_test`] that returns [`FocusError::Interrupted`] soon after `cancel` is set.
+pub fn residual_test_cancellable(
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    z: Option<MatRef<'_, f64>>,
+    opts: &ResidualOptions,
+    cancel: &AtomicBool,
 ) -> Result<ResidualResult> {
     let n = x.nrows();
     if y.nrows() != n || z.is_some_and(|z| z.nrows() != n) {
@@ -627,7 +829,7 @@ pub fn residual_test(
         }
         None => Mat::zeros(n, 0),
     };
-    let out = residual_tests(xs.as_ref(), &[Some(ys.as_ref())], zs.as_ref(), opts)?;
+    let out = residual_tests(xs.as_ref(), &[Some(ys.as_ref())], zs.as_ref(), opts, cancel)?;
     Ok(out[0])
 }
 
@@ -637,7 +839,17 @@ pub fn residual_sweep_input(
     i: usize,
     opts: &ResidualOptions,
 ) -> Result<Vec<ResidualResult>> {
+    residual_sweep_input_cancellable(data, i, opts, &AtomicBool::new(false))
+}
+
+/// [`residual_sweep_input`] that returns [`FocusError::Interrupted`] soon after `cancel` is set.
+pub fn residual_sweep_input_cancellable(
+    data: &super::SweepData,
+    i: usize,
+    opts: &ResidualOptions,
+    cancel: &AtomicBool,
+) -> Result<Vec<ResidualResult>> {
     let p = data.problem(i);
     let x = data.xs.col(i).as_mat();
-    residual_tests(x, &p.targets, p.z.as_ref(), opts)
+    residual_tests(x, &p.targets, p.z.as_ref(), opts, cancel)
 }

@@ -224,6 +224,106 @@ mod residual_route {
         );
     }
 
+    /// n x 4 product-like columns: a shared standard normal g plus `spread` times independent
+    /// ones (nearly collinear for a small spread), with `shift` added to column 0 only.
+    fn collinear_columns(n: usize, spread: f64, shift: f64, seed: u64) -> Mat<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut out = Mat::<f64>::zeros(n, 4);
+        for t in 0..n {
+            let g: f64 = StandardNormal.sample(&mut rng);
+            for c in 0..4 {
+                let h: f64 = StandardNormal.sample(&mut rng);
+                out[(t, c)] = g + spread * h + if c == 0 { shift } else { 0.0 };
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn standardised_sum_is_calibrated_on_correlated_columns() {
+        // 300 nulls of four columns with pairwise correlation 0.99 and of four independent ones:
+        // rejections at 0.05 within the binomial 99.9% range of each.
+        for (spread, seed0) in [(0.1, 1000), (100.0, 2000)] {
+            let rejected = (0..300)
+                .filter(|&s| {
+                    let r = collinear_columns(2000, spread, 0.0, seed0 + s);
+                    batch_test(r.as_ref(), 50, None, BatchStatistic::StandardisedSum)
+                        .unwrap()
+                        .pvalue
+                        <= 0.05
+                })
+                .count();
+            assert!(
+                (5..=28).contains(&rejected),
+                "spread {spread}: {rejected} of 300"
+            );
+        }
+    }
+
+    #[test]
+    fn standardised_sum_ignores_a_small_bias_that_hotelling_amplifies() {
+        // A shift of 0.3 null sd of column 0's mean (0.3 / sqrt(n)) on nearly collinear columns:
+        // Hotelling reads it along the low-variance direction column 0 - column 1 (sd 0.14 of
+        // a column's), a noncentrality of about (0.3 / 0.14)^2 = 4.5 per column pair; the sum of
+        // squared t statistics sees four t's with noncentrality 0.09 at most.
+        let n = 4000;
+        let shift = 0.3 / (n as f64).sqrt() * (1.0f64 + 0.01).sqrt();
+        let (mut hot, mut sum) = (0, 0);
+        for s in 0..100 {
+            let r = collinear_columns(n, 0.1, shift, 3000 + s);
+            hot += (batch_test(r.as_ref(), 50, None, BatchStatistic::Hotelling)
+                .unwrap()
+                .pvalue
+                <= 0.05) as usize;
+            sum += (batch_test(r.as_ref(), 50, None, BatchStatistic::StandardisedSum)
+                .unwrap()
+                .pvalue
+                <= 0.05) as usize;
+        }
+        assert!(hot >= 30, "Hotelling rejected {hot} of 100");
+        assert!(sum <= 12, "the standardised sum rejected {sum} of 100");
+    }
+
+    #[test]
+    fn one_column_gives_the_same_t_test_for_both_statistics() {
+        let r = ar_products(5_000, 0.3, 7);
+        let hot = batch_test(r.as_ref(), 50, None, BatchStatistic::Hotelling).unwrap();
+        let sum = batch_test(r.as_ref(), 50, None, BatchStatistic::StandardisedSum).unwrap();
+        assert_eq!(hot, sum);
+        assert_eq!(hot.dof, 1);
+    }
+
+    #[test]
+    fn residual_test_stops_soon_after_the_cancel_flag_is_set() {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let (x, y, z) = system(20_000, 0.0, 4);
+        let cancel = AtomicBool::new(false);
+        let start = std::time::Instant::now();
+        let out = std::thread::scope(|s| {
+            let job = s.spawn(|| {
+                residual_test_cancellable(
+                    x.as_ref(),
+                    y.as_ref(),
+                    Some(z.as_ref()),
+                    &ResidualOptions::new(0),
+                    &cancel,
+                )
+            });
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            cancel.store(true, Ordering::Relaxed);
+            let stopped = std::time::Instant::now();
+            let out = job.join().unwrap();
+            (out, stopped.elapsed())
+        });
+        assert!(matches!(out.0, Err(FocusError::Interrupted)), "{:?}", out.0);
+        assert!(
+            out.1.as_secs_f64() < 1.0,
+            "took {:?} after the flag (started {:?} ago)",
+            out.1,
+            start.elapsed()
+        );
+    }
+
     #[test]
     fn batch_hotelling_is_calibrated_on_serially_dependent_nulls() {
         // 200 AR(1) nulls with phi = 0.95: rejections at 0.05 within the binomial 99.9% range.

@@ -3,8 +3,9 @@
 `discover_structure` and `kci_test` call this module above `max_samples` rows (see
 docs/LARGE_N.md for the methods, their nulls and their assumptions). Two routes:
 
-- "residual": a residual-covariance test (kernel ridge regressions of x and y features on z
-  fitted out of fold, Hotelling test of the residual products' batch means, batches long
+- "residual": a weighted residual-covariance test (kernel ridge regressions of x and y features
+  on z fitted out of fold, residual products weighted by functions of z, the sum of their
+  squared batch-means t statistics against a Satterthwaite F null, batches long
   against the measured autocorrelation time, or whole episodes when episode_starts are given);
   opt-in until its calibration cells are in range (AUTO_RESIDUAL_ROUTE).
 - "block": exact KCI statistics on disjoint row blocks, summed (opt-in: not calibrated).
@@ -310,12 +311,8 @@ RESIDUAL_LANDMARKS_PER_SQRT_ROWS = 3.0
 RESIDUAL_MAX_LANDMARKS = 600
 RESIDUAL_PILOT_SIZE = 400
 RESIDUAL_MAX_BATCHES = 50
-# No random Fourier features by default: a cosine feature's residual is nearly collinear with
-# its variable's, and the Hotelling statistic weighs the regression bias through the inverse
-# covariance of the product columns: on the single-index null, column biases of at most 0.16
-# null sd made a noncentrality of up to 5.7 along that low-variance direction (a rejection rate
-# of 0.4 at alpha 0.05). With the variable alone the statistic is the one product column and its
-# bias is that column's own.
+# No random Fourier features by default (each is one more regression per side, for every target
+# too); the tested input's own cosine (RESIDUAL_X_COSINES) is what the car needs.
 RESIDUAL_EXTRA_FEATURES = 0
 # The Nystrom ridge over the GP's learned noise variance.
 RESIDUAL_RIDGE_SCALE = 1.0
@@ -350,7 +347,8 @@ AUTO_RESIDUAL_ROUTE = False
 
 @dataclass(frozen=True)
 class ResidualTest:
-    """One residual test: p, Hotelling statistic, autocorrelation time, batches, F numerator dof."""
+    """One residual test: p, statistic (the standardised sum or Hotelling's T^2), autocorrelation
+    time, batches, and the product columns kept (dof)."""
 
     pvalue: float
     statistic: float

@@ -199,6 +199,44 @@ def test_residual_test_power():
     assert hits >= 9, hits
 
 
+# The route before the standardised sum, the z weights and the input's cosine.
+PLAIN_GCM = dict(statistic="hotelling", z_weights=False, x_cosines=0)
+
+
+def test_residual_test_sees_a_dependence_whose_sign_changes_with_z():
+    """y = x tanh(2 z_0) + noise: E[x y] = 0, so the plain product of the residuals (GCM) has no
+    mean; weighted by tanh(z_0) it has (the car's action moving v_x' by the sign of the heading)."""
+    rng = np.random.default_rng(11)
+    n = 4000
+    z = rng.standard_normal((n, 2))
+    x = rng.standard_normal((n, 1))
+    y = x * np.tanh(2 * z[:, :1]) + 0.5 * rng.standard_normal((n, 1))
+    weighted = large_n.residual_test(x, y, z, seed=0)
+    plain = large_n.residual_test(x, y, z, seed=0, **PLAIN_GCM)
+    assert weighted.pvalue < 1e-6, weighted
+    assert weighted.dof == 2 * 3  # (x, cos x) x y x (1, tanh z_0, tanh z_1)
+    assert plain.pvalue > 0.01, plain
+
+
+def test_residual_test_sees_an_effect_even_in_x():
+    """y = x^2 + noise with a symmetric x: no covariance with x's residual; cos(x) sees it."""
+    rng = np.random.default_rng(12)
+    n = 4000
+    z = rng.standard_normal((n, 2))
+    x = rng.uniform(-1.7, 1.7, size=(n, 1))
+    y = 0.5 * x**2 + np.sin(z[:, :1]) + 0.5 * rng.standard_normal((n, 1))
+    assert large_n.residual_test(x, y, z, seed=0).pvalue < 1e-6
+    assert large_n.residual_test(x, y, z, seed=0, **PLAIN_GCM).pvalue > 0.01
+
+
+def test_residual_statistic_and_z_weights_errors_name_the_setting():
+    x, y, z = (np.random.default_rng(0).standard_normal((1000, k)) for k in (1, 1, 2))
+    with pytest.raises(InvalidOptionError, match="statistic"):
+        large_n.residual_test(x, y, z, seed=0, statistic="max")
+    with pytest.raises(TypeError, match="z_weights"):
+        large_n.residual_test(x, y, z, seed=0, z_weights="yes")
+
+
 def test_residual_route_errors_name_the_route():
     x, y, z = null_problem(400, 1)
     with pytest.raises(InvalidInputError, match="residual route"):

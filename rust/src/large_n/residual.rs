@@ -1,28 +1,30 @@
 //! The residual route: a cross-fitted, batch-means residual-covariance test of x and y given z.
 //!
-//! Method (a generalised covariance measure with out-of-fold regressions):
+//! Method (a weighted generalised covariance measure with out-of-fold regressions):
 //! - Features. Each side gets its z-scored columns plus `extra_features` seeded random Fourier
-//!   features sqrt(2) cos(w . u + b) (w ~ N(0, I), b ~ U(0, 2 pi)), which let the test see more
-//!   than the linear covariance of the residuals. None by default: a cosine's residual is nearly
-//!   collinear with its variable's, and the Hotelling statistic weighs the regression bias by the
-//!   inverse covariance of the product columns, so a small bias along that low-variance direction
-//!   inflates the test.
+//!   features sqrt(2) cos(w . u + b) (w ~ N(0, I), b ~ U(0, 2 pi)); the x side (the tested
+//!   input) also gets cos(s u), s = 1..`x_cosines`, so that an effect even in x is seen.
 //! - Regressions. Each feature column of each side is regressed on z by Nystrom kernel ridge
 //!   with its own GP kernel (ARD length scales, signal, noise and the index column) learned once
 //!   on a seeded pilot. The rows are cut into 2 * FOLD_CHUNKS contiguous chunks, alternately in two folds;
 //!   each fold's residuals come from the regression fitted on the other fold, so a row's own
 //!   noise never enters its fitted value. Cost O(n m^2) per side for m landmarks; the kernel is
 //!   streamed in row chunks (never an n x n or an n x m matrix).
-//! - Statistic. R_t = vec(rx_t rx_t^T ...): the products of every x-residual feature with every
-//!   y-residual feature (p = q_x q_y columns). Under the null E[R_t] = 0 up to the product of
-//!   the two regression errors, which is why the regressions are fitted well (GP kernel, all
-//!   rows) rather than on a block.
+//! - Statistic. R_t: the products of every x-residual feature with every y-residual feature,
+//!   each also multiplied by tanh of every z column (`z_weights`), p columns. Under the null
+//!   E[R_t] = 0 up to the product of the two regression errors (for any weight of z), which is
+//!   why the regressions are fitted well (GP kernel, all rows) rather than on a block.
 //! - Null with serial dependence. R_t is averaged over contiguous batches (batch means). The
 //!   batch length L is the smallest on a doubling ladder from n / max_batches with
 //!   L >= BATCH_AUTOCORR_TIMES * tau(L), tau(L) = L var(batch means) / var(R) the estimated
 //!   integrated autocorrelation time (the largest over the p columns): batches then hold nearly
 //!   independent sums even when the rows are time steps of long episodes. With b batches the
-//!   Hotelling statistic of the batch means gives (b - p) / (p (b - 1)) T^2 ~ F(p, b - p).
+//!   default statistic is the sum of the p squared per-column t statistics against a scaled
+//!   F(nu, b - 1) ([`batch_standardised_sum`]); the Hotelling T^2 of the batch means,
+//!   (b - p) / (p (b - 1)) T^2 ~ F(p, b - p), is the alternative. The features' residuals are
+//!   strongly correlated, and Hotelling weighs the mean by the inverse batch covariance, so a
+//!   small regression bias along a low-variance direction becomes a large noncentrality; the
+//!   standardised sum weighs each column's bias by its own variance only.
 //!   The effective sample size reported is n / tau.
 //!
 //! Determinism: every reduction runs in row order inside one task; the two folds and the sides

@@ -142,7 +142,6 @@ def kci_test(
         exact_reference=exact_reference,
     )
     jobs = check.n_jobs(n_jobs)
-    # large-n route: begin
     from focus_rs import large_n as _large_n
 
     route = check.choice("large_n", large_n, choices(LargeNRoute))
@@ -182,7 +181,6 @@ def kci_test(
             kernel_width=options.kernel_width,
             n_samples=n_rows,
         )
-    # large-n route: end
     pvalue, statistic = _core.kci_test(x_matrix, y_matrix, z_matrix, options, jobs)
     return KCIResult(
         pvalue=float(pvalue),
@@ -319,7 +317,6 @@ def discover_structure(
     input_names, target_names = check.variable_names(names, n_states, n_actions)
     report = check.progress(progress)
     check.check_min_rows(min(n_rows, options.max_samples), what="discover_structure")
-    # large-n route: begin
     from focus_rs import large_n as _large_n
 
     episodes = _large_n.check_episode_starts(episode_starts, n_rows)
@@ -342,7 +339,6 @@ def discover_structure(
     if route in ("block", "residual") and options.threshold_rule[0] == "auto":
         # The large-n routes resolve "auto" with the row count; the record says what was applied.
         record["threshold"] = "auto=" + check.threshold_label(*_large_n.large_n_threshold("auto", None, n_rows))
-    # large-n route: end
 
     bar = None
     callback: Callable[[int, int], Any] | None = None
@@ -361,7 +357,6 @@ def discover_structure(
     elif callable(report):
         callback = report
     try:
-        # large-n route: begin
         threshold_rule, threshold_level = options.threshold_rule
         request = _large_n.LargeNSweep(
             state_matrix,
@@ -386,7 +381,6 @@ def discover_structure(
             record.update(pilot_size=plan.pilot_size, batches=plan.n_blocks)
             sweep = _Sweep.from_block_route(raw)
         else:
-            # large-n route: end
             sweep = _Sweep.from_core(_core.discover(state_matrix, action_matrix, next_matrix, options, callback))
     finally:
         if bar is not None:
@@ -409,7 +403,6 @@ def discover_structure(
         options=record,
         version=_core.__version__,
     )
-    # large-n route: begin
     # Rows the p-values are worth: n / (serial-dependence inflation) of the least informed test
     # on the block route; elsewhere the rows each sweep used (no serial correction is made).
     if sweep.effective_samples is not None:
@@ -419,7 +412,6 @@ def discover_structure(
         structure.effective_samples = float(structure.samples_per_sweep)
         structure.effective_samples_matrix = np.full(structure.shape, float(structure.samples_per_sweep))
     structure.episode_starts = episodes
-    # large-n route: end
     return structure
 
 
@@ -476,7 +468,6 @@ class _Sweep:
             sweeps=result.sweeps,
         )
 
-    # large-n route: begin
     @classmethod
     def from_block_route(cls, raw: dict[str, Any]) -> _Sweep:
         """The block route's dict: the fields of `_core.SweepResult` plus `effective_samples`."""
@@ -493,7 +484,6 @@ class _Sweep:
             effective_samples=np.asarray(raw["effective_samples"]),
         )
 
-    # large-n route: end
 
 
 def structure_accuracy(mask: Any, true_mask: Any) -> float:

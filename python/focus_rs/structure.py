@@ -485,7 +485,6 @@ class _Sweep:
         )
 
 
-
 def structure_accuracy(mask: Any, true_mask: Any) -> float:
     """Share of the n_x * n_s cells where `mask` equals `true_mask` (the paper's accuracy).
 

@@ -37,9 +37,7 @@ pub mod fisherz;
 pub mod gp;
 pub mod kci;
 pub mod kernel;
-// large-n route (block KCI over all rows): begin
 pub mod large_n;
-// large-n route: end
 pub mod linalg;
 pub mod null;
 pub mod options;

@@ -174,10 +174,8 @@ fn discover<'py>(
     SweepResult::from_structure(py, structure)
 }
 
-// large-n route: begin
 #[path = "../large_n/binding.rs"]
 mod large_n_binding;
-// large-n route: end
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {

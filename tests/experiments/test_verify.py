@@ -3,6 +3,7 @@ on a bit-for-bit match."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import shutil
 from pathlib import Path
@@ -12,7 +13,16 @@ import pytest
 pytest.importorskip("torch", reason="needs torch (the `rl` extra), which scripts/test.sh installs")
 
 from focus_rs.experiments import load_spec
-from focus_rs.experiments.results import EQUIVALENCES, read_result, result_status, write_result
+from focus_rs.experiments.results import (
+    EQUIVALENCES,
+    NUMERIC_LIBRARIES,
+    code_version,
+    libraries_difference,
+    library_versions,
+    read_result,
+    result_status,
+    write_result,
+)
 from focus_rs.experiments.verify import compare_results, verify_experiment
 
 CELLS = ("focus__car-random-1000__s0", "mopo__car-random-1000__s0")
@@ -77,6 +87,7 @@ def test_a_result_the_code_does_not_reproduce_is_not_linked(tiny_run, tiny_spec_
     path = results / f"{CELLS[1]}.json"
     result = read_result(path)
     result["curve"][1]["return_mean"] = result["curve"][1]["return_mean"] + 1e-9  # one ulp-scale change
+    result["code_version"]["libraries"] = {**result["code_version"]["libraries"], "torch": "0.0"}
     write_result(result, path)
     groups, lines = _verify_two_epochs(tiny_spec_path, tmp_path, cells=1)
     assert len(groups) == 1 and not groups[0].linked
@@ -84,6 +95,21 @@ def test_a_result_the_code_does_not_reproduce_is_not_linked(tiny_run, tiny_spec_
     assert not (results / EQUIVALENCES).exists()
     assert result_status(path, result["config_fingerprint"])[0] == "stale"
     assert any("not linked" in line for line in lines)
+    # The one library version that differs is named beside the refusal, as the likely cause.
+    torch_now = library_versions()["torch"]
+    assert f"  the libraries differ from the stored run's: torch 0.0 -> {torch_now}" in lines, lines
+
+
+def test_the_code_version_records_the_numeric_libraries():
+    versions = code_version("policy")["libraries"]
+    assert set(versions) == {"python", *NUMERIC_LIBRARIES}
+    assert versions["torch"] == importlib.metadata.version("torch") and versions["python"].count(".") == 2
+    same = {"libraries": dict(versions)}
+    assert libraries_difference(same, {"libraries": versions}) == ""
+    assert libraries_difference({"libraries": {**versions, "numpy": "1.0"}}, {"libraries": versions}) == (
+        f"numpy 1.0 -> {versions['numpy']}"
+    )
+    assert "records no library versions" in libraries_difference({}, {"libraries": versions})
 
 
 def test_the_run_directory_scores_the_mask_against_both_kinds(tiny_run):

@@ -10,7 +10,9 @@ and its code fingerprint equals the running code's; otherwise it is *stale*.
 from __future__ import annotations
 
 import functools
+import importlib.metadata
 import json
+import platform
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -19,10 +21,13 @@ from focus_rs.experiments.code_hash import SCHEME, hash_at_commit, hash_of_check
 
 __all__ = [
     "EQUIVALENCES",
+    "NUMERIC_LIBRARIES",
     "RESULT_FORMAT",
     "VOLATILE_FIELDS",
     "code_identity",
     "code_version",
+    "libraries_difference",
+    "library_versions",
     "read_equivalences",
     "read_result",
     "read_results",
@@ -37,6 +42,9 @@ RESULT_FORMAT = 1
 VOLATILE_FIELDS = ("seconds", "host", "finished_at", "worker_pid", "run_dir")
 #: The file of an experiment folder that links code hashes shown to give the same results.
 EQUIVALENCES = "equivalences.json"
+#: The libraries whose version can change a cell's floats for the same code and seed (torch's
+#: kernels and einsum paths, numpy's and scipy's routines, the simulators); recorded with the code.
+NUMERIC_LIBRARIES = ("numpy", "scipy", "torch", "gymnasium", "mujoco")
 
 _PACKAGE_DIR = Path(__file__).resolve().parent.parent
 
@@ -47,11 +55,36 @@ def _repo_root() -> Path | None:
     return root if (root / "rust" / "src").is_dir() and _PACKAGE_DIR == root / "python" / "focus_rs" else None
 
 
+@functools.lru_cache(maxsize=1)
+def library_versions() -> dict[str, str | None]:
+    """Python's version and the installed version of each of `NUMERIC_LIBRARIES` (None: not
+    installed), read from the package metadata without importing them."""
+    versions: dict[str, str | None] = {"python": platform.python_version()}
+    for name in NUMERIC_LIBRARIES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def libraries_difference(stored: dict[str, Any], current: dict[str, Any]) -> str:
+    """Why two code versions' libraries may give other floats: the versions that differ
+    ("torch 2.9.0 -> 2.16.0"), that the stored one records none, or "" when they agree."""
+    before, now = stored.get("libraries"), current.get("libraries")
+    if not isinstance(before, dict) or not isinstance(now, dict):
+        return "the stored result records no library versions (a different torch, numpy or scipy changes the floats)"
+    changed = [f"{name} {before.get(name)} -> {now.get(name)}" for name in now if before.get(name) != now.get(name)]
+    return ", ".join(changed)
+
+
 @functools.lru_cache(maxsize=8)
 def code_version(scope: str = "policy") -> dict[str, Any]:
     """The running code as a cell of ``scope`` sees it (`focus_rs.experiments.code_hash`): package
     version, git commit (None outside a checkout), dirty flag, and ``source_hash``, the hash of
-    the code that scope runs, with its scheme; staleness compares ``source_hash``."""
+    the code that scope runs, with its scheme; staleness compares ``source_hash``. ``libraries``
+    records the versions of the numeric libraries (`library_versions`): the same code and seed
+    reproduce bit for bit only with the same ones, so a result says what it was made with."""
     import focus_rs
 
     root = _repo_root()
@@ -65,6 +98,7 @@ def code_version(scope: str = "policy") -> dict[str, Any]:
         "source_hash_scheme": SCHEME,
         "source_hash_scope": scope,
         "source_hash_covers": covers,
+        "libraries": library_versions(),
     }
 
 

@@ -29,6 +29,7 @@ from focus_rs.experiments.cells import fingerprint
 from focus_rs.experiments.results import (
     EQUIVALENCES,
     code_identity,
+    libraries_difference,
     read_equivalences,
     read_result,
     recorded_hash,
@@ -233,6 +234,10 @@ def verify_experiment(
             for cell_id, found in group.differences.items():
                 log(f"  {cell_id}: DIFFERS: {'; '.join(found[:5])}" + (" ..." if len(found) > 5 else ""))
             log(f"  not linked: code {group.current_hash[:12]} does not reproduce {group.stored_hash[:12]}")
+            first = stored_results[group.rerun[0]]["code_version"]
+            libraries = libraries_difference(first, tasks[group.rerun[0]].code)
+            if libraries:
+                log(f"  the libraries differ from the stored run's: {libraries}")
             continue
         current_code = next(iter(tasks[c].code for c in group.rerun))
         _write_link(
@@ -245,6 +250,7 @@ def verify_experiment(
                 "compared": ["mask", "pvalues where stored", *(f"curve.{k}" for k in CURVE_FIELDS)],
                 "git_commit": current_code.get("git_commit"),
                 "git_dirty": current_code.get("git_dirty"),
+                "libraries": current_code.get("libraries"),
                 "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                 "host": socket.gethostname(),
             },

@@ -3,7 +3,9 @@
 //! (block, input) unit of a 7 x 6 sweep at block size 500 (the unit cost that the sweep's time
 //! is n / 500 * 7 of); the residual route's test on the same n = 20,000 rows (pilot GP fits and
 //! both cross-fitted Nystrom regressions included) and one sweep input of the 7 x 6 system at
-//! n = 20,000 (the unit the residual sweep's time is 7 of). `cargo bench --bench large_n`.
+//! n = 20,000 (the unit the residual sweep's time is 7 of), with the fast Nystrom passes and
+//! with the reference ones (`ResidualOptions::exact_reference`), then their median ratio from
+//! alternating runs. `cargo bench --bench large_n`.
 use criterion::{criterion_group, criterion_main, Criterion};
 use faer::Mat;
 use focus_rs::large_n::residual::{self, ResidualOptions};
@@ -12,7 +14,7 @@ use focus_rs::Target;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 fn triple(n: usize, d_z: usize, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -75,7 +77,40 @@ fn benches(c: &mut Criterion) {
     g.bench_function("residual_sweep_input_7x6_n20000", |b| {
         b.iter(|| black_box(residual::residual_sweep_input(&data, 2, &residual_opts).unwrap()))
     });
+    let reference_opts = ResidualOptions {
+        exact_reference: true,
+        ..residual_opts.clone()
+    };
+    g.bench_function("residual_sweep_input_7x6_n20000_reference", |b| {
+        b.iter(|| black_box(residual::residual_sweep_input(&data, 2, &reference_opts).unwrap()))
+    });
     g.finish();
+    // The two Nystrom passes side by side, alternating which goes first: the median ratio.
+    let time = |o: &ResidualOptions| {
+        let start = Instant::now();
+        black_box(residual::residual_sweep_input(&data, 2, o).unwrap());
+        start.elapsed().as_secs_f64()
+    };
+    let (mut fast, mut reference) = (Vec::new(), Vec::new());
+    for round in 0..5 {
+        if round % 2 == 0 {
+            fast.push(time(&residual_opts));
+            reference.push(time(&reference_opts));
+        } else {
+            reference.push(time(&reference_opts));
+            fast.push(time(&residual_opts));
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (f, r) = (median(&mut fast), median(&mut reference));
+    println!(
+        "residual_sweep_input_7x6_n20000: fast {f:.3} s, reference {r:.3} s (medians of 5), \
+         reference / fast = {:.2}",
+        r / f
+    );
 }
 
 criterion_group!(large_n_benches, benches);

@@ -44,6 +44,7 @@ pub mod options;
 pub mod resources;
 pub mod rules;
 pub mod threshold;
+pub mod vexp;
 
 pub use batch::{discover, estimate_sweep_bytes, CiTest, DiscoverOptions, Structure};
 pub use error::{FocusError, Result};

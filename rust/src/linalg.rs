@@ -552,6 +552,29 @@ pub fn matmul(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
     out
 }
 
+/// `dst += a b`, accumulated in place (no temporary product).
+pub fn matmul_add(dst: &mut Mat<f64>, a: MatRef<'_, f64>, b: MatRef<'_, f64>) {
+    faer::linalg::matmul::matmul(dst.as_mut(), Accum::Add, a, b, 1.0, Par::Seq);
+}
+
+/// Adds the Gram matrix `k^T k` to the lower triangle of `dst` (diagonal included; the strict
+/// upper triangle is left as it was): half the products of the full Gram, for the normal
+/// equations that only a Cholesky factorisation (which reads the lower triangle) consumes.
+pub fn add_gram_lower(dst: &mut Mat<f64>, k: MatRef<'_, f64>) {
+    use faer::linalg::matmul::triangular::{matmul, BlockStructure};
+    matmul(
+        dst.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Add,
+        k.transpose(),
+        BlockStructure::Rectangular,
+        k,
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
+}
+
 /// Eigen-decomposition of a symmetric matrix (lower triangle read): eigenvalues ascending and
 /// (optionally) eigenvectors as columns.
 pub fn symmetric_eigen(

@@ -23,7 +23,7 @@ from focus_rs.experiments.results import (
     result_status,
     write_result,
 )
-from focus_rs.experiments.verify import compare_results, verify_experiment
+from focus_rs.experiments.verify import compare_results, dataset_difference, verify_experiment
 
 CELLS = ("focus__car-random-1000__s0", "mopo__car-random-1000__s0")
 
@@ -88,6 +88,9 @@ def test_a_result_the_code_does_not_reproduce_is_not_linked(tiny_run, tiny_spec_
     result = read_result(path)
     result["curve"][1]["return_mean"] = result["curve"][1]["return_mean"] + 1e-9  # one ulp-scale change
     result["code_version"]["libraries"] = {**result["code_version"]["libraries"], "torch": "0.0"}
+    data_now = result["dataset_sha256"]
+    assert len(data_now) == 64 and int(data_now, 16) >= 0
+    result["dataset_sha256"] = "0" * 64  # as if the dataset had been remade since
     write_result(result, path)
     groups, lines = _verify_two_epochs(tiny_spec_path, tmp_path, cells=1)
     assert len(groups) == 1 and not groups[0].linked
@@ -98,6 +101,16 @@ def test_a_result_the_code_does_not_reproduce_is_not_linked(tiny_run, tiny_spec_
     # The one library version that differs is named beside the refusal, as the likely cause.
     torch_now = library_versions()["torch"]
     assert f"  the libraries differ from the stored run's: torch 0.0 -> {torch_now}" in lines, lines
+    expected = f"  the dataset differs from the stored run's: content sha256 {'0' * 12}... then, {data_now[:12]}... now"
+    assert expected in lines, lines
+
+
+def test_dataset_difference_names_a_remade_or_unrecorded_dataset():
+    rerun = {"dataset_sha256": "a" * 64}
+    assert dataset_difference({"dataset_sha256": "a" * 64}, rerun) == ""
+    assert dataset_difference({"dataset_sha256": "b" * 64}, rerun) == f"content sha256 {'b' * 12}... then, {'a' * 12}... now"
+    assert "records no dataset hash" in dataset_difference({}, rerun)
+    assert dataset_difference({}, RuntimeError("the rerun failed")) == ""
 
 
 def test_the_code_version_records_the_numeric_libraries():

@@ -39,7 +39,7 @@ from focus_rs.experiments.runner import DEFAULT_RESULTS, DEFAULT_RUNS, CellPlann
 from focus_rs.experiments.spec import ExperimentSpec
 from focus_rs.experiments.worker import CellTask
 
-__all__ = ["CURVE_FIELDS", "VerifyGroup", "compare_results", "verify_experiment"]
+__all__ = ["CURVE_FIELDS", "VerifyGroup", "compare_results", "dataset_difference", "verify_experiment"]
 
 #: The per-epoch evaluation fields compared bit for bit.
 CURVE_FIELDS = ("epoch", "steps", "return_mean", "return_std", "normalized_mean", "normalized_std")
@@ -124,6 +124,18 @@ def compare_results(stored: dict[str, Any], rerun: dict[str, Any], epochs: int |
                 if a.get(key) != b.get(key):
                     differences.append(f"curve epoch {a.get('epoch')}: {key} {a.get(key)!r} != {b.get(key)!r}")
     return differences
+
+
+def dataset_difference(stored: dict[str, Any], rerun: Any) -> str:
+    """Why a rerun may not see the stored run's data: the two content hashes when they differ, that
+    the stored result records none, or "" when they agree (or the rerun failed). A dataset made by
+    a trained agent (medium, medium-replay) is remade bit for bit only with the same libraries."""
+    if not isinstance(rerun, dict) or "dataset_sha256" not in rerun:
+        return ""
+    before, now = stored.get("dataset_sha256"), rerun["dataset_sha256"]
+    if before is None:
+        return "the stored result records no dataset hash (a remade dataset changes every result)"
+    return "" if before == now else f"content sha256 {before[:12]}... then, {now[:12]}... now"
 
 
 def _shortened(task: CellTask, epochs: int, runs_root: Path) -> CellTask:
@@ -234,8 +246,11 @@ def verify_experiment(
             for cell_id, found in group.differences.items():
                 log(f"  {cell_id}: DIFFERS: {'; '.join(found[:5])}" + (" ..." if len(found) > 5 else ""))
             log(f"  not linked: code {group.current_hash[:12]} does not reproduce {group.stored_hash[:12]}")
-            first = stored_results[group.rerun[0]]["code_version"]
-            libraries = libraries_difference(first, tasks[group.rerun[0]].code)
+            first = stored_results[group.rerun[0]]
+            data = dataset_difference(first, reruns[group.rerun[0]])
+            if data:
+                log(f"  the dataset differs from the stored run's: {data}")
+            libraries = libraries_difference(first["code_version"], tasks[group.rerun[0]].code)
             if libraries:
                 log(f"  the libraries differ from the stored run's: {libraries}")
             continue

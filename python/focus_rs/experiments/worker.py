@@ -180,6 +180,7 @@ def _lncm_mask(plan: dict[str, Any], arrays: dict[str, np.ndarray], max_samples:
 
 def _policy_cell(plan: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     from focus_rs.algos.pipeline import config_from_dict, run_pipeline, training_arrays
+    from focus_rs.algos.run_dir import dataset_content_hash
     from focus_rs.data import load_dataset
     from focus_rs.utils.checkpoint import atomic_write_bytes
 
@@ -187,6 +188,7 @@ def _policy_cell(plan: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     train["out"] = str(run_dir)
     train["progress"] = False
     dataset = load_dataset(plan["dataset"])
+    dataset_sha256 = dataset_content_hash(dataset)
     lncm_seconds = 0.0
     if plan["method"] == "lncm":
         saved = run_dir / "lncm_mask.json"
@@ -231,6 +233,7 @@ def _policy_cell(plan: dict[str, Any], run_dir: Path) -> dict[str, Any]:
         "penalty_coef": plan["penalty_coef"],
         "references": [references["random_return"], references["expert_return"]],
         "resumed": resume,
+        "dataset_sha256": dataset_sha256,
     }
     if plan.get("model_error_datasets"):
         body["model_error"] = _model_errors(run_dir, plan["model_error_datasets"], int(plan["model_error_rows"]))
@@ -267,11 +270,13 @@ def _model_errors(run_dir: Path, sources: list[str], rows: int) -> dict[str, dic
 def _structure_cell(plan: dict[str, Any]) -> dict[str, Any]:
     """Table 1: the mask of one method on ``size`` seeded rows of the dataset, scored against the truth."""
     from focus_rs.algos.pipeline import training_arrays
+    from focus_rs.algos.run_dir import dataset_content_hash
     from focus_rs.data import load_dataset
     from focus_rs.utils.seeding import derive_seed
 
     seed, size = int(plan["seed"]), int(plan["size"])
-    arrays = training_arrays(load_dataset(plan["dataset"]))
+    dataset = load_dataset(plan["dataset"])
+    arrays = training_arrays(dataset)
     n = arrays["observations"].shape[0]
     if size > n:
         raise ValueError(f"structure cell wants {size} rows; dataset {plan['dataset']!r} has {n} usable transitions")
@@ -280,7 +285,7 @@ def _structure_cell(plan: dict[str, Any]) -> dict[str, Any]:
         arrays[k][rows].astype(np.float64) for k in ("observations", "actions", "next_observations")
     )
     start = time.perf_counter()
-    body: dict[str, Any] = {"size": size}
+    body: dict[str, Any] = {"size": size, "dataset_sha256": dataset_content_hash(dataset)}
     if plan["method"] == "lncm":
         from focus_rs.baselines.lncm import LNCMConfig, learn_structure_lncm
 

@@ -34,6 +34,7 @@ use crate::error::{check_cancel, FocusError, Result};
 use crate::gp::{self, GpHyper, GpOptions};
 use crate::kernel;
 use crate::linalg;
+use crate::vexp;
 use faer::{Mat, MatRef};
 use rand::Rng;
 use rand_chacha::rand_core::SeedableRng;
@@ -88,6 +89,10 @@ pub struct ResidualOptions {
     /// tested input) only: an effect of x that is even in x (the car's speed falls with |a|) has
     /// no covariance with x's own residual. One more regression per input, not per target.
     pub x_cosines: usize,
+    /// The Nystrom passes with libm's scalar exponential, row by row, and the full Gram
+    /// products: the reference the fast passes (`vexp`, the Gram's lower triangle, products
+    /// accumulated in place) are tested and benched against. Same maths, other rounding.
+    pub exact_reference: bool,
 }
 
 /// The combination of the batch means of the p product columns.
@@ -116,6 +121,7 @@ impl ResidualOptions {
             statistic: BatchStatistic::StandardisedSum,
             z_weights: true,
             x_cosines: 1,
+            exact_reference: false,
         }
     }
 
@@ -169,7 +175,7 @@ impl ResidualOptions {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ResidualResult {
     pub pvalue: f64,
-    /// The Hotelling T^2 of the batch means.
+    /// The statistic: the standardised sum or the Hotelling T^2 of the batch means.
     pub statistic: f64,
     /// Estimated integrated autocorrelation time of the products (>= 1).
     pub autocorr_time: f64,
@@ -257,7 +263,31 @@ fn fit_regression(
 }
 
 /// ARD cross kernel between the rows of `a` and `b` (inputs already divided by the length scales).
+/// Column by column of the result: each squared distance is summed over the inputs in their
+/// order (as a row-by-row loop would), but along the contiguous columns of `a`, so the sums
+/// vectorise; the exponentials follow in one vectorised pass over the column (`vexp`).
 fn scaled_cross_kernel(a: MatRef<'_, f64>, b: MatRef<'_, f64>, signal: f64) -> Mat<f64> {
+    let a = a.to_owned();
+    let mut out = Mat::<f64>::zeros(a.nrows(), b.nrows());
+    for j in 0..b.nrows() {
+        let col = out.col_as_slice_mut(j);
+        for k in 0..a.ncols() {
+            let centre = b[(j, k)];
+            for (d2, &v) in col.iter_mut().zip(a.col_as_slice(k)) {
+                let diff = v - centre;
+                *d2 += diff * diff;
+            }
+        }
+        for v in col.iter_mut() {
+            *v *= -0.5;
+        }
+        vexp::scaled_exp_in_place(col, signal);
+    }
+    out
+}
+
+/// [`scaled_cross_kernel`] element by element with libm's exponential (the reference).
+fn scaled_cross_kernel_reference(a: MatRef<'_, f64>, b: MatRef<'_, f64>, signal: f64) -> Mat<f64> {
     Mat::from_fn(a.nrows(), b.nrows(), |i, j| {
         let mut d2 = 0.0;
         for k in 0..a.ncols() {
@@ -268,12 +298,14 @@ fn scaled_cross_kernel(a: MatRef<'_, f64>, b: MatRef<'_, f64>, signal: f64) -> M
     })
 }
 
-/// The Nystrom regression of one feature column: landmarks, ridge and the landmarks' seed.
+/// The Nystrom regression of one feature column: landmarks, ridge, the landmarks' seed, and
+/// whether the reference passes run (`ResidualOptions::exact_reference`).
 #[derive(Clone, Copy)]
 struct Nystrom {
     landmarks: usize,
     ridge: f64,
     seed: u64,
+    exact_reference: bool,
 }
 
 /// Out-of-fold residuals of `targets` (n x q) regressed on z by Nystrom kernel ridge.
@@ -289,7 +321,13 @@ fn cross_fit_residuals(
         landmarks,
         ridge,
         seed,
+        exact_reference,
     } = *nystrom;
+    let kernel = if exact_reference {
+        scaled_cross_kernel_reference
+    } else {
+        scaled_cross_kernel
+    };
     let (n, q) = (targets.nrows(), targets.ncols());
     let inputs = fit.kernel_inputs(z);
     fit.hyper.validate(inputs.ncols())?;
@@ -321,29 +359,35 @@ fn cross_fit_residuals(
             let mut rhs = Mat::<f64>::zeros(m, q);
             for chunk in train.chunks(STREAM_ROWS) {
                 check_cancel(cancel)?;
-                let k = scaled_cross_kernel(
+                let k = kernel(
                     take_rows(scaled.as_ref(), chunk).as_ref(),
                     land.as_ref(),
                     signal,
                 );
                 let y = Mat::from_fn(chunk.len(), q, |r, c| targets[(chunk[r], c)] - means[c]);
-                gram += linalg::matmul(k.transpose(), k.as_ref());
-                rhs += linalg::matmul(k.transpose(), y.as_ref());
+                if exact_reference {
+                    gram += linalg::matmul(k.transpose(), k.as_ref());
+                    rhs += linalg::matmul(k.transpose(), y.as_ref());
+                } else {
+                    // Only the lower triangle: the Cholesky factorisation reads nothing else.
+                    linalg::add_gram_lower(&mut gram, k.as_ref());
+                    linalg::matmul_add(&mut rhs, k.transpose(), y.as_ref());
+                }
             }
-            let kmm = scaled_cross_kernel(land.as_ref(), land.as_ref(), signal);
+            let kmm = kernel(land.as_ref(), land.as_ref(), signal);
             let trace: f64 = (0..m).map(|i| gram[(i, i)]).sum::<f64>() / m as f64;
-            for i in 0..m {
-                for j in 0..m {
+            for j in 0..m {
+                for i in j..m {
                     gram[(i, j)] += ridge * kmm[(i, j)];
                 }
-                gram[(i, i)] += LANDMARK_JITTER * trace.max(1e-300);
+                gram[(j, j)] += LANDMARK_JITTER * trace.max(1e-300);
             }
             linalg::cholesky_in_place(&mut gram, "the Nystrom normal equations of a residual fit")?;
             linalg::cholesky_solve_in_place(&gram, &mut rhs);
             let mut resid = Mat::<f64>::zeros(test.len(), q);
             for (ci, chunk) in test.chunks(STREAM_ROWS).enumerate() {
                 check_cancel(cancel)?;
-                let k = scaled_cross_kernel(
+                let k = kernel(
                     take_rows(scaled.as_ref(), chunk).as_ref(),
                     land.as_ref(),
                     signal,
@@ -439,6 +483,7 @@ pub fn side_residuals_cancellable(
                     landmarks: opts.landmarks,
                     ridge: opts.ridge_scale * fit.hyper.noise_variance,
                     seed: mix(opts.seed, 0x1A ^ tag),
+                    exact_reference: opts.exact_reference,
                 },
                 cancel,
             )

@@ -163,6 +163,49 @@ mod residual_route {
     }
 
     #[test]
+    fn the_fast_nystrom_passes_agree_with_the_reference() {
+        // The vectorised exponential and the Gram's lower triangle change rounding only: the
+        // residuals agree to 1e-9 of their scale, so the statistic and p agree to 1e-7.
+        let (x, y, z) = system(6000, 0.1, 4);
+        let reference = ResidualOptions {
+            exact_reference: true,
+            ..ResidualOptions::new(5)
+        };
+        let fast = ResidualOptions::new(5);
+        let side = |o: &ResidualOptions| side_residuals(x.as_ref(), z.as_ref(), o, 0).unwrap();
+        let (r, f) = (side(&reference), side(&fast));
+        assert_eq!(r.features, f.features);
+        let scale = (0..r.resid.nrows())
+            .map(|t| r.resid[(t, 0)].abs())
+            .fold(0.0, f64::max);
+        let worst = (0..r.resid.nrows())
+            .flat_map(|t| (0..r.resid.ncols()).map(move |c| (t, c)))
+            .map(|(t, c)| (r.resid[(t, c)] - f.resid[(t, c)]).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst > 0.0 || scale == 0.0,
+            "the fast pass ran the reference"
+        );
+        assert!(
+            worst <= 1e-9 * scale,
+            "largest residual difference {worst:e} of {scale:e}"
+        );
+        let test = |o: &ResidualOptions| {
+            residual_test(x.as_ref(), y.as_ref(), Some(z.as_ref()), o).unwrap()
+        };
+        let (tr, tf) = (test(&reference), test(&fast));
+        assert_eq!((tr.batches, tr.dof), (tf.batches, tf.dof));
+        assert!(
+            (tr.statistic - tf.statistic).abs() <= 1e-7 * tr.statistic.abs(),
+            "{tr:?} {tf:?}"
+        );
+        assert!(
+            (tr.pvalue - tf.pvalue).abs() <= 1e-7 * tr.pvalue.max(1e-300),
+            "{tr:?} {tf:?}"
+        );
+    }
+
+    #[test]
     fn residual_test_detects_dependence_and_accepts_the_null() {
         let opts = ResidualOptions::new(0);
         let (x, y, z) = system(3000, 0.3, 2);

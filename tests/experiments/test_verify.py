@@ -108,7 +108,8 @@ def test_a_result_the_code_does_not_reproduce_is_not_linked(tiny_run, tiny_spec_
 def test_dataset_difference_names_a_remade_or_unrecorded_dataset():
     rerun = {"dataset_sha256": "a" * 64}
     assert dataset_difference({"dataset_sha256": "a" * 64}, rerun) == ""
-    assert dataset_difference({"dataset_sha256": "b" * 64}, rerun) == f"content sha256 {'b' * 12}... then, {'a' * 12}... now"
+    remade = dataset_difference({"dataset_sha256": "b" * 64}, rerun)
+    assert remade == f"content sha256 {'b' * 12}... then, {'a' * 12}... now"
     assert "records no dataset hash" in dataset_difference({}, rerun)
     assert dataset_difference({}, RuntimeError("the rerun failed")) == ""
 

@@ -150,6 +150,24 @@ def test_mixed_code_versions_and_settings_are_flagged(synthetic, tmp_path):
     assert "--only-stale" in files.markdown[0].read_text()
 
 
+def test_results_on_other_data_or_libraries_are_flagged(synthetic, tmp_path):
+    folder, _ = synthetic
+    for seed, sha in ((100, "a" * 64), (101, "b" * 64)):
+        result = policy_result("car-random-v0", "focus", seed, [1.0, 2.0])
+        write_result({**result, "dataset_sha256": sha}, folder / f"focus__car-random-v0__s{seed}.json")
+    result = policy_result("car-medium-v0", "mopo", 100, [1.0, 2.0])
+    libraries = {**result["code_version"]["libraries"], "torch": "0.0"}
+    write_result({**result, "code_version": {**result["code_version"], "libraries": libraries}},
+                 folder / "mopo__car-medium-v0__s100.json")
+    # One recorded dataset hash beside unrecorded ones is not a mix.
+    result = policy_result("car-random-v0", "mopo", 100, [1.0, 2.0])
+    write_result({**result, "dataset_sha256": "c" * 64}, folder / "mopo__car-random-v0__s100.json")
+    text = "\n".join(write_report(folder, tmp_path / "out", reps=100).flags)
+    assert "car-random-v0 / focus: mixed datasets" in text
+    assert "car-medium-v0 / mopo: mixed libraries" in text
+    assert "car-random-v0 / mopo" not in text
+
+
 def test_generalisation_figure_over_mixed_ratios(tmp_path):
     folder = tmp_path / "generalisation"
     for x in (0, 25, 50, 100):

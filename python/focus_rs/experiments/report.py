@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import re
 from collections import defaultdict
@@ -163,7 +164,8 @@ def _interval(point: float, low: float, high: float, digits: int = 1) -> str:
 
 def _flags(group: list[dict[str, Any]], folder: Path | None) -> list[str]:
     """Warnings of one table row: its results' settings or code differ, or differ from this
-    checkout's (code hashes of today's scheme, linked ones in the folder's equivalences as one)."""
+    checkout's (code hashes of today's scheme, linked ones in the folder's equivalences as one),
+    or its results were made on differing data (content hashes) or numeric libraries."""
     flags = []
     if len({r["settings_fingerprint"] for r in group}) > 1:
         flags.append("mixed settings")
@@ -175,6 +177,16 @@ def _flags(group: list[dict[str, Any]], folder: Path | None) -> list[str]:
     current = {code_identity(code_version(result_scope(r))["source_hash"], folder) for r in group}
     if identities - {None} - current:
         flags.append("code differs from this checkout")
+    # Recorded values only: results made before a field was recorded neither mix nor agree.
+    if len({r["dataset_sha256"] for r in group if r.get("dataset_sha256")}) > 1:
+        flags.append("mixed datasets")
+    libraries = {
+        json.dumps(r["code_version"]["libraries"], sort_keys=True)
+        for r in group
+        if isinstance(r.get("code_version", {}).get("libraries"), dict)
+    }
+    if len(libraries) > 1:
+        flags.append("mixed libraries")
     return flags
 
 

@@ -157,8 +157,10 @@ def test_results_on_other_data_or_libraries_are_flagged(synthetic, tmp_path):
         write_result({**result, "dataset_sha256": sha}, folder / f"focus__car-random-v0__s{seed}.json")
     result = policy_result("car-medium-v0", "mopo", 100, [1.0, 2.0])
     libraries = {**result["code_version"]["libraries"], "torch": "0.0"}
-    write_result({**result, "code_version": {**result["code_version"], "libraries": libraries}},
-                 folder / "mopo__car-medium-v0__s100.json")
+    write_result(
+        {**result, "code_version": {**result["code_version"], "libraries": libraries}},
+        folder / "mopo__car-medium-v0__s100.json",
+    )
     # One recorded dataset hash beside unrecorded ones is not a mix.
     result = policy_result("car-random-v0", "mopo", 100, [1.0, 2.0])
     write_result({**result, "dataset_sha256": "c" * 64}, folder / "mopo__car-random-v0__s100.json")

@@ -77,16 +77,7 @@ def main() -> None:
     if config.steps < 1 or config.repeats < 1:
         raise ValueError(f"--steps and --repeats must be >= 1, got {config.steps} and {config.repeats}")
     results = run(config)
-    print(
-        json.dumps(
-            {
-                "config": dataclasses.asdict(config),
-                "machine": platform.processor() or platform.machine(),
-                "results": results,
-            },
-            indent=1,
-        )
-    )
+    print(json.dumps({"config": dataclasses.asdict(config), "machine": platform.processor() or platform.machine(), "results": results}, indent=1))
 
 
 if __name__ == "__main__":

@@ -124,7 +124,7 @@ def run_child(pythonpath: Path, args: dict) -> dict:
     if proc.returncode != 0:
         sys.exit(f"child run under {pythonpath} failed:\n{proc.stderr[-4000:]}")
     line = next(line for line in proc.stdout.splitlines() if line.startswith("BENCH_JSON "))
-    return json.loads(line[len("BENCH_JSON ") :])
+    return json.loads(line[len("BENCH_JSON "):])
 
 
 def main() -> None:
@@ -138,20 +138,13 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=500, help="SAC updates per epoch")
     parser.add_argument("--rollout-freq", type=int, default=500)
     parser.add_argument(
-        "--profile",
-        type=int,
-        default=0,
+        "--profile", type=int, default=0,
         help="instead of timing: print this many cProfile rows (by own time) of one run of each tree",
     )
     opts = parser.parse_args()
     args = {
-        "dataset": opts.dataset,
-        "seed": opts.seed,
-        "wm_steps": opts.wm_steps,
-        "epochs": opts.epochs,
-        "steps": opts.steps,
-        "rollout_freq": opts.rollout_freq,
-        "profile": opts.profile,
+        "dataset": opts.dataset, "seed": opts.seed, "wm_steps": opts.wm_steps, "epochs": opts.epochs,
+        "steps": opts.steps, "rollout_freq": opts.rollout_freq, "profile": opts.profile,
     }
     with tempfile.TemporaryDirectory(prefix="bench_policy_loop_") as tmp:
         old_path = baseline_tree(opts.baseline, Path(tmp) / "old")
@@ -175,10 +168,8 @@ def main() -> None:
                 print(f"repeat {repeat} {name}: {stages} s", flush=True)
         with open("/proc/loadavg") as handle:
             load_after = handle.read().split()[:3]
-    print(
-        f"\nbaseline {opts.baseline} vs this tree; {opts.repeats} repeats; seed {opts.seed}; "
-        f"load average before {' '.join(load_before)}, after {' '.join(load_after)}"
-    )
+    print(f"\nbaseline {opts.baseline} vs this tree; {opts.repeats} repeats; seed {opts.seed}; "
+          f"load average before {' '.join(load_before)}, after {' '.join(load_after)}")
     print(f"{'stage':<16} {'old median s':>12} {'new median s':>12} {'new / old':>9}")
     for stage in ("world_model_fit", "sac_updates", "rollouts", "evaluation", "total", "total_cpu"):
         old = statistics.median(r["times"][stage] for r in runs["old"])

@@ -24,13 +24,8 @@ def bench(obs_dim: int, act_dim: int, bound: float, updates: int, repeats: int) 
     rng = np.random.default_rng(0)
     buffer = ReplayBuffer(obs_dim, act_dim, 20_000, seed=0)
     n = 20_000
-    buffer.add_batch(
-        rng.normal(size=(n, obs_dim)),
-        rng.uniform(-bound, bound, (n, act_dim)),
-        rng.normal(size=n),
-        rng.normal(size=(n, obs_dim)),
-        rng.random(n) < 0.01,
-    )
+    buffer.add_batch(rng.normal(size=(n, obs_dim)), rng.uniform(-bound, bound, (n, act_dim)), rng.normal(size=n),
+                     rng.normal(size=(n, obs_dim)), rng.random(n) < 0.01)
     update_rates, act_rates = [], []
     obs = rng.normal(size=obs_dim)
     for r in range(repeats + 1):
@@ -55,9 +50,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(
-        f"torch {torch.__version__}, {args.threads} thread(s), batch 256, hidden (256, 256); median of {args.repeats}"
-    )
+    print(f"torch {torch.__version__}, {args.threads} thread(s), batch 256, hidden (256, 256); median of {args.repeats}")
     for name, (obs_dim, act_dim, bound) in SHAPES.items():
         ups, aps = bench(obs_dim, act_dim, bound, args.updates, args.repeats)
         print(f"{name:9s} updates/s {ups:8.1f}   act() calls/s {aps:8.0f}")

@@ -158,16 +158,8 @@ def run_case(case: dict, repeats: int, seed: int, n_jobs: int | None, budget_s: 
 
 def run_in_subprocess(case: dict, config: BenchConfig) -> dict:
     command = [
-        sys.executable,
-        __file__,
-        "--worker",
-        json.dumps(case),
-        "--repeats",
-        str(config.repeats),
-        "--seed",
-        str(config.seed),
-        "--case-budget",
-        str(config.case_budget_s),
+        sys.executable, __file__, "--worker", json.dumps(case),
+        "--repeats", str(config.repeats), "--seed", str(config.seed), "--case-budget", str(config.case_budget_s),
     ]
     if config.n_jobs is not None:
         command += ["--n-jobs", str(config.n_jobs)]
@@ -182,61 +174,32 @@ def build_cases(config: BenchConfig) -> list[dict]:
     for n in config.single_sizes:
         cases.append({"name": f"causal-learn KCI_CInd, |z|=6, n={n}", "kind": "causallearn", "n": n})
         cases.append(
-            {
-                "name": f"focus-rs kci_test, |z|=6, n={n}",
-                "kind": "focus_single",
-                "n": n,
-                "width": "empirical",
-                "vs": f"causal-learn KCI_CInd, |z|=6, n={n}",
-            }
+            {"name": f"focus-rs kci_test, |z|=6, n={n}", "kind": "focus_single", "n": n, "width": "empirical",
+             "vs": f"causal-learn KCI_CInd, |z|=6, n={n}"}
         )
     # Both cores: focus-rs splits one test into independent blocks, causal-learn's BLAS threads.
     n = max(config.single_sizes)
+    cases.append({"name": f"causal-learn KCI_CInd, |z|=6, n={n}, 2 BLAS thr", "kind": "causallearn", "n": n,
+                  "threads": 2})
     cases.append(
-        {"name": f"causal-learn KCI_CInd, |z|=6, n={n}, 2 BLAS thr", "kind": "causallearn", "n": n, "threads": 2}
-    )
-    cases.append(
-        {
-            "name": f"focus-rs kci_test, |z|=6, n={n}, n_jobs=2",
-            "kind": "focus_single",
-            "n": n,
-            "width": "empirical",
-            "threads": 2,
-            "vs": f"causal-learn KCI_CInd, |z|=6, n={n}",
-        }
+        {"name": f"focus-rs kci_test, |z|=6, n={n}, n_jobs=2", "kind": "focus_single", "n": n, "width": "empirical",
+         "threads": 2, "vs": f"causal-learn KCI_CInd, |z|=6, n={n}"}
     )
     for n in config.sweep_sizes:
         cases.append(
-            {
-                "name": f"focus-rs 7x6 sweep, empirical, n={n}",
-                "kind": "focus_sweep",
-                "n": n,
-                "width": "empirical",
-                "vs": "causal-learn KCI_CInd, |z|=6, n=2000",
-            }
+            {"name": f"focus-rs 7x6 sweep, empirical, n={n}", "kind": "focus_sweep", "n": n, "width": "empirical",
+             "vs": "causal-learn KCI_CInd, |z|=6, n=2000"}
         )
         if n > 2000:
             # What discover_structure does by default on more rows: seeded subsamples and a vote.
             cases.append(
-                {
-                    "name": f"focus-rs 7x6 sweep, empirical, n={n}, 3 x 2000 vote",
-                    "kind": "focus_sweep",
-                    "n": n,
-                    "width": "empirical",
-                    "max_samples": 2000,
-                    "repeats": 3,
-                    "vs": "causal-learn KCI_CInd, |z|=6, n=2000",
-                }
+                {"name": f"focus-rs 7x6 sweep, empirical, n={n}, 3 x 2000 vote", "kind": "focus_sweep", "n": n,
+                 "width": "empirical", "max_samples": 2000, "repeats": 3, "vs": "causal-learn KCI_CInd, |z|=6, n=2000"}
             )
     if config.gp_sweep:
         cases.append(
-            {
-                "name": "focus-rs 7x6 sweep, gp (calibrated), n=2000",
-                "kind": "focus_sweep",
-                "n": 2000,
-                "width": "gp",
-                "vs": "causal-learn KCI_CInd, |z|=6, n=2000",
-            }
+            {"name": "focus-rs 7x6 sweep, gp (calibrated), n=2000", "kind": "focus_sweep", "n": 2000, "width": "gp",
+             "vs": "causal-learn KCI_CInd, |z|=6, n=2000"}
         )
     return cases
 
@@ -255,9 +218,7 @@ def print_table(rows: list[dict]) -> None:
         reference = by_name.get(row.get("vs", ""))
         if reference is not None:
             ref_median = statistics.median(reference["times"])
-            ratio = (
-                f"{ref_median / median:.1f}x faster" if median < ref_median else f"{median / ref_median:.2f}x slower"
-            )
+            ratio = f"{ref_median / median:.1f}x faster" if median < ref_median else f"{median / ref_median:.2f}x slower"
             ratio += "" if row["n"] == reference["n"] else " (vs 1 test n=2000)"
         print(
             f"{row['name']:56s} {len(row['times']):4d} {median:10.3f} {min(row['times']):8.3f} {row['peak_mib']:9.0f} "

@@ -99,22 +99,17 @@ class LoopedSingles(torch.nn.Module):
         super().__init__()
         torch.manual_seed(seed)  # benchmark-only module; the timing does not depend on the values
         self.masks, self.ensemble = masks, ensemble
-
         def mlp():
             mods, w = [], in_dim
             for _ in range(layers):
                 mods += [torch.nn.Linear(w, width), torch.nn.SiLU()]
                 w = width
             return torch.nn.Sequential(*mods, torch.nn.Linear(w, 2))
-
         self.nets = torch.nn.ModuleList(mlp() for _ in range(ensemble * masks.shape[0]))
 
     def forward(self, x):  # x (E, B, n_x) -> (E, B, G, 2)
         groups = self.masks.shape[0]
-        rows = [
-            torch.stack([self.nets[e * groups + g](x[e] * self.masks[g]) for g in range(groups)], dim=1)
-            for e in range(self.ensemble)
-        ]
+        rows = [torch.stack([self.nets[e * groups + g](x[e] * self.masks[g]) for g in range(groups)], dim=1) for e in range(self.ensemble)]
         return torch.stack(rows, dim=0)
 
 
@@ -140,17 +135,15 @@ def run(config: BenchConfig) -> dict[str, float]:
     reps = max(1, config.repeats // 2)
     out["epoch_s_plain_200"] = _median_time(_epoch_fn(plain, x, y), reps)
     out["epoch_s_causal"] = _median_time(_epoch_fn(causal, x, y), reps)
-    print(
-        f"world-model epoch ({len(x)} transitions): plain 7x200x4 {out['epoch_s_plain_200']:.2f} s, "
-        f"causal 7x7x{config.width}x4 {out['epoch_s_causal']:.2f} s (ratio causal/plain {out['epoch_s_causal'] / out['epoch_s_plain_200']:.2f})"
-    )
+    print(f"world-model epoch ({len(x)} transitions): plain 7x200x4 {out['epoch_s_plain_200']:.2f} s, "
+          f"causal 7x7x{config.width}x4 {out['epoch_s_causal']:.2f} s (ratio causal/plain {out['epoch_s_causal'] / out['epoch_s_plain_200']:.2f})")
 
     # Batched vs looped per-dimension copies: same function class, same widths.
     looped = LoopedCopies(7, causal.input_masks, config.width, 4, 7, config.seed)
     singles = LoopedSingles(7, causal.input_masks, config.width, 4, 7, config.seed)
     opt_s = torch.optim.Adam(singles.parameters(), lr=1e-3)
     xb = x[torch.randint(len(x), (7, 256), generator=torch.Generator().manual_seed(1))]
-    yb = y[:256].expand(7, -1, -1)
+    yb = y[: 256].expand(7, -1, -1)
     opt_b = torch.optim.Adam(causal.parameters(), lr=1e-3)
     opt_l = torch.optim.Adam(looped.parameters(), lr=1e-3)
 
@@ -184,43 +177,29 @@ def run(config: BenchConfig) -> dict[str, float]:
     out["train_step_speedup_vs_singles"] = out["train_step_ms_singles"] / out["train_step_ms_batched"]
     xs = x[:64].unsqueeze(0).expand(7, -1, -1).contiguous()
     with torch.no_grad():
-        out["predict_ms_batched_b64"] = (
-            1e3 * _median_time(timed_steps(lambda: causal.forward_normalized(xs), 50), config.repeats) / 50
-        )
+        out["predict_ms_batched_b64"] = 1e3 * _median_time(timed_steps(lambda: causal.forward_normalized(xs), 50), config.repeats) / 50
         out["predict_ms_looped_b64"] = 1e3 * _median_time(timed_steps(lambda: looped(xs), 50), config.repeats) / 50
         out["predict_ms_singles_b64"] = 1e3 * _median_time(timed_steps(lambda: singles(xs), 50), config.repeats) / 50
     out["predict_speedup_b64"] = out["predict_ms_looped_b64"] / out["predict_ms_batched_b64"]
     out["predict_speedup_vs_singles_b64"] = out["predict_ms_singles_b64"] / out["predict_ms_batched_b64"]
-    print(
-        f"causal train step (7 members x 256): batched {out['train_step_ms_batched']:.2f} ms, loop over 7 copies "
-        f"{out['train_step_ms_looped']:.2f} ms -> batched {out['train_step_speedup']:.2f}x faster"
-    )
-    print(
-        f"causal train step vs a loop over all 49 single networks: {out['train_step_ms_singles']:.2f} ms "
-        f"-> batched {out['train_step_speedup_vs_singles']:.2f}x faster"
-    )
-    print(
-        f"causal forward (batch 64): batched {out['predict_ms_batched_b64']:.3f} ms, looped copies {out['predict_ms_looped_b64']:.3f} ms "
-        f"({out['predict_speedup_b64']:.2f}x), 49 singles {out['predict_ms_singles_b64']:.3f} ms ({out['predict_speedup_vs_singles_b64']:.2f}x)"
-    )
+    print(f"causal train step (7 members x 256): batched {out['train_step_ms_batched']:.2f} ms, loop over 7 copies "
+          f"{out['train_step_ms_looped']:.2f} ms -> batched {out['train_step_speedup']:.2f}x faster")
+    print(f"causal train step vs a loop over all 49 single networks: {out['train_step_ms_singles']:.2f} ms "
+          f"-> batched {out['train_step_speedup_vs_singles']:.2f}x faster")
+    print(f"causal forward (batch 64): batched {out['predict_ms_batched_b64']:.3f} ms, looped copies {out['predict_ms_looped_b64']:.3f} ms "
+          f"({out['predict_speedup_b64']:.2f}x), 49 singles {out['predict_ms_singles_b64']:.3f} ms ({out['predict_speedup_vs_singles_b64']:.2f}x)")
 
     real = ReplayBuffer(6, 1, len(ds), seed=0)
     real.add_batch(obs, act, rew, nxt, np.asarray(ds.terminals, np.float32))
     agent = SACAgent(6, 1, -1.0, 1.0, SACConfig(), seed=0)
     for name, model in (("causal", causal), ("plain", plain)):
-        cfg = MOPOConfig(
-            rollout_horizon=5, penalty_coef=1.0, rollout_batch_size=config.rollout_batch, rollout_freq=10**9
-        )
+        cfg = MOPOConfig(rollout_horizon=5, penalty_coef=1.0, rollout_batch_size=config.rollout_batch, rollout_freq=10**9)
         trainer = MOPOTrainer(agent, model, real, termination_fn("car"), cfg, seed=0)
         t = _median_time(trainer.rollout, max(1, config.repeats // 2))
         out[f"rollout_transitions_per_s_{name}"] = trainer.last_rollout["rollout_transitions"] / t
-        print(
-            f"rollout ({name}, {config.rollout_batch} starts x H=5): {out[f'rollout_transitions_per_s_{name}']:.0f} transitions/s"
-        )
+        print(f"rollout ({name}, {config.rollout_batch} starts x H=5): {out[f'rollout_transitions_per_s_{name}']:.0f} transitions/s")
     trainer.num_steps = 1  # rollouts are excluded from the SAC timing
-    out["sac_updates_per_s_in_mopo"] = config.sac_steps / _median_time(
-        lambda: trainer.train_steps(config.sac_steps), config.repeats
-    )
+    out["sac_updates_per_s_in_mopo"] = config.sac_steps / _median_time(lambda: trainer.train_steps(config.sac_steps), config.repeats)
     print(f"SAC updates inside MOPO (batch 256, 5% real): {out['sac_updates_per_s_in_mopo']:.0f} updates/s")
     return out
 

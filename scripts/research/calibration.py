@@ -16,7 +16,6 @@ defaults) and "causal-learn-gp" (use_gp=True), and "proto:VARIANT" for the NumPy
 variants of ``synthetic.prototype_kci``. Prints a markdown table; the standard error of a rate
 r over R repeats is sqrt(r (1 - r) / R).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -61,7 +60,7 @@ class CalibrationConfig:
 def pvalue(method: str, x: np.ndarray, y: np.ndarray, z: np.ndarray, seed: int) -> float:
     """p-value of one conditional test with the named method."""
     if method.startswith("proto:"):
-        return synthetic.prototype_kci(x, y, z, method=method[len("proto:") :], seed=seed)
+        return synthetic.prototype_kci(x, y, z, method=method[len("proto:"):], seed=seed)
     if method in ("causal-learn", "causal-learn-gp"):
         from causallearn.utils.KCI.KCI import KCI_CInd
 
@@ -105,11 +104,7 @@ def run(cfg: CalibrationConfig) -> str:
                 powers = [rate(method, cfg, n, dz, d) for d in cfg.dependences] if cfg.power_repeats > 0 else []
                 se = np.sqrt(r0 * (1 - r0) / max(k0, 1))
                 ok = "" if 0.02 <= r0 <= 0.08 else " (!)"
-                cols = (
-                    " | ".join(f"{r1:.3f}" for r1, _, _ in powers)
-                    if powers
-                    else " | ".join("-" for _ in cfg.dependences)
-                )
+                cols = " | ".join(f"{r1:.3f}" for r1, _, _ in powers) if powers else " | ".join("-" for _ in cfg.dependences)
                 seconds = t0 + sum(t for _, _, t in powers)
                 tests = k0 + sum(k for _, k, _ in powers)
                 line = f"| {n} | {dz} | {method} | {k0} | {r0:.3f} +- {se:.3f}{ok} | {cols} | {seconds / max(tests, 1):.3f} |"

@@ -44,14 +44,7 @@ def _residual_op(kz: np.ndarray, eps: float) -> np.ndarray:
 
 
 def gp_variant(
-    x: np.ndarray,
-    y: np.ndarray,
-    z: np.ndarray,
-    *,
-    targets: str,
-    max_targets: int | None,
-    max_fit: int,
-    seed: int,
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, *, targets: str, max_targets: int | None, max_fit: int, seed: int,
     index_feature: bool = False,
 ) -> tuple[float, list[tuple[np.ndarray, float, float]], list[np.ndarray]]:
     """Gamma p-value of a GP-calibrated KCI variant; also the fitted hyperparameters and R per side.
@@ -90,14 +83,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=500, help="samples per repeat")
     parser.add_argument("--dz", type=int, default=6, help="dimension of z")
-    parser.add_argument(
-        "--repeats", type=int, default=6, help="seeded repeats (seed [7, r] as calibration_single_index.py)"
-    )
-    parser.add_argument(
-        "--variants",
-        nargs="+",
-        default=["focus_gp", "focus_emp", "cl20", "cl_all", "cl_fullfit", "raw", "cl20_index", "oracle_s"],
-    )
+    parser.add_argument("--repeats", type=int, default=6, help="seeded repeats (seed [7, r] as calibration_single_index.py)")
+    parser.add_argument("--variants", nargs="+",
+                        default=["focus_gp", "focus_emp", "cl20", "cl_all", "cl_fullfit", "raw", "cl20_index", "oracle_s"])
     parser.add_argument("--causallearn", action="store_true", help="also run causal-learn's use_gp (slow)")
     args = parser.parse_args()
     variants = list(args.variants) + (["causallearn"] if args.causallearn else [])
@@ -135,10 +123,8 @@ def main() -> None:
                     left_x = np.var(rx @ (fx - fx.mean())) / np.var(fx)
                     left_y = np.var(ry @ (fy - fy.mean())) / np.var(fy)
                     hx, hy = hypers
-                    print(
-                        f"  r={r} {v:10s} x: ls {np.round(hx[0], 2)} noise/var {hx[2]:.3f} left {left_x:.3f} | "
-                        f"y: ls {np.round(hy[0], 2)} noise/var {hy[2]:.3f} left {left_y:.3f}"
-                    )
+                    print(f"  r={r} {v:10s} x: ls {np.round(hx[0], 2)} noise/var {hx[2]:.3f} left {left_x:.3f} | "
+                          f"y: ls {np.round(hy[0], 2)} noise/var {hy[2]:.3f} left {left_y:.3f}")
             pvalues[v].append(p)
             line.append(f"{v}={p:.2g}")
         print(f"r={r} " + " ".join(line), flush=True)

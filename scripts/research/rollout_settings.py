@@ -91,25 +91,8 @@ def run_grid(args: argparse.Namespace) -> int:
 
     def command(algo: str, cell: tuple[int, float], seed: int, base: Path | None) -> tuple[list[str], Path]:
         run_dir = out / _run_name(algo, *cell, seed)
-        cmd = [
-            sys.executable,
-            "-m",
-            "focus_rs.cli",
-            "train",
-            "--algo",
-            algo,
-            "--dataset",
-            args.dataset,
-            "--seed",
-            str(seed),
-            "--preset",
-            args.preset,
-            "--config",
-            str(cell_tomls[cell]),
-            "--out",
-            str(run_dir),
-            "--no-progress",
-        ]
+        cmd = [sys.executable, "-m", "focus_rs.cli", "train", "--algo", algo, "--dataset", args.dataset, "--seed", str(seed),
+               "--preset", args.preset, "--config", str(cell_tomls[cell]), "--out", str(run_dir), "--no-progress"]
         if (run_dir / "checkpoints" / "last.pt").exists():
             cmd.append("--resume")  # an interrupted grid continues where it stopped
         if base is not None:
@@ -129,9 +112,7 @@ def run_grid(args: argparse.Namespace) -> int:
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         bases = dict(zip(pairs, pool.map(launch, [command(a, base_cell, s, None) for a, s in pairs])))
         failures += sum(code != 0 for _, code in bases.values())
-        jobs = [
-            command(a, cell, s, bases[(a, s)][0]) for cell in other_cells for a, s in pairs if bases[(a, s)][1] == 0
-        ]
+        jobs = [command(a, cell, s, bases[(a, s)][0]) for cell in other_cells for a, s in pairs if bases[(a, s)][1] == 0]
         failures += sum(code != 0 for _, code in pool.map(launch, jobs))
     print(f"{len(pairs) * len(args.cells)} runs planned, {failures} failed; table: python {sys.argv[0]} table {out}")
     return 1 if failures else 0
@@ -155,15 +136,10 @@ def _load_run(run_dir: Path, last: int) -> dict | None:
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     tail = rows[-last:]
     return {
-        "dir": str(run_dir),
-        "config": fingerprint,
-        "dataset": config["dataset"],
-        "algo": config["algo"],
-        "seed": config["seed"],
-        "H": int(config["mopo"]["rollout_horizon"]),
-        "lambda": float(config["mopo"]["penalty_coef"]),
-        "final": float(result["final_return_mean"]),
-        "final_norm": float(result["final_normalized_mean"]),
+        "dir": str(run_dir), "config": fingerprint,
+        "dataset": config["dataset"], "algo": config["algo"], "seed": config["seed"],
+        "H": int(config["mopo"]["rollout_horizon"]), "lambda": float(config["mopo"]["penalty_coef"]),
+        "final": float(result["final_return_mean"]), "final_norm": float(result["final_normalized_mean"]),
         "tail": statistics.fmean(float(r["eval_return_mean"]) for r in tail),
         "tail_norm": statistics.fmean(float(r["eval_normalized_mean"]) for r in tail),
     }
@@ -192,35 +168,24 @@ def table(args: argparse.Namespace) -> int:
         twin = next((r for r in groups[key] if r["seed"] == run["seed"]), None)
         if twin is not None:
             same = (twin["final"], twin["tail"]) == (run["final"], run["tail"])
-            print(
-                f"note: {run['dir']} repeats {twin['dir']} (seed {run['seed']}, {'identical' if same else 'DIFFERENT'} returns); counted once"
-            )
+            print(f"note: {run['dir']} repeats {twin['dir']} (seed {run['seed']}, {'identical' if same else 'DIFFERENT'} returns); counted once")
             continue
         groups[key].append(run)
     if any(len({key[4] for key in groups if key[:2] == pair}) > 1 for pair in {key[:2] for key in groups}):
-        print(
-            "note: the runs hold several configs besides H and lambda (column 'config'); only rows of one config are compared"
-        )
-    print(
-        f"| dataset | algo | H | lambda | config | seeds | final return | normalised | last-{args.last} return | last-{args.last} normalised |"
-    )
+        print("note: the runs hold several configs besides H and lambda (column 'config'); only rows of one config are compared")
+    print(f"| dataset | algo | H | lambda | config | seeds | final return | normalised | last-{args.last} return | last-{args.last} normalised |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for (dataset, algo, horizon, penalty, fingerprint), members in sorted(groups.items()):
         members.sort(key=lambda r: r["seed"])
         seeds = ",".join(str(r["seed"]) for r in members)
-        print(
-            f"| {dataset} | {algo} | {horizon} | {penalty:g} | {fingerprint} | {seeds} | {_spread([r['final'] for r in members])} | "
-            f"{_spread([r['final_norm'] for r in members])} | {_spread([r['tail'] for r in members])} | "
-            f"{_spread([r['tail_norm'] for r in members])} |"
-        )
+        print(f"| {dataset} | {algo} | {horizon} | {penalty:g} | {fingerprint} | {seeds} | {_spread([r['final'] for r in members])} | "
+              f"{_spread([r['final_norm'] for r in members])} | {_spread([r['tail'] for r in members])} | "
+              f"{_spread([r['tail_norm'] for r in members])} |")
     print()
     for dataset in sorted({key[0] for key in groups}):
         algos = sorted({key[1] for key in groups if key[0] == dataset})
         # Per algo, the config with the most runs on this dataset is the one compared across cells.
-        chosen = {
-            algo: statistics.mode([key[4] for key in groups if key[:2] == (dataset, algo) for _ in groups[key]])
-            for algo in algos
-        }
+        chosen = {algo: statistics.mode([key[4] for key in groups if key[:2] == (dataset, algo) for _ in groups[key]]) for algo in algos}
         cells = sorted({key[2:4] for key in groups if key[0] == dataset})
         scores = {}
         for cell in cells:
@@ -233,9 +198,7 @@ def table(args: argparse.Namespace) -> int:
             continue
         ranked = sorted(scores.items(), key=lambda item: -item[1])
         listing = ", ".join(f"H={h} lambda={p:g}: {s:.1f}" for (h, p), s in ranked)
-        print(
-            f"{dataset}: mean normalised last-{args.last} return over {', '.join(algos)} -> {listing}; best H={ranked[0][0][0]} lambda={ranked[0][0][1]:g}"
-        )
+        print(f"{dataset}: mean normalised last-{args.last} return over {', '.join(algos)} -> {listing}; best H={ranked[0][0][0]} lambda={ranked[0][0][1]:g}")
     return 0
 
 
@@ -246,13 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     grid.add_argument("--dataset", required=True)
     grid.add_argument("--algos", nargs="+", default=["focus", "mopo"], choices=["focus", "mopo"])
     grid.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    grid.add_argument(
-        "--cells",
-        nargs="+",
-        type=_cell,
-        default=[(5, 1.0), (1, 1.0), (5, 0.5), (5, 2.5)],
-        help="H:lambda pairs; the first fits the world models the others reuse",
-    )
+    grid.add_argument("--cells", nargs="+", type=_cell, default=[(5, 1.0), (1, 1.0), (5, 0.5), (5, 2.5)],
+                      help="H:lambda pairs; the first fits the world models the others reuse")
     grid.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
     grid.add_argument("--config", default=None, help="TOML of further TrainConfig overrides, the same in every cell")
     grid.add_argument("--out", required=True)

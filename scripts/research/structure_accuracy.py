@@ -15,7 +15,6 @@ Systems: "vehicle" and "chain" are the seeded synthetic systems of ``synthetic.t
 "car" is Toy Car Driving (`focus_rs/CarDriving-v0`, random policy, truth
 `env.unwrapped.true_mask`).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -104,15 +103,8 @@ def run(cfg: StructureAccuracyConfig) -> str:
                 data = dataset(system, seed, cfg.n)
                 start = time.perf_counter()
                 s = focus_rs.discover_structure(
-                    data.states,
-                    data.actions,
-                    data.next_states,
-                    kernel_width=width,
-                    threshold="gap",
-                    target=cfg.target,
-                    max_samples=max(cfg.n, 2000),
-                    seed=seed,
-                    n_jobs=cfg.n_jobs,
+                    data.states, data.actions, data.next_states, kernel_width=width, threshold="gap",
+                    target=cfg.target, max_samples=max(cfg.n, 2000), seed=seed, n_jobs=cfg.n_jobs,
                 )
                 seconds.append(time.perf_counter() - start)
                 p = np.asarray(s.pvalues)

@@ -21,7 +21,6 @@ is >= `efficiency_accuracy` ("not reached" otherwise). Table 1 is printed at the
 all methods ran. A second table applies each threshold rule (gap, alpha 0.01, alpha 0.05, fdr
 0.05) to the same FOCUS p-value matrices (`focus_rs.choose_threshold`).
 """
-
 from __future__ import annotations
 
 import argparse
@@ -122,11 +121,7 @@ def run(config: StructureTableConfig) -> dict:
                     record["edge_probability"] = np.round(result.edge_probability, 4).tolist()
                 else:
                     structure = focus_rs.discover_structure(
-                        **part,
-                        **SWEEP_OPTIONS[method],
-                        max_samples=max(n, 2000),
-                        seed=seed,
-                        n_jobs=config.n_jobs,
+                        **part, **SWEEP_OPTIONS[method], max_samples=max(n, 2000), seed=seed, n_jobs=config.n_jobs,
                         kernel_width=config.kernel_width,
                     )
                     mask = structure.mask
@@ -136,18 +131,12 @@ def run(config: StructureTableConfig) -> dict:
                         for label, rule in THRESHOLD_RULES.items():
                             p_star = focus_rs.choose_threshold(structure.pvalues, rule)
                             rule_mask = structure.pvalues <= p_star
-                            record["rules"][label] = {
-                                "mask": rule_mask.tolist(),
-                                "accuracy": float(np.mean(rule_mask == truth)),
-                            }
+                            record["rules"][label] = {"mask": rule_mask.tolist(), "accuracy": float(np.mean(rule_mask == truth))}
                 record["seconds"] = time.perf_counter() - start
                 record["mask"] = np.asarray(mask, dtype=bool).tolist()
                 record["accuracy"] = float(np.mean(np.asarray(mask) == truth))
                 records.append(record)
-                print(
-                    f"  {method:18s} n={n:5d} seed={seed} acc={record['accuracy']:.3f} ({record['seconds']:.1f}s)",
-                    flush=True,
-                )
+                print(f"  {method:18s} n={n:5d} seed={seed} acc={record['accuracy']:.3f} ({record['seconds']:.1f}s)", flush=True)
     return {"config": asdict(config), "truth": truth.tolist(), "records": records}
 
 

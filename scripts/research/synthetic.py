@@ -15,7 +15,6 @@ The prototype (``prototype_kci``) is NOT the shipped test (that is ``focus_rs.kc
 exists so the variants could be measured before the Rust binding existed, and so a variant the
 core does not offer can still be reproduced.
 """
-
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -109,9 +108,7 @@ def temporal_system(rng: np.random.Generator, n: int, kind: str = "vehicle") -> 
         n_s, n_a = 5, 2
 
         def reset(r):
-            return np.array(
-                [r.uniform(-5, 5), r.uniform(-5, 5), r.normal(0, 0.5), r.normal(0, 0.5), r.uniform(-np.pi, np.pi)]
-            )
+            return np.array([r.uniform(-5, 5), r.uniform(-5, 5), r.normal(0, 0.5), r.normal(0, 0.5), r.uniform(-np.pi, np.pi)])
 
         def policy(r, s):
             goal_heading = np.arctan2(-s[1], -s[0])
@@ -144,14 +141,12 @@ def temporal_system(rng: np.random.Generator, n: int, kind: str = "vehicle") -> 
 
         def step(r, s, a):
             e = r.normal(0, 0.1, n_s)
-            return np.array(
-                [
-                    0.8 * s[0] + 0.5 * np.tanh(s[1]) + a[0] + e[0],
-                    0.7 * s[1] + 0.4 * np.sin(2 * s[2]) + e[1],
-                    0.9 * s[2] + 0.3 * np.clip(a[0] * s[0], -3, 3) + e[2],
-                    0.5 * s[3] + 0.5 * s[2] ** 2 / (1 + s[2] ** 2) + e[3],
-                ]
-            )
+            return np.array([
+                0.8 * s[0] + 0.5 * np.tanh(s[1]) + a[0] + e[0],
+                0.7 * s[1] + 0.4 * np.sin(2 * s[2]) + e[1],
+                0.9 * s[2] + 0.3 * np.clip(a[0] * s[0], -3, 3) + e[2],
+                0.5 * s[3] + 0.5 * s[2] ** 2 / (1 + s[2] ** 2) + e[3],
+            ])
 
         mask = np.zeros((n_s + n_a, n_s), dtype=bool)
         mask[0, 0] = mask[1, 0] = mask[4, 0] = True
@@ -227,9 +222,8 @@ def gp_fit(z: np.ndarray, targets: np.ndarray, *, max_fit: int, seed: int) -> tu
     best = None
     for ls, noise in ((md, 0.1), (0.25 * md, 0.01)):
         x0 = np.r_[np.full(d_z, np.log(max(ls, 1e-2))), 0.0, np.log(noise)]
-        res = optimize.minimize(
-            _gp_nll, x0, args=(sq_dims, y), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": 100}
-        )
+        res = optimize.minimize(_gp_nll, x0, args=(sq_dims, y), jac=True, method="L-BFGS-B", bounds=bounds,
+                                options={"maxiter": 100})
         if best is None or res.fun < best.fun:
             best = res
     th = best.x
@@ -265,16 +259,8 @@ def gamma_pvalue(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 
 def prototype_kci(
-    x: np.ndarray,
-    y: np.ndarray,
-    z: np.ndarray,
-    *,
-    method: str = "empirical",
-    max_fit: int = 400,
-    seed: int = 0,
-    noise_floor: float = 0.0,
-    max_targets: int | None = None,
-    verbose: bool = False,
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, *, method: str = "empirical", max_fit: int = 400, seed: int = 0,
+    noise_floor: float = 0.0, max_targets: int | None = None, verbose: bool = False,
 ) -> float:
     """Gamma p-value of a conditional KCI variant.
 
@@ -312,17 +298,8 @@ def prototype_kci(
         tvar = float(np.mean((targets - targets.mean(0)) ** 2))
         eps = max(noise, noise_floor * tvar)
         if verbose:
-            print(
-                side,
-                "targets",
-                targets.shape[1],
-                "ls",
-                np.round(ls, 3),
-                "signal/tvar",
-                round(signal / tvar, 4),
-                "noise/tvar",
-                round(noise / tvar, 5),
-            )
+            print(side, "targets", targets.shape[1], "ls", np.round(ls, 3), "signal/tvar", round(signal / tvar, 4),
+                  "noise/tvar", round(noise / tvar, 5))
         ops.append(residual_op(ard_kernel(z, ls, signal), eps))
     rx, ry = ops
     return gamma_pvalue(rx @ kx @ rx, ry @ ky @ ry)[0]

@@ -8,6 +8,10 @@ A route `residual:KEY=VALUE,...` runs the residual route with those settings in 
 (keys: statistic, z_weights, x_cosines, extra_features; the last line above is the route before the
 standardised sum, the z weights and the x cosine).
 
+With --gym-env ENV (e.g. Walker2d-v5, a 23 x 17 sweep) the rows are ENV's transitions under seeded
+uniform random actions (no true mask: accuracy "-"); a --rows beyond the stored dataset generates
+car random in memory (seed 0), e.g. --rows 1000000.
+
 Runs the 7 x 6 car sweep of `discover_structure` on the dataset's first --rows transitions once
 per route, each in its own process (so peak RSS is that route's), and prints seconds, the ratio
 to the subsample default (max_samples = 2000, repeats = 1: what the project ran before the
@@ -37,11 +41,42 @@ def load_average() -> list[str]:
         return handle.read().split()[:3]
 
 
-def load_transitions(dataset: str, rows: int):
+def gym_transitions(env_name: str, rows: int, seed: int = 0):
+    """`rows` transitions of a gymnasium env under uniform random actions (seeded env and action
+    space): states, actions, next states, no env id (no true mask), episode starts."""
+    import gymnasium as gym
+    import numpy as np
+
+    env = gym.make(env_name)
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    states, actions, nexts, starts = [], [], [], [0]
+    while len(states) < rows:
+        action = env.action_space.sample()
+        nxt, _, terminated, truncated, _ = env.step(action)
+        states.append(obs)
+        actions.append(action)
+        nexts.append(nxt)
+        obs = nxt
+        if terminated or truncated:
+            obs, _ = env.reset()
+            if len(states) < rows:
+                starts.append(len(states))
+    as_array = lambda v: np.asarray(v, dtype=np.float64)  # noqa: E731
+    return as_array(states), as_array(actions), as_array(nexts), None, np.asarray(starts)
+
+
+def load_transitions(dataset: str, rows: int, gym_env: str | None = None):
     from focus_rs.data import load_dataset, make_dataset
 
+    if gym_env:
+        return gym_transitions(gym_env, rows)
     try:
         ds = load_dataset(dataset)
+        if len(ds.observations) < rows:
+            held = len(ds.observations)
+            print(f"# {dataset} holds {held} rows; generating {rows} of car random, seed 0", file=sys.stderr)
+            ds = make_dataset("car", "random", size=rows, seed=0)
     except Exception as exc:  # noqa: BLE001 - fall back to generating the same data in memory
         print(f"# {dataset} not loadable ({type(exc).__name__}); generating car random, seed 0", file=sys.stderr)
         ds = make_dataset("car", "random", size=rows, seed=0)
@@ -86,7 +121,7 @@ def run_one(args: argparse.Namespace, spec: str) -> dict:
 
     route = apply_route_settings(spec)
 
-    s, a, nxt, env_id, starts = load_transitions(args.dataset, args.rows)
+    s, a, nxt, env_id, starts = load_transitions(args.dataset, args.rows, args.gym_env)
     start = time.perf_counter()
     st = focus_rs.discover_structure(
         s,
@@ -99,13 +134,14 @@ def run_one(args: argparse.Namespace, spec: str) -> dict:
         episode_starts=starts if args.episodes else None,
     )
     secs = time.perf_counter() - start
-    truth = true_mask(env_id or "focus_rs/CarDriving-v0", kind="exact")
+    truth = None if args.gym_env else true_mask(env_id or "focus_rs/CarDriving-v0", kind="exact")
     return {
         "route": spec,
         "rows": int(s.shape[0]),
         "seconds": secs,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "accuracy": float(np.mean(st.mask == truth)),
+        "accuracy": None if truth is None else float(np.mean(st.mask == truth)),
+        "shape": list(st.mask.shape),
         "edges": int(st.mask.sum()),
         "blocks": st.options.get("blocks", st.options.get("batches")),
         "block_size": st.options.get("block_size"),
@@ -123,6 +159,11 @@ def main() -> None:
     parser.add_argument("--routes", nargs="+", default=["residual", "block", "subsample"])
     parser.add_argument("--backend", default="local")
     parser.add_argument("--episodes", action="store_true", help="pass the dataset's episode starts")
+    parser.add_argument(
+        "--gym-env",
+        default=None,
+        help="a gymnasium env (e.g. Walker2d-v5: 17 states, 6 actions) stepped with random actions, not --dataset",
+    )
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -144,23 +185,27 @@ def main() -> None:
             str(args.n_jobs),
             "--backend",
             args.backend,
-        ] + (["--episodes"] if args.episodes else [])
+        ]
+        cmd += (["--episodes"] if args.episodes else []) + (["--gym-env", args.gym_env] if args.gym_env else [])
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
         results.append(json.loads(out))
     base = next((r["seconds"] for r in results if r["route"] == "subsample"), None)
     print(
-        "| route | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges | blocks/batches x rows "
+        "| route | sweep | rows used | s | ratio to subsample | peak RSS MiB | accuracy | edges "
+        "| blocks/batches x rows "
         "| min ESS |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         ratio = f"{r['seconds'] / base:.2f}" if base else "-"
         size = r["block_size"] if r["block_size"] else r["rows"] // r["blocks"] if r["blocks"] else 0
         layout = f"{r['blocks']} x {size}" if r["blocks"] else "-"
         ess = f"{r['effective_samples']:.0f}" if r["effective_samples"] is not None else "-"
+        accuracy = "-" if r["accuracy"] is None else f"{r['accuracy']:.3f}"
+        sweep = f"{r['shape'][0]} x {r['shape'][1]}"
         print(
-            f"| {r['route']} | {r['samples_per_sweep']} | {r['seconds']:.1f} | {ratio} | {r['peak_rss_mib']:.0f} | "
-            f"{r['accuracy']:.3f} | {r['edges']} | {layout} | {ess} |"
+            f"| {r['route']} | {sweep} | {r['samples_per_sweep']} | {r['seconds']:.1f} | {ratio} | "
+            f"{r['peak_rss_mib']:.0f} | {accuracy} | {r['edges']} | {layout} | {ess} |"
         )
     print(f"load average after: {load_average()}")
 

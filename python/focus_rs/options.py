@@ -136,7 +136,11 @@ class DiscoverOptions:
         n_jobs: worker threads (None or -1: all cores, kept as None). Results do not depend on it.
         subtract_own_state: for i != j test s'_j - s_j instead of s'_j (the same hypothesis when
             s_j is conditioned on, an easier regression). Needs target "next" and rule
-            "temporal" or "all".
+            "temporal" or "all". None (the default): on for the residual large-n route, whose
+            regressions of the target on z must be accurate to a fraction of the target's noise
+            (the car's positions move by 1/1000 of their spread per step: with s'_j itself the
+            route keeps false edges between them), off elsewhere (the exact test's results as
+            they were). The structure's options record what was applied.
         large_n: "auto" (the subsample vote; the block route above max_samples once
             `focus_rs.large_n.AUTO_BLOCK_ROUTE` is on), "block" (the block KCI test over every
             row; an error where it does not apply) or "subsample".
@@ -154,7 +158,7 @@ class DiscoverOptions:
     repeats: int = 1
     seed: int = 0
     n_jobs: int | None = None
-    subtract_own_state: bool = False
+    subtract_own_state: bool | None = None
     large_n: LargeNRoute = "auto"
     block_size: int | None = None
     backend: BackendName = "local"
@@ -178,7 +182,8 @@ class DiscoverOptions:
         _set(self, "repeats", check.integer("repeats", self.repeats, minimum=1, maximum=MAX_REPEATS))
         _set(self, "seed", check.seed(self.seed))
         _set(self, "n_jobs", check.n_jobs(self.n_jobs))
-        check.boolean("subtract_own_state", self.subtract_own_state)
+        if self.subtract_own_state is not None:
+            check.boolean("subtract_own_state", self.subtract_own_state)
         _set(self, "large_n", check.choice("large_n", self.large_n, choices(LargeNRoute)))
         if self.block_size is not None:
             _set(self, "block_size", check.integer("block_size", self.block_size, minimum=1))

@@ -11,6 +11,7 @@ drops out of z. No NaN p-value is ever returned.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -259,7 +260,7 @@ def discover_structure(
     n_jobs: int | None = _DISCOVER_DEFAULTS.n_jobs,
     names: Sequence[str] | None = None,
     progress: bool | Callable[[int, int], Any] = False,
-    subtract_own_state: bool = _DISCOVER_DEFAULTS.subtract_own_state,
+    subtract_own_state: bool | None = _DISCOVER_DEFAULTS.subtract_own_state,
     large_n: LargeNRoute = _DISCOVER_DEFAULTS.large_n,
     block_size: int | None = _DISCOVER_DEFAULTS.block_size,
     episode_starts: Any = None,
@@ -336,6 +337,10 @@ def discover_structure(
             "(or 'auto' above max_samples)"
         )
     record["large_n"] = route
+    if options.subtract_own_state is None:
+        subtract = route == "residual" and options.target == "next" and options.rule in ("temporal", "all")
+        options = dataclasses.replace(options, subtract_own_state=subtract)
+        record["subtract_own_state"] = subtract
     if route in ("block", "residual") and options.threshold_rule[0] == "auto":
         # The large-n routes resolve "auto" with the row count; the record says what was applied.
         record["threshold"] = "auto=" + check.threshold_label(*_large_n.large_n_threshold("auto", None, n_rows))

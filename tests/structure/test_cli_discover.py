@@ -121,7 +121,7 @@ def test_every_option_is_a_flag_with_its_default():
     given = parse_generated(
         COMMAND,
         ["data.npz", "--test", "fisherz", "--rule", "all", "--target", "delta", "--kernel-width", "2.5"]
-        + ["--max-samples", "300", "--repeats", "2", "--seed", "7", "--n-jobs", "1", "--subtract-own-state"]
+        + ["--max-samples", "300", "--repeats", "2", "--seed", "7", "--n-jobs", "1", "--subtract-own-state", "True"]
         + ["--large-n", "subsample", "--block-size", "200", "--backend", "ray", "--names", "x,v,throttle"],
     )
     assert given.options == DiscoverOptions(

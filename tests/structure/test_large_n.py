@@ -154,6 +154,25 @@ def test_residual_route_recovers_the_graph_and_is_bit_identical_for_one_and_two_
     assert one.options["batches"] >= 10
 
 
+def test_the_residual_route_subtracts_the_own_state_unless_told_not_to():
+    # Default None: s'_j - s_j on the residual route (the same hypothesis, an easier regression),
+    # s'_j elsewhere; an explicit value is obeyed, and the record says what was applied.
+    s, a, nxt = small_system(1500, 0)
+    default = discover_structure(s, a, nxt, large_n="residual", seed=2, n_jobs=1)
+    told = discover_structure(s, a, nxt, large_n="residual", seed=2, n_jobs=1, subtract_own_state=True)
+    plain = discover_structure(s, a, nxt, large_n="residual", seed=2, n_jobs=1, subtract_own_state=False)
+    assert default.options["subtract_own_state"] is True and plain.options["subtract_own_state"] is False
+    assert np.array_equal(default.pvalues, told.pvalues)
+    assert not np.array_equal(default.pvalues[:-1], plain.pvalues[:-1])
+    # Own-state cells (i == j) test s'_j either way.
+    own = np.arange(s.shape[1])
+    assert np.array_equal(default.pvalues[own, own], plain.pvalues[own, own])
+    exact = discover_structure(s[:300], a[:300], nxt[:300], kernel_width="empirical", seed=2, n_jobs=1)
+    assert exact.options["subtract_own_state"] is False
+    delta = discover_structure(s, a, nxt, large_n="residual", target="delta", seed=2)
+    assert delta.options["subtract_own_state"] is False
+
+
 def test_residual_route_is_chosen_by_auto_when_switched_on(monkeypatch):
     s, a, nxt = small_system(1500, 0)
     monkeypatch.setattr(large_n, "AUTO_RESIDUAL_ROUTE", True)

@@ -256,7 +256,10 @@ impl<'a, 'py> FromPyObject<'a, 'py> for SweepOptions {
             repeats: option_attribute(&obj, "repeats")?,
             seed,
             n_jobs: option_attribute(&obj, "n_jobs")?,
-            subtract_own_state: option_attribute(&obj, "subtract_own_state")?,
+            // None is the Python default ("on for the residual route only"), which this sweep
+            // (the exact and subsample routes) resolves to off.
+            subtract_own_state: option_attribute::<Option<bool>>(&obj, "subtract_own_state")?
+                .unwrap_or(false),
         }))
     }
 }

@@ -337,7 +337,8 @@ def discover_structure(
             "(or 'auto' above max_samples)"
         )
     record["large_n"] = route
-    if options.subtract_own_state is None:
+    subtract = options.subtract_own_state
+    if subtract is None:
         subtract = route == "residual" and options.target == "next" and options.rule in ("temporal", "all")
         options = dataclasses.replace(options, subtract_own_state=subtract)
         record["subtract_own_state"] = subtract
@@ -368,7 +369,7 @@ def discover_structure(
             action_matrix,
             next_matrix,
             target=options.target,
-            subtract_own_state=options.subtract_own_state,
+            subtract_own_state=subtract,
             threshold_rule=threshold_rule,
             threshold_level=threshold_level,
             seed=options.seed,

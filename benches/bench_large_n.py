@@ -41,50 +41,31 @@ def load_average() -> list[str]:
         return handle.read().split()[:3]
 
 
-def gym_transitions(env_name: str, rows: int, seed: int = 0):
-    """`rows` transitions of a gymnasium env under uniform random actions (seeded env and action
-    space): states, actions, next states, no env id (no true mask), episode starts."""
-    import gymnasium as gym
+def load_transitions(dataset: str, rows: int, gym_env: str | None = None):
+    """(states, actions, next states, env id, episode starts) of the first `rows` transitions: the
+    stored dataset, car random generated in memory when it is missing or too short, or with
+    `gym_env` that env under seeded uniform random actions (the package's random-data builder)."""
     import numpy as np
 
-    env = gym.make(env_name)
-    env.action_space.seed(seed)
-    obs, _ = env.reset(seed=seed)
-    states, actions, nexts, starts = [], [], [], [0]
-    while len(states) < rows:
-        action = env.action_space.sample()
-        nxt, _, terminated, truncated, _ = env.step(action)
-        states.append(obs)
-        actions.append(action)
-        nexts.append(nxt)
-        obs = nxt
-        if terminated or truncated:
-            obs, _ = env.reset()
-            if len(states) < rows:
-                starts.append(len(states))
-    as_array = lambda v: np.asarray(v, dtype=np.float64)  # noqa: E731
-    return as_array(states), as_array(actions), as_array(nexts), None, np.asarray(starts)
-
-
-def load_transitions(dataset: str, rows: int, gym_env: str | None = None):
     from focus_rs.data import load_dataset, make_dataset
+    from focus_rs.data.builders import build_random
 
     if gym_env:
-        return gym_transitions(gym_env, rows)
-    try:
-        ds = load_dataset(dataset)
-        if len(ds.observations) < rows:
-            held = len(ds.observations)
-            print(f"# {dataset} holds {held} rows; generating {rows} of car random, seed 0", file=sys.stderr)
+        ds = build_random(gym_env, rows, seed=0)
+    else:
+        try:
+            ds = load_dataset(dataset)
+            if len(ds.observations) < rows:
+                held = len(ds.observations)
+                print(f"# {dataset} holds {held} rows; generating {rows} of car random, seed 0", file=sys.stderr)
+                ds = make_dataset("car", "random", size=rows, seed=0)
+        except Exception as exc:  # noqa: BLE001 - fall back to generating the same data in memory
+            print(f"# {dataset} not loadable ({type(exc).__name__}); generating car random, seed 0", file=sys.stderr)
             ds = make_dataset("car", "random", size=rows, seed=0)
-    except Exception as exc:  # noqa: BLE001 - fall back to generating the same data in memory
-        print(f"# {dataset} not loadable ({type(exc).__name__}); generating car random, seed 0", file=sys.stderr)
-        ds = make_dataset("car", "random", size=rows, seed=0)
-    import numpy as np
-
     ends = np.asarray(ds.terminals[:rows], bool) | np.asarray(ds.timeouts[:rows], bool)
     starts = np.concatenate([[0], np.flatnonzero(ends[:-1]) + 1])
-    return ds.observations[:rows], ds.actions[:rows], ds.next_observations[:rows], ds.metadata.get("env_id"), starts
+    env_id = None if gym_env else ds.metadata.get("env_id")
+    return ds.observations[:rows], ds.actions[:rows], ds.next_observations[:rows], env_id, starts
 
 
 # Residual-route settings a route spec may set, and the focus_rs.large_n default each replaces.

@@ -143,11 +143,15 @@ def test_mopo_loop_with_the_fast_agent_equals_the_reference_loop_bitwise():
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
-def _baddbmm_forward(self, x, index=None):
-    """The world-model layers as the plain fused `torch.baddbmm(bias, x, weight)` (the reference)."""
+def _out_of_place_forward(self, x, index=None):
+    """The reference layer: the product and a new tensor for the sum, `bmm(x, weight) + bias`.
+
+    torch's `baddbmm(bias, x, weight)` gave these floats too on the torch of the earlier results
+    (its version unrecorded), but 2.16.0 rounds outputs narrower than about 12 columns
+    differently (up to 2e-6 at widths 1 and 8), so it is no longer the same arithmetic."""
     if index is None:
-        return torch.baddbmm(self.bias, x, self.weight)
-    return torch.baddbmm(self.bias[index], x, self.weight[index])
+        return torch.bmm(x, self.weight) + self.bias
+    return torch.bmm(x, self.weight[index]) + self.bias[index]
 
 
 def test_a_shortened_run_with_the_fast_paths_equals_the_reference_run_bitwise(monkeypatch):
@@ -177,7 +181,7 @@ def test_a_shortened_run_with_the_fast_paths_equals_the_reference_run_bitwise(mo
 
     fast = run()
     with monkeypatch.context() as patch:
-        patch.setattr(BatchedLinear, "forward", _baddbmm_forward)
+        patch.setattr(BatchedLinear, "forward", _out_of_place_forward)
         patch.setattr(SACAgent, "update", lambda agent, batch: reference_update(agent, batch))
         reference = run()
     drop_wall = [{k: v for k, v in row.items() if k != "wall_s"} for row in fast.metrics]

@@ -50,14 +50,18 @@ def test_fit_equals_the_per_tensor_adam_fit_bitwise(monkeypatch):
         assert all(torch.equal(fast_state[k], slow_state[k]) for k in fast_state)
 
 
-def _baddbmm_forward(self, x, index=None):
-    """The plain fused form, `torch.baddbmm(bias, x, weight)`, as the reference."""
+def _out_of_place_forward(self, x, index=None):
+    """The reference layer: the product and a new tensor for the sum, `bmm(x, weight) + bias`.
+
+    torch's `baddbmm(bias, x, weight)` gave these floats too on the torch of the earlier results
+    (its version unrecorded), but 2.16.0 rounds outputs narrower than about 12 columns
+    differently (up to 2e-6 at widths 1 and 8), so it is no longer the same arithmetic."""
     if index is None:
-        return torch.baddbmm(self.bias, x, self.weight)
-    return torch.baddbmm(self.bias[index], x, self.weight[index])
+        return torch.bmm(x, self.weight) + self.bias
+    return torch.bmm(x, self.weight[index]) + self.bias[index]
 
 
-def test_bmm_plus_bias_layers_equal_baddbmm_layers_bitwise(monkeypatch):
+def test_in_place_bias_layers_equal_out_of_place_layers_bitwise(monkeypatch):
     from focus_rs.world_models.layers import BatchedLinear
 
     mask = np.ones((OBS_DIM + ACT_DIM, OBS_DIM), dtype=bool)
@@ -67,7 +71,7 @@ def test_bmm_plus_bias_layers_equal_baddbmm_layers_bitwise(monkeypatch):
         fast_model, fast_report = _fit(use_mask)
         fast_pred = fast_model.predict(obs, act)
         with monkeypatch.context() as patch:
-            patch.setattr(BatchedLinear, "forward", _baddbmm_forward)
+            patch.setattr(BatchedLinear, "forward", _out_of_place_forward)
             slow_model, slow_report = _fit(use_mask)
             slow_pred = slow_model.predict(obs, act)
         assert fast_report.history == slow_report.history and fast_report.elites == slow_report.elites

@@ -45,10 +45,11 @@ class BatchedLinear(nn.Module):
     def forward(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
         """Apply all networks, or only networks ``index`` (x then has len(index) leading rows)."""
         weight, bias = (self.weight, self.bias) if index is None else (self.weight[index], self.bias[index])
-        # The product plus an in-place bias add gives baddbmm's floats bit for bit (MKL adds C
-        # after the dot products), without baddbmm's first step of copying the broadcast bias into
-        # a fresh (N, B, out) output; bmm's backward needs only x and the weight, so the in-place
-        # add on its output is safe for autograd.
+        # The product plus an in-place bias add: the floats of bmm(x, W) + bias without a second
+        # (N, B, out) tensor for the sum; bmm's backward needs only x and the weight, so the
+        # in-place add on its output is safe for autograd. (baddbmm, which first copies the
+        # broadcast bias into a fresh output, gave the same floats on an earlier torch; torch
+        # 2.16.0 rounds its narrow outputs differently.)
         return torch.bmm(x, weight).add_(bias)
 
     def decay_loss(self) -> torch.Tensor:

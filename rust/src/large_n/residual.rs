@@ -266,8 +266,7 @@ fn fit_regression(
 /// Column by column of the result: each squared distance is summed over the inputs in their
 /// order (as a row-by-row loop would), but along the contiguous columns of `a`, so the sums
 /// vectorise; the exponentials follow in one vectorised pass over the column (`vexp`).
-fn scaled_cross_kernel(a: MatRef<'_, f64>, b: MatRef<'_, f64>, signal: f64) -> Mat<f64> {
-    let a = a.to_owned();
+fn scaled_cross_kernel(a: &Mat<f64>, b: &Mat<f64>, signal: f64) -> Mat<f64> {
     let mut out = Mat::<f64>::zeros(a.nrows(), b.nrows());
     for j in 0..b.nrows() {
         let col = out.col_as_slice_mut(j);
@@ -287,7 +286,7 @@ fn scaled_cross_kernel(a: MatRef<'_, f64>, b: MatRef<'_, f64>, signal: f64) -> M
 }
 
 /// [`scaled_cross_kernel`] element by element with libm's exponential (the reference).
-fn scaled_cross_kernel_reference(a: MatRef<'_, f64>, b: MatRef<'_, f64>, signal: f64) -> Mat<f64> {
+fn scaled_cross_kernel_reference(a: &Mat<f64>, b: &Mat<f64>, signal: f64) -> Mat<f64> {
     Mat::from_fn(a.nrows(), b.nrows(), |i, j| {
         let mut d2 = 0.0;
         for k in 0..a.ncols() {
@@ -359,11 +358,7 @@ fn cross_fit_residuals(
             let mut rhs = Mat::<f64>::zeros(m, q);
             for chunk in train.chunks(STREAM_ROWS) {
                 check_cancel(cancel)?;
-                let k = kernel(
-                    take_rows(scaled.as_ref(), chunk).as_ref(),
-                    land.as_ref(),
-                    signal,
-                );
+                let k = kernel(&take_rows(scaled.as_ref(), chunk), &land, signal);
                 let y = Mat::from_fn(chunk.len(), q, |r, c| targets[(chunk[r], c)] - means[c]);
                 if exact_reference {
                     gram += linalg::matmul(k.transpose(), k.as_ref());
@@ -374,7 +369,7 @@ fn cross_fit_residuals(
                     linalg::matmul_add(&mut rhs, k.transpose(), y.as_ref());
                 }
             }
-            let kmm = kernel(land.as_ref(), land.as_ref(), signal);
+            let kmm = kernel(&land, &land, signal);
             let trace: f64 = (0..m).map(|i| gram[(i, i)]).sum::<f64>() / m as f64;
             for j in 0..m {
                 for i in j..m {
@@ -387,11 +382,7 @@ fn cross_fit_residuals(
             let mut resid = Mat::<f64>::zeros(test.len(), q);
             for (ci, chunk) in test.chunks(STREAM_ROWS).enumerate() {
                 check_cancel(cancel)?;
-                let k = kernel(
-                    take_rows(scaled.as_ref(), chunk).as_ref(),
-                    land.as_ref(),
-                    signal,
-                );
+                let k = kernel(&take_rows(scaled.as_ref(), chunk), &land, signal);
                 let pred = linalg::matmul(k.as_ref(), rhs.as_ref());
                 for (r, &t) in chunk.iter().enumerate() {
                     for c in 0..q {

@@ -180,7 +180,6 @@ def _lncm_mask(plan: dict[str, Any], arrays: dict[str, np.ndarray], max_samples:
 
 def _policy_cell(plan: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     from focus_rs.algos.pipeline import config_from_dict, run_pipeline, training_arrays
-    from focus_rs.algos.run_dir import dataset_content_hash
     from focus_rs.data import load_dataset
     from focus_rs.utils.checkpoint import atomic_write_bytes
 
@@ -188,7 +187,6 @@ def _policy_cell(plan: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     train["out"] = str(run_dir)
     train["progress"] = False
     dataset = load_dataset(plan["dataset"])
-    dataset_sha256 = dataset_content_hash(dataset)
     lncm_seconds = 0.0
     if plan["method"] == "lncm":
         saved = run_dir / "lncm_mask.json"
@@ -233,7 +231,8 @@ def _policy_cell(plan: dict[str, Any], run_dir: Path) -> dict[str, Any]:
         "penalty_coef": plan["penalty_coef"],
         "references": [references["random_return"], references["expert_return"]],
         "resumed": resume,
-        "dataset_sha256": dataset_sha256,
+        # The pipeline hashed the data at the run's start (a resume checks it is unchanged).
+        "dataset_sha256": json.loads((run_dir / "resolved.json").read_text())["dataset_sha256"],
     }
     if plan.get("model_error_datasets"):
         body["model_error"] = _model_errors(run_dir, plan["model_error_datasets"], int(plan["model_error_rows"]))

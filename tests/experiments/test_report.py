@@ -10,7 +10,12 @@ import pytest
 pytest.importorskip("rliable", reason="needs rliable (the `experiments` extra), which scripts/test.sh installs")
 
 from focus_rs.experiments.code_hash import scope_for
-from focus_rs.experiments.report import iqm_interval, probability_of_improvement, write_report
+from focus_rs.experiments.report import (
+    THRESHOLD_RULES,
+    iqm_interval,
+    probability_of_improvement,
+    write_report,
+)
 from focus_rs.experiments.results import RESULT_FORMAT, code_version, write_result
 
 REFERENCES = (-250.0, 120.0)
@@ -237,6 +242,36 @@ def test_table1_accuracy_against_n(tmp_path):
     assert [p.name for p in files.figures] == ["accuracy_car-random-v0_exact.png"]
     rows = list(csv.DictReader(files.csv[0].open()))
     assert len(rows) == 4 and {r["method"] for r in rows} == {"focus", "lncm"}
+
+
+def test_threshold_rules_are_reapplied_to_the_stored_pvalues(tmp_path):
+    from focus_rs.envs import true_mask
+
+    truth = true_mask("focus_rs/CarDriving-v0")
+    # True edges at p = 1e-6, one null cell at p = 0.003 (an edge at alpha 0.01 and 0.05, not at
+    # 0.001, Bonferroni's 0.05 / 42 or the n-aware 0.01 x 2000 / 20000), the rest at 0.5.
+    pvalues = np.where(truth, 1e-6, 0.5)
+    pvalues[0, 5] = 0.003
+    assert not truth[0, 5]
+    folder = tmp_path / "t1"
+    for seed in range(2):
+        mask = (pvalues <= 0.01).astype(int).tolist()
+        result = structure_result("focus", 20000, seed, mask, float(np.mean(np.asarray(mask, bool) == truth)))
+        result.update({"pvalues": pvalues.tolist(), "threshold": 0.01})
+        write_result(result, folder / f"{result['cell']}.json")
+    lncm = structure_result("lncm", 20000, 0, truth.astype(int).tolist(), 1.0)  # no p-values: left out
+    write_result(lncm, folder / f"{lncm['cell']}.json")
+    files = write_report(folder, reps=100)
+    text = files.markdown[0].read_text()
+    one_false, exact = "0.976 +- 0.000 (F 1.0, M 0.0)", "**1.000 +- 0.000** (F 0.0, M 0.0)"
+    # as run, alpha 0.05, alpha 0.01, alpha 0.001, fdr 0.05, bonferroni 0.05, n-aware
+    cells = [one_false, one_false, one_false, exact, one_false, exact, exact]
+    assert "| car-random-v0 | focus | 20000 | exact | 2 | " + " | ".join(cells) + " |" in text, text
+    assert "| car-random-v0 | lncm |" not in text.split("## Threshold rules")[1]
+    assert files.csv[1].name == "t1_threshold_rules.csv"
+    rules = list(csv.DictReader(files.csv[1].open()))
+    assert [r["rule"] for r in rules] == list(THRESHOLD_RULES)
+    assert [float(r["false_edges_mean"]) for r in rules] == [1, 1, 1, 0, 1, 0, 0]
 
 
 def test_report_command_on_the_tiny_run(tiny_run, tmp_path, capsys):

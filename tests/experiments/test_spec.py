@@ -74,6 +74,21 @@ def with_(**changes) -> dict:
             "trains no policy",
         ),
         (with_(model_error_rows=0), "model_error_rows", "positive"),
+        (with_(datasets=[{"id": "focus_rs/car-random-v0", "sizes": [100]}]), "datasets[0].sizes", "structure"),
+        (
+            with_(kind="structure", methods=["focus"], datasets=[{"id": "focus_rs/car-random-v0", "sizes": [5]}]),
+            "datasets[0].sizes[0]",
+            ">= 10",
+        ),
+        (
+            with_(
+                kind="structure",
+                methods=["focus"],
+                datasets=["focus_rs/car-random-v0", {"id": "a/b-v0", "sizes": [50]}],
+            ),
+            "sizes",
+            "non-empty list",
+        ),
     ],
 )
 def test_invalid_specs_name_the_field(values, field, problem):
@@ -116,6 +131,14 @@ def test_shipped_specs_load_with_the_required_seeds():
     # The exact test is O(n^3): a FOCUS cell at these sizes must take a large-n route.
     assert table1_large.methods["focus"].options["large_n"] == "residual"
     assert table1_large.methods["focus-condition"].options["max_samples"] <= max(table1.sizes)
+    datasets = load_spec(root / "structure_datasets.toml")
+    assert datasets.methods["focus"].options["large_n"] == "residual"
+    # Every dataset but car random (table1-large's), each at no more rows than it holds.
+    assert {ref.source for ref in datasets.datasets} == {ref.source for ref in table2.datasets} - {
+        "focus_rs/car-random-v0"
+    }
+    small = {ref.name: ref.sizes for ref in datasets.datasets if ref.sizes is not None}
+    assert small == {"car-medium-replay-v0": (3000,), "pendulum-medium-replay-v0": (10000, 12500)}
     generalisation = load_spec(root / "generalisation.toml")
     kinds = [ref.make["kind"] for ref in generalisation.datasets]
     assert len(kinds) >= 5 and all(k.startswith("mixed-") for k in kinds)
@@ -141,6 +164,31 @@ def test_remedy_specs_pair_with_table2_and_change_one_setting(name, override):
         assert settings.seeds == table2.methods[method].seeds == (100, 101, 102, 103, 104)
         assert settings.overrides == table2.methods[method].overrides
     assert {ref.source for ref in remedy.datasets} <= {ref.source for ref in table2.datasets}
+
+
+def test_a_dataset_gives_its_own_structure_sizes():
+    spec = parse_spec(
+        with_(
+            kind="structure",
+            methods=["focus"],
+            seeds=[0],
+            sizes=[500, 1000],
+            datasets=["focus_rs/car-random-v0", {"id": "focus_rs/pendulum-random-v0", "sizes": [300]}],
+        )
+    )
+    cells = expand_cells(spec, {"focus_rs/car-random-v0": CAR, "focus_rs/pendulum-random-v0": PENDULUM})
+    assert [c.cell_id for c in cells] == [
+        "focus__car-random-v0__n500__s0",
+        "focus__car-random-v0__n1000__s0",
+        "focus__pendulum-random-v0__n300__s0",
+    ]
+    # Without the spec's sizes every dataset must give its own.
+    own = parse_spec(
+        with_(
+            kind="structure", methods=["focus"], seeds=[0], datasets=[{"id": "focus_rs/car-random-v0", "sizes": [40]}]
+        )
+    )
+    assert own.sizes == () and [c.size for c in expand_cells(own, {"focus_rs/car-random-v0": CAR})] == [40]
 
 
 def test_true_mask_is_one_cell_on_the_car_and_two_on_the_pendulum():

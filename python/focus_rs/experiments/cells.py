@@ -150,7 +150,9 @@ def expand_cells(spec: ExperimentSpec, infos: dict[str, DatasetInfo]) -> list[Ce
         info = infos[ref.source]
         for method, settings in spec.methods.items():
             for expanded in _expand_method(method, info.env_id):
-                sizes: tuple[int | None, ...] = spec.sizes if spec.kind == "structure" else (None,)
+                sizes: tuple[int | None, ...] = (
+                    (ref.sizes if ref.sizes is not None else spec.sizes) if spec.kind == "structure" else (None,)
+                )
                 for size in sizes:
                     for seed in settings.seeds:
                         cells.append(Cell(spec.name, spec.kind, expanded, ref, seed, size))

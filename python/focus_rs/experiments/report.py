@@ -23,13 +23,21 @@ import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Literal, cast
 
 import numpy as np
 
 from focus_rs.experiments.results import code_identity, code_version, read_results, recorded_hash, result_scope
 
-__all__ = ["ReportFiles", "iqm_interval", "policy_rows", "probability_of_improvement", "write_report"]
+__all__ = [
+    "THRESHOLD_RULES",
+    "ReportFiles",
+    "iqm_interval",
+    "policy_rows",
+    "probability_of_improvement",
+    "threshold_rule_rows",
+    "write_report",
+]
 
 _MIXED = re.compile(r"^mixed-(\d+(?:\.\d+)?)$")
 # Table order: the paper's methods first, then the reference rows.
@@ -607,6 +615,8 @@ def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, ta
             plt.close(fig)
             figures.append(path)
             lines.append("")
+    rule_lines, rule_rows = threshold_rule_rows(results)
+    lines += rule_lines
     lines.append("Figures: " + ", ".join(f"`{p.name}`" for p in figures))
     md = target / f"{name}.md"
     md.write_text("\n".join(lines) + "\n")
@@ -630,4 +640,112 @@ def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, ta
     )
     files.markdown.append(md)
     files.csv.append(csv_path)
+    if rule_rows:
+        rules_csv = target / f"{name}_threshold_rules.csv"
+        _write_csv(rules_csv, list(rule_rows[0]), rule_rows)
+        files.csv.append(rules_csv)
     files.figures += figures
+
+
+#: The threshold rules the structure report reapplies to every stored p-value matrix: the one the
+#: cell ran with, fixed levels, Benjamini-Hochberg, Bonferroni over the sweep's tests, and the
+#: large-n routes' n-aware level (alpha 0.01 x min(1, 2000 / n)).
+THRESHOLD_RULES = ("as run", "alpha 0.05", "alpha 0.01", "alpha 0.001", "fdr 0.05", "bonferroni 0.05", "n-aware")
+
+
+def _rule_threshold(rule: str, pvalues: np.ndarray, result: dict[str, Any]) -> float:
+    from focus_rs.large_n import large_n_auto_level
+    from focus_rs.structure import choose_threshold
+
+    tested = pvalues[np.isfinite(pvalues)]
+    if rule == "as run":
+        return float(result["threshold"])
+    if rule == "n-aware":
+        return large_n_auto_level(int(result["size"]))
+    if rule == "bonferroni 0.05":
+        return 0.05 / max(tested.size, 1)
+    kind, level = rule.split()
+    return choose_threshold(tested, (cast(Literal["fdr", "alpha"], kind), float(level)))
+
+
+def threshold_rule_rows(results: list[dict[str, Any]]) -> tuple[list[str], list[dict[str, Any]]]:
+    """Every `THRESHOLD_RULES` rule applied to the stored p-values of each structure result (a
+    mask is p <= p*, so a rule's mask follows from the p-values alone): per (dataset, method, n,
+    true-mask kind) the accuracy mean +- std over seeds and the mean false and missed edges.
+    Results without p-values (LNCM) are left out. Returns the markdown lines and the CSV rows."""
+    from focus_rs.envs import true_mask
+
+    with_p = [r for r in results if r.get("pvalues") is not None and r.get("threshold") is not None]
+    if not with_p:
+        return [], []
+    groups: dict[tuple[str, str, int, str], list[dict[str, Any]]] = defaultdict(list)
+    truths: dict[tuple[str, str], np.ndarray | None] = {}
+    for r in with_p:
+        for kind in ("exact", "effective"):
+            key = (r["env_id"], kind)
+            if key not in truths:
+                try:
+                    truths[key] = np.asarray(true_mask(r["env_id"], kind), dtype=bool)
+                except (ValueError, KeyError, OSError):
+                    truths[key] = None
+            truth = truths[key]
+            if truth is None or truth.shape != np.shape(r["pvalues"]):
+                continue
+            exact = truths[(r["env_id"], "exact")]
+            if kind == "effective" and exact is not None and np.array_equal(truth, exact):
+                continue
+            groups[(r["dataset"], r["method"], int(r["size"]), kind)].append(r)
+    lines = [
+        "## Threshold rules on the stored p-values",
+        "",
+        (
+            "Each rule reapplied to the same tests (a mask is p <= p*): accuracy mean +- std over seeds, "
+            "F / M = mean false / missed edges per sweep; bonferroni = 0.05 / tests, n-aware = "
+            "0.01 x min(1, 2000 / n); best per row in bold."
+        ),
+        "",
+        "| dataset | method | n | mask | seeds | " + " | ".join(THRESHOLD_RULES) + " |",
+        "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in THRESHOLD_RULES) + " |",
+    ]
+    rows: list[dict[str, Any]] = []
+    ordered = sorted(groups.items(), key=lambda kv: (kv[0][0], _order_key(kv[0][1]), kv[0][2], kv[0][3]))
+    for (dataset, method, n, kind), group in ordered:
+        truth = truths[(group[0]["env_id"], kind)]
+        assert truth is not None
+        stats = []
+        for rule in THRESHOLD_RULES:
+            acc, false, missed = [], [], []
+            for r in group:
+                pvalues = np.asarray(r["pvalues"], dtype=float)
+                mask = pvalues <= _rule_threshold(rule, pvalues, r)
+                acc.append(float(np.mean(mask == truth)))
+                false.append(int(np.sum(mask & ~truth)))
+                missed.append(int(np.sum(~mask & truth)))
+            stats.append((float(np.mean(acc)), float(np.std(acc)), float(np.mean(false)), float(np.mean(missed))))
+            rows.append(
+                {
+                    "dataset": dataset,
+                    "method": method,
+                    "n": n,
+                    "truth": kind,
+                    "seeds": len(group),
+                    "rule": rule,
+                    "accuracy_mean": stats[-1][0],
+                    "accuracy_std": stats[-1][1],
+                    "false_edges_mean": stats[-1][2],
+                    "missed_edges_mean": stats[-1][3],
+                }
+            )
+        best = max(mean for mean, _, _, _ in stats)
+        cells = [
+            (f"**{mean:.3f} +- {std:.3f}**" if mean == best else f"{mean:.3f} +- {std:.3f}")
+            + f" (F {f:.1f}, M {m:.1f})"
+            for mean, std, f, m in stats
+        ]
+        lines.append(f"| {dataset} | {method} | {n} | {kind} | {len(group)} | " + " | ".join(cells) + " |")
+    lines.append("")
+    return lines, rows
+
+
+def _order_key(method: str) -> int:
+    return _ORDER.index(method) if method in _ORDER else len(_ORDER)

@@ -9,6 +9,8 @@ A spec (see ``experiments/*.toml``)::
     methods = ["focus", "mopo"]
     seeds = [100, 101, 102]
     sizes = [250, 500]              # structure kind only: rows n per cell
+    # a dataset table may give its own sizes (structure kind), e.g. a smaller dataset's row count:
+    # datasets = [{id = "focus_rs/car-medium-replay-v0", sizes = [3000]}]
     model_error_datasets = []       # policy kind only: score each world model's next-state error here
 
     [overrides]                     # TrainConfig overrides for every cell (tables [overrides.mopo], ...)
@@ -74,7 +76,7 @@ _TOP_KEYS = {
     "model_error_rows",
 }
 _METHOD_KEYS = {"seeds", "overrides", "lncm", "options"}
-_DATASET_KEYS = {"id", "path", "make", "name"}
+_DATASET_KEYS = {"id", "path", "make", "name", "sizes"}
 _MAKE_KEYS = {"env", "kind", "size", "seed"}
 # Fields the method (algo, architecture, mask) or the runner (dataset, seed, out, progress) sets.
 _RESERVED_OVERRIDES = ("algo", "dataset", "seed", "out", "progress", "world_model_architecture", "world_model_from")
@@ -93,11 +95,14 @@ class DatasetRef:
         name: the short name used in cell ids and tables (``car-random-v0``, a file's stem).
         make: `focus_rs.data.make_dataset` arguments (env, kind, size, seed) to build ``source``
             when it does not exist yet; None = it must exist.
+        sizes: rows per structure cell on this dataset, in place of the spec's ``sizes`` (a
+            dataset smaller than the spec's largest n); None = the spec's.
     """
 
     source: str
     name: str
     make: dict[str, Any] | None = None
+    sizes: tuple[int, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -128,7 +133,7 @@ class ExperimentSpec:
         preset: the TrainConfig preset of every policy cell.
         datasets: the datasets, in spec order.
         methods: method name -> its settings, in spec order.
-        sizes: rows per structure cell (structure kind).
+        sizes: rows per structure cell (structure kind; a dataset's own ``sizes`` replace them).
         overrides: TrainConfig overrides for every cell (policy kind).
         model_error_datasets: datasets on which each trained world model's next-state error is
             scored after training (policy kind; the generalisation figure's model error).
@@ -254,21 +259,22 @@ def parse_spec(values: dict[str, Any], where: str = "<spec>") -> ExperimentSpec:
 
     sizes: tuple[int, ...] = ()
     if kind == "structure":
-        raw_sizes = values.get("sizes")
-        if not isinstance(raw_sizes, list) or not raw_sizes:
-            raise fail("sizes", "a structure experiment needs a non-empty list of row counts n")
-        for i, n in enumerate(raw_sizes):
-            if isinstance(n, bool) or not isinstance(n, int) or n < 10:
-                raise fail(f"sizes[{i}]", f"must be an int >= 10, got {n!r}")
-        if len(set(raw_sizes)) != len(raw_sizes):
-            raise fail("sizes", "lists a size twice")
-        sizes = tuple(raw_sizes)
-    elif "sizes" in values:
-        raise fail("sizes", "applies to structure experiments only (kind = 'structure')")
+        # The spec's sizes may be left out only when every dataset gives its own.
+        if "sizes" in values or any(ref.sizes is None for ref in datasets):
+            sizes = _sizes(values.get("sizes"), "sizes", fail)
+    else:
+        if "sizes" in values:
+            raise fail("sizes", "applies to structure experiments only (kind = 'structure')")
+        for i, ref in enumerate(datasets):
+            if ref.sizes is not None:
+                raise fail(f"datasets[{i}].sizes", "applies to structure experiments only (kind = 'structure')")
 
     model_error = _datasets(values.get("model_error_datasets", []), "model_error_datasets", fail, required=False)
     if model_error and kind != "policy":
         raise fail("model_error_datasets", "applies to policy experiments only")
+    for i, ref in enumerate(model_error):
+        if ref.sizes is not None:
+            raise fail(f"model_error_datasets[{i}].sizes", "applies to structure experiments' datasets only")
     rows = values.get("model_error_rows", 4000)
     if isinstance(rows, bool) or not isinstance(rows, int) or rows < 1:
         raise fail("model_error_rows", f"must be a positive int, got {rows!r}")
@@ -341,8 +347,20 @@ def _datasets(raw: Any, field_name: str, fail: Any, required: bool) -> tuple[Dat
         name = entry.get("name", dataset_short_name(source))
         if not isinstance(name, str) or not _NAME.match(name):
             raise fail(f"{where}.name", f"must be a name of letters, digits, '_', '-', '.', got {name!r}")
-        out.append(DatasetRef(source=source, name=name, make=None if make is None else dict(make)))
+        sizes = _sizes(entry["sizes"], f"{where}.sizes", fail) if "sizes" in entry else None
+        out.append(DatasetRef(source=source, name=name, make=None if make is None else dict(make), sizes=sizes))
     return tuple(out)
+
+
+def _sizes(raw: Any, field_name: str, fail: Any) -> tuple[int, ...]:
+    if not isinstance(raw, list) or not raw:
+        raise fail(field_name, "a structure experiment needs a non-empty list of row counts n")
+    for i, n in enumerate(raw):
+        if isinstance(n, bool) or not isinstance(n, int) or n < 10:
+            raise fail(f"{field_name}[{i}]", f"must be an int >= 10, got {n!r}")
+    if len(set(raw)) != len(raw):
+        raise fail(field_name, "lists a size twice")
+    return tuple(raw)
 
 
 def _seeds(raw: Any, field_name: str, fail: Any) -> tuple[int, ...]:

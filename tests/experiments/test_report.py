@@ -274,6 +274,99 @@ def test_threshold_rules_are_reapplied_to_the_stored_pvalues(tmp_path):
     assert [float(r["false_edges_mean"]) for r in rules] == [1, 1, 1, 0, 1, 0, 0]
 
 
+README = """# Project
+
+Text before.
+
+<!-- report:t1 -->
+| an old table |
+<!-- /report:t1 -->
+
+Between.
+<!-- report:other -->
+kept: no such experiment here
+<!-- /report:other -->
+After.
+"""
+
+
+def write_table1(folder):
+    for seed in range(2):
+        for size in (250, 1000):
+            write_result(
+                structure_result("focus", size, seed, [[1, 0]], 0.97 if size == 1000 else 0.9 + seed / 100),
+                folder / f"focus__n{size}__s{seed}.json",
+            )
+
+
+def test_readme_blocks_get_the_summary_and_nothing_else_changes(tmp_path):
+    folder = tmp_path / "t1"
+    write_table1(folder)
+    readme = tmp_path / "README.md"
+    readme.write_text(README)
+    files = write_report(folder, reps=100, readme=readme)
+    assert files.readme_blocks == ["t1"]
+    text = readme.read_text()
+    summary = "\n".join(files.summaries["t1"])
+    assert text == README.replace("| an old table |", summary)
+    assert "| car-random-v0 | exact | FOCUS | 0.905 +- 0.005 (2) | 0.970 +- 0.000 (2) | 1,000 |" in summary
+    # A second run rewrites the block with the same text: the file does not change.
+    write_report(folder, reps=100, readme=readme)
+    assert readme.read_text() == text
+
+
+@pytest.mark.parametrize(
+    ("broken", "problem"),
+    [
+        (README.replace("<!-- /report:t1 -->\n", ""), "line 9: block 'other' begins inside block 't1'"),
+        (README.replace("<!-- report:other -->\n", ""), "line 11: end of block 'other' without its begin marker"),
+        (README + "<!-- report:t1 -->\n<!-- /report:t1 -->\n", "a second block 't1'"),
+        (README.replace("<!-- /report:other -->\n", ""), "line 10: block 'other' has no end marker"),
+    ],
+)
+def test_a_broken_readme_is_refused_before_anything_is_written(tmp_path, broken, problem):
+    folder = tmp_path / "t1"
+    write_table1(folder)
+    readme = tmp_path / "README.md"
+    readme.write_text(broken)
+    with pytest.raises(ValueError, match=problem) as info:
+        write_report(folder, reps=100, readme=readme)
+    assert str(readme) in str(info.value)
+    assert readme.read_text() == broken
+    assert not (folder / "report").exists()
+
+
+def test_report_command_updates_the_readme_and_names_missing_blocks(tmp_path, capsys):
+    from focus_rs.cli import main
+
+    results = tmp_path / "results"
+    write_table1(results / "t1")
+    write_table1(results / "t9")
+    readme = tmp_path / "README.md"
+    readme.write_text(README)
+    assert main(["experiment", "report", str(results), "--readme", str(readme), "--reps", "100"]) == 0
+    captured = capsys.readouterr()
+    assert f"updated {readme}: t1" in captured.out
+    assert f"{readme} has no block for t9" in captured.err
+    assert "| an old table |" not in readme.read_text()
+    readme.write_text("<!-- report:t1 -->\n")
+    assert main(["experiment", "report", str(results), "--readme", str(readme), "--reps", "100"]) == 2
+    assert "block 't1' has no end marker" in capsys.readouterr().err
+
+
+def test_the_policy_summary_is_datasets_by_methods(tmp_path):
+    folder = tmp_path / "p"
+    for seed in range(3):
+        for method, base in (("focus", 50.0), ("mopo", 40.0)):
+            result = policy_result("car-random-v0", method, seed, [base + seed])
+            write_result(result, folder / f"{result['cell']}.json")
+    files = write_report(folder, reps=100)
+    summary = files.summaries["p"]
+    assert summary[0] == "| dataset | FOCUS | MOPO |"
+    assert summary[2].startswith("| car-random-v0 | ") and summary[2].count(" (3; ") == 2
+    assert "6 result files" in summary[-1]
+
+
 def test_report_command_on_the_tiny_run(tiny_run, tmp_path, capsys):
     from focus_rs.cli import main
 

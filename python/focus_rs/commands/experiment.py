@@ -66,12 +66,16 @@ class ExperimentReportConfig:
         out: where the tables and figures go (None: <experiment folder>/report).
         reps: bootstrap replications of every interval.
         seed: seed of the bootstrap.
+        readme: a markdown file (README.md) whose blocks between <!-- report:NAME --> and
+            <!-- /report:NAME --> are replaced by experiment NAME's summary table; the rest of
+            the file is kept as it is.
     """
 
     results_dir: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="RESULTS_DIR")]
     out: Annotated[str | None, tyro.conf.arg(metavar="DIR")] = None
     reps: int = 2000
     seed: int = 0
+    readme: Annotated[str | None, tyro.conf.arg(metavar="FILE")] = None
 
     def check(self) -> None:
         """Refuse bad flags, naming them, before any result is read."""
@@ -164,9 +168,15 @@ def report_command(config: ExperimentReportConfig) -> int:
     from focus_rs.experiments import write_report
 
     config.check()
-    files = write_report(config.results_dir, config.out, reps=config.reps, seed=config.seed)
+    files = write_report(config.results_dir, config.out, reps=config.reps, seed=config.seed, readme=config.readme)
     for path in [*files.markdown, *files.csv, *files.figures]:
         print(f"wrote {path}")
+    if config.readme is not None:
+        missing = sorted(set(files.summaries) - set(files.readme_blocks))
+        if files.readme_blocks:
+            print(f"updated {config.readme}: {', '.join(files.readme_blocks)}")
+        if missing:
+            print(f"{config.readme} has no block for {', '.join(missing)} (<!-- report:NAME -->)", file=sys.stderr)
     for flag in files.flags:
         print(f"flagged: {flag}", file=sys.stderr)
     return 0

@@ -35,7 +35,9 @@ __all__ = [
     "iqm_interval",
     "policy_rows",
     "probability_of_improvement",
+    "readme_blocks",
     "threshold_rule_rows",
+    "update_readme",
     "write_report",
 ]
 
@@ -54,6 +56,20 @@ _ORDER = (
 )
 
 
+# How a README summary names each method.
+_LABELS = {
+    "focus": "FOCUS",
+    "mopo": "MOPO",
+    "lncm": "LNCM",
+    "focus-kci": "FOCUS(-KCI)",
+    "focus-condition": "FOCUS(-CONDITION)",
+    "true-mask": "true mask",
+    "true-mask-exact": "true mask (exact)",
+    "true-mask-effective": "true mask (effective)",
+    "mopo-shared": "MOPO (shared network)",
+}
+
+
 @dataclass
 class ReportFiles:
     """What `write_report` wrote.
@@ -63,12 +79,17 @@ class ReportFiles:
         csv: the CSV tables.
         figures: the figure files.
         flags: human-readable warnings (mixed code versions or settings).
+        summaries: experiment name -> its summary table (markdown lines): what a README block
+            of that experiment shows (`update_readme`).
+        readme_blocks: the experiments whose README block was rewritten (``readme=``).
     """
 
     markdown: list[Path] = field(default_factory=list)
     csv: list[Path] = field(default_factory=list)
     figures: list[Path] = field(default_factory=list)
     flags: list[str] = field(default_factory=list)
+    summaries: dict[str, list[str]] = field(default_factory=dict)
+    readme_blocks: list[str] = field(default_factory=list)
 
 
 def _stratified_interval(strata: list[np.ndarray], statistic: Any, reps: int, seed: int) -> tuple[float, float, float]:
@@ -208,7 +229,11 @@ def _experiments(results_dir: Path) -> dict[str, Path]:
 
 
 def write_report(
-    results_dir: str | Path, out: str | Path | None = None, reps: int = 2000, seed: int = 0
+    results_dir: str | Path,
+    out: str | Path | None = None,
+    reps: int = 2000,
+    seed: int = 0,
+    readme: str | Path | None = None,
 ) -> ReportFiles:
     """Tables and figures for the experiment(s) in ``results_dir``.
 
@@ -218,10 +243,18 @@ def write_report(
             ``<out>/<experiment>``).
         reps: bootstrap replications of every interval.
         seed: seed of the bootstrap.
+        readme: a markdown file whose blocks ``<!-- report:NAME -->`` ... ``<!-- /report:NAME -->``
+            get experiment NAME's summary table (`update_readme`); its markers are checked
+            before any result is read.
     """
     results_dir = Path(results_dir)
     if not results_dir.is_dir():
         raise FileNotFoundError(f"results folder {results_dir} not found")
+    if readme is not None:
+        try:
+            readme_blocks(Path(readme).read_text())
+        except ValueError as exc:
+            raise ValueError(f"{readme}: {exc}") from None
     if isinstance(reps, bool) or not isinstance(reps, int) or reps < 10:
         raise ValueError(f"reps must be an int >= 10, got {reps!r}")
     experiments = _experiments(results_dir)
@@ -239,7 +272,69 @@ def write_report(
             _policy_report(name, policy, folder, target, reps, seed, files)
         if "structure" in kinds:
             _structure_report(name, [r for r in results if r.get("kind") == "structure"], folder, target, files)
+    if readme is not None:
+        files.readme_blocks = update_readme(readme, files.summaries)
     return files
+
+
+_BEGIN = re.compile(r"^<!-- report:([A-Za-z0-9_.-]+) -->$")
+_END = re.compile(r"^<!-- /report:([A-Za-z0-9_.-]+) -->$")
+
+
+def readme_blocks(text: str) -> dict[str, tuple[int, int]]:
+    """The report blocks of a markdown text: name -> (line of its begin marker, line of its end
+    marker), 0-based. ValueError (naming the line) for a marker without its partner, a nested or
+    repeated block."""
+    blocks: dict[str, tuple[int, int]] = {}
+    open_name, open_line = None, -1
+    for i, line in enumerate(text.splitlines()):
+        begin, end = _BEGIN.match(line.strip()), _END.match(line.strip())
+        if begin:
+            if open_name is not None:
+                raise ValueError(f"line {i + 1}: block {begin[1]!r} begins inside block {open_name!r}")
+            if begin[1] in blocks:
+                raise ValueError(f"line {i + 1}: a second block {begin[1]!r}")
+            open_name, open_line = begin[1], i
+        elif end:
+            if end[1] != open_name:
+                raise ValueError(f"line {i + 1}: end of block {end[1]!r} without its begin marker")
+            blocks[end[1]] = (open_line, i)
+            open_name = None
+    if open_name is not None:
+        raise ValueError(f"line {open_line + 1}: block {open_name!r} has no end marker <!-- /report:{open_name} -->")
+    return blocks
+
+
+def update_readme(path: str | Path, summaries: dict[str, list[str]]) -> list[str]:
+    """Replace the lines inside each ``<!-- report:NAME -->`` block of ``path`` by ``summaries[NAME]``
+    (the text outside the blocks is kept byte for byte; the file is replaced atomically, so a
+    failure leaves it as it was). Returns the names rewritten; blocks without a summary stay."""
+    path = Path(path)
+    text = path.read_text()
+    try:
+        blocks = readme_blocks(text)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    lines = text.splitlines(keepends=True)
+    done = []
+    for name, (begin, end) in sorted(blocks.items(), key=lambda kv: -kv[1][0]):
+        if name not in summaries:
+            continue
+        lines[begin + 1 : end] = [line + "\n" for line in summaries[name]]
+        done.append(name)
+    if done:
+        import os
+        import tempfile
+
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w") as handle:
+                handle.write("".join(lines))
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    return sorted(done)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -423,6 +518,38 @@ def _policy_report(
     files.markdown.append(md)
     files.csv.append(csv_path)
     files.figures += figures
+    files.summaries[name] = _policy_summary(rows, len(results))
+
+
+def _policy_summary(rows: list[dict[str, Any]], n_results: int) -> list[str]:
+    """The README table of a policy experiment: datasets x methods, raw return mean +- std over
+    seeds, then the seed count and the normalised IQM with its interval; a dagger on flagged cells."""
+    methods = _order({r["method"] for r in rows})
+    by_cell = {(r["dataset"], r["method"]): r for r in rows}
+    lines = [
+        "| dataset | " + " | ".join(_LABELS.get(m, m) for m in methods) + " |",
+        "| --- | " + " | ".join("---" for _ in methods) + " |",
+    ]
+    for dataset in sorted({r["dataset"] for r in rows}):
+        cells = []
+        for method in methods:
+            row = by_cell.get((dataset, method))
+            if row is None:
+                cells.append("")
+                continue
+            iqm = _interval(row["iqm"], row["iqm_low"], row["iqm_high"])
+            dagger = " †" if row["flags"] else ""
+            cells.append(f"{_fmt(row['return_mean'], row['return_std'])} ({row['n']}; {iqm}){dagger}")
+        lines.append(f"| {dataset} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        (
+            f"{n_results} result files. Raw return mean +- std over seeds (seeds; IQM of the normalised score "
+            "with its 95% stratified bootstrap interval); † = flagged by the report (mixed code versions or "
+            "settings, or code that differs from this checkout's)."
+        ),
+    ]
+    return lines
 
 
 def _write_csv(path: Path, columns: list[str], rows: list[dict[str, Any]]) -> None:
@@ -572,7 +699,8 @@ def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, ta
                         means.append(np.nan)
                         stds.append(np.nan)
                         continue
-                    flags.update(_flags(group, folder))
+                    group_flags = _flags(group, folder)
+                    flags.update(group_flags)
                     means.append(float(acc.mean()))
                     stds.append(float(acc.std()))
                     cells.append(f"{acc.mean():.3f} +- {acc.std():.3f} ({acc.size})")
@@ -592,6 +720,7 @@ def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, ta
                             "same_mask_all_seeds": same,
                             "mean_edges": float(np.mean([r["mask_edges"] for r in group])),
                             "mean_seconds": float(np.mean([r["seconds"] for r in group])),
+                            "flags": "; ".join(group_flags),
                         }
                     )
                 variance = "" if np.isnan(stds[-1]) else f"{stds[-1] ** 2:.4f}"
@@ -615,6 +744,7 @@ def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, ta
             plt.close(fig)
             figures.append(path)
             lines.append("")
+    files.summaries[name] = _structure_summary(csv_rows, len(results))
     rule_lines, rule_rows = threshold_rule_rows(results)
     lines += rule_lines
     lines.append("Figures: " + ", ".join(f"`{p.name}`" for p in figures))
@@ -635,6 +765,7 @@ def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, ta
             "same_mask_all_seeds",
             "mean_edges",
             "mean_seconds",
+            "flags",
         ],
         csv_rows,
     )
@@ -749,3 +880,42 @@ def threshold_rule_rows(results: list[dict[str, Any]]) -> tuple[list[str], list[
 
 def _order_key(method: str) -> int:
     return _ORDER.index(method) if method in _ORDER else len(_ORDER)
+
+
+def _structure_summary(rows: list[dict[str, Any]], n_results: int) -> list[str]:
+    """The README table of a structure experiment: (dataset, mask kind, method) x n, accuracy mean
+    +- std over seeds, and the smallest n where every seed gives the same mask at accuracy >= 0.95."""
+    sizes = sorted({int(r["n"]) for r in rows})
+    lines = [
+        "| dataset | mask | method | " + " | ".join(f"n = {n:,}" for n in sizes) + " | efficient at |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in sizes) + " | --- |",
+    ]
+    groups: dict[tuple[str, str, str], dict[int, dict[str, Any]]] = defaultdict(dict)
+    for r in rows:
+        groups[(r["dataset"], r["truth"], r["method"])][int(r["n"])] = r
+    ordered = sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], _order_key(kv[0][2])))
+    for (dataset, truth, method), by_n in ordered:
+        cells = []
+        efficient = None
+        for n in sizes:
+            if n not in by_n:
+                cells.append("")
+                continue
+            r = by_n[n]
+            dagger = " †" if r["flags"] else ""
+            cells.append(f"{r['accuracy_mean']:.3f} +- {r['accuracy_std']:.3f} ({r['seeds']}){dagger}")
+            # One mask in every seed means one accuracy, so its mean is its minimum.
+            if efficient is None and r["same_mask_all_seeds"] and r["accuracy_mean"] >= 0.95:
+                efficient = n
+        label = _LABELS.get(method, method)
+        at = "no n" if efficient is None else f"{efficient:,}"
+        lines.append(f"| {dataset} | {truth} | {label} | " + " | ".join(cells) + f" | {at} |")
+    lines += [
+        "",
+        (
+            f"{n_results} result files. Accuracy (share of mask cells equal to the true mask) mean +- std over "
+            "seeds (seeds); efficient at = the smallest n with the same mask in every seed and accuracy >= 0.95; "
+            "† = flagged by the report (mixed code versions or settings, or code that differs from this checkout's)."
+        ),
+    ]
+    return lines

@@ -7,7 +7,9 @@ bootstrap interval, the probability of improvement of each method over MOPO with
 `bootstrap`), the masks' accuracy; figures: learning curves per dataset (every method, 95%
 bootstrap band of the mean per evaluation), the generalisation curve over mixed-X datasets
 (return and world-model error against X). Structure experiments: Table 1 (accuracy against n,
-variance, efficiency) and its figure.
+variance, efficiency) and its figure, and every threshold rule reapplied to the stored p-values.
+Each experiment also gets a summary table, which `update_readme` writes into a markdown file's
+``<!-- report:NAME -->`` block.
 
 Cells of one row whose results were made by other settings or other code are flagged, and so are
 results whose code differs from the running checkout's.
@@ -19,7 +21,9 @@ import csv
 import io
 import json
 import math
+import os
 import re
+import tempfile
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -323,9 +327,6 @@ def update_readme(path: str | Path, summaries: dict[str, list[str]]) -> list[str
         lines[begin + 1 : end] = [line + "\n" for line in summaries[name]]
         done.append(name)
     if done:
-        import os
-        import tempfile
-
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "w") as handle:

@@ -76,6 +76,11 @@ def with_(**changes) -> dict:
         (with_(model_error_rows=0), "model_error_rows", "positive"),
         (with_(datasets=[{"id": "focus_rs/car-random-v0", "sizes": [100]}]), "datasets[0].sizes", "structure"),
         (
+            with_(model_error_datasets=[{"id": "focus_rs/car-random-v0", "sizes": [100]}]),
+            "model_error_datasets[0].sizes",
+            "structure experiments' datasets only",
+        ),
+        (
             with_(kind="structure", methods=["focus"], datasets=[{"id": "focus_rs/car-random-v0", "sizes": [5]}]),
             "datasets[0].sizes[0]",
             ">= 10",

@@ -17,11 +17,14 @@ other runs the criterion puts below it (0: it ranks the collapsed run under ever
 
 Within runs, where ``metrics.csv`` has the criterion for every epoch: the Spearman correlation
 over epochs with the epoch's real score, and the real score of the epoch the criterion would
-pick (its maximum) against the final epoch's.
+pick (its maximum) against the final epoch's. ``--within-only`` gives just that, read from each
+run's ``metrics.csv`` (no run is loaded, nothing recomputed; runs without a ``metrics.csv`` are
+named on stderr and left out).
 
 Usage:
     python scripts/diagnostics/selection_agreement.py results/table2 results/remedy-data-median \\
         --json selection.json
+    python scripts/diagnostics/selection_agreement.py results/table2 --within-only --runs RUNS
 """
 
 from __future__ import annotations
@@ -131,6 +134,7 @@ def within_run(rows: list[dict[str, str]]) -> dict[str, Any] | None:
         "picked_epoch_normalized": real[picked],
         "final_normalized": real[-1],
         "best_normalized": max(real),
+        "best_epoch": int(np.argmax(real)) + 1,
     }
 
 
@@ -183,6 +187,26 @@ def analyse(results: list[dict[str, Any]], runs_root: Path | None, collapsed: fl
     return {"collapsed_below": collapsed, "per_dataset": per_dataset, "runs": runs}
 
 
+def analyse_within(results: list[dict[str, Any]], runs_root: Path | None) -> dict[str, Any]:
+    """The within-run part of `analyse` alone, from each run's metrics.csv."""
+    runs = []
+    for result in results:
+        run_dir = run_directory(result, runs_root)
+        if not (run_dir / "metrics.csv").is_file():
+            print(f"skipped {result['cell']}: {run_dir} has no metrics.csv", file=sys.stderr)
+            continue
+        runs.append(
+            {
+                "experiment": result.get("experiment", run_dir.parent.name),
+                "cell": result["cell"],
+                "dataset": result["dataset"],
+                "final_normalized": float(result["final"]["normalized_mean"]),
+                "within_run": within_run(metrics_rows(run_dir)),
+            }
+        )
+    return {"runs": runs}
+
+
 def _fmt_agree(a: dict[str, Any]) -> str:
     if a["rho"] is None:
         return "-"
@@ -192,12 +216,14 @@ def _fmt_agree(a: dict[str, Any]) -> str:
 
 
 def markdown(report: dict[str, Any]) -> str:
-    lines = [
-        "| dataset | runs | model return | penalised, as run | penalised, lambda / data median | "
-        f"collapsed runs (< {report['collapsed_below']:g}): good runs ranked below, by criterion |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
-    for name, d in report["per_dataset"].items():
+    lines = []
+    if "per_dataset" in report:
+        lines += [
+            "| dataset | runs | model return | penalised, as run | penalised, lambda / data median | "
+            f"collapsed runs (< {report['collapsed_below']:g}): good runs ranked below, by criterion |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+    for name, d in report.get("per_dataset", {}).items():
         collapsed = d["model_return"]["collapsed"]
         flags = "; ".join(
             f"{cell}: " + " / ".join(str(d[c]["collapsed"][cell]) for c in CRITERIA) for cell in collapsed
@@ -210,8 +236,8 @@ def markdown(report: dict[str, Any]) -> str:
     within = [r for r in report["runs"] if r["within_run"] is not None]
     if within:
         lines += [
-            "",
-            "| run | final | epoch the criterion picks (its score) | best epoch's score | Spearman over epochs |",
+            *([""] if lines else []),
+            "| run | final | epoch the criterion picks (its score) | best epoch's score (epoch) | Spearman over epochs |",
             "| --- | --- | --- | --- | --- |",
         ]
         for r in within:
@@ -219,7 +245,7 @@ def markdown(report: dict[str, Any]) -> str:
             rho = "-" if w["spearman"] is None else f"{w['spearman']:.2f}"
             lines.append(
                 f"| {r['experiment']}/{r['cell']} | {w['final_normalized']:.1f} | {w['picked_epoch']} "
-                f"({w['picked_epoch_normalized']:.1f}) | {w['best_normalized']:.1f} | {rho} |"
+                f"({w['picked_epoch_normalized']:.1f}) | {w['best_normalized']:.1f} ({w['best_epoch']}) | {rho} |"
             )
     unmatched = [f"{r['experiment']}/{r['cell']}" for r in report["runs"] if r.get("reproduces_metrics") is False]
     if unmatched:
@@ -233,11 +259,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", default=None, help="root of the run directories (default: each file's run_dir)")
     parser.add_argument("--collapsed", type=float, default=90.0, help="a final score below this is a collapse")
     parser.add_argument("--json", default=None, help="also write the full report here")
+    parser.add_argument(
+        "--within-only", action="store_true", help="only the within-run part, from each run's metrics.csv"
+    )
     args = parser.parse_args(argv)
+    runs_root = None if args.runs is None else Path(args.runs)
     try:
         results = result_files([Path(p) for p in args.results])
-        with pinned_torch_threads(1):
-            report = analyse(results, None if args.runs is None else Path(args.runs), args.collapsed)
+        if args.within_only:
+            report = analyse_within(results, runs_root)
+        else:
+            with pinned_torch_threads(1):
+                report = analyse(results, runs_root, args.collapsed)
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -60,6 +60,8 @@ _ORDER = (
 )
 
 
+# What the dagger on a summary table's cell means.
+_DAGGER_NOTE = "† = flagged by the report (mixed code versions or settings, or code that differs from this checkout's)."
 # How a README summary names each method.
 _LABELS = {
     "focus": "FOCUS",
@@ -175,8 +177,13 @@ def _mean_band(curves: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np
     return mean, low, high
 
 
+def _order_key(method: str) -> tuple[int, str]:
+    """Table order of a method: the paper's methods first, then the reference rows, then the rest by name."""
+    return (_ORDER.index(method) if method in _ORDER else len(_ORDER), method)
+
+
 def _order(methods: Any) -> list[str]:
-    return sorted(methods, key=lambda m: (_ORDER.index(m) if m in _ORDER else len(_ORDER), m))
+    return sorted(methods, key=_order_key)
 
 
 def _fmt(mean: float, std: float | None = None, digits: int = 1) -> str:
@@ -255,10 +262,7 @@ def write_report(
     if not results_dir.is_dir():
         raise FileNotFoundError(f"results folder {results_dir} not found")
     if readme is not None:
-        try:
-            readme_blocks(Path(readme).read_text())
-        except ValueError as exc:
-            raise ValueError(f"{readme}: {exc}") from None
+        _read_readme(Path(readme))
     if isinstance(reps, bool) or not isinstance(reps, int) or reps < 10:
         raise ValueError(f"reps must be an int >= 10, got {reps!r}")
     experiments = _experiments(results_dir)
@@ -309,16 +313,21 @@ def readme_blocks(text: str) -> dict[str, tuple[int, int]]:
     return blocks
 
 
+def _read_readme(path: Path) -> tuple[str, dict[str, tuple[int, int]]]:
+    """A markdown file's text and its report blocks; a malformed block is a ValueError naming the file."""
+    text = path.read_text()
+    try:
+        return text, readme_blocks(text)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
 def update_readme(path: str | Path, summaries: dict[str, list[str]]) -> list[str]:
     """Replace the lines inside each ``<!-- report:NAME -->`` block of ``path`` by ``summaries[NAME]``
     (the text outside the blocks is kept byte for byte; the file is replaced atomically, so a
     failure leaves it as it was). Returns the names rewritten; blocks without a summary stay."""
     path = Path(path)
-    text = path.read_text()
-    try:
-        blocks = readme_blocks(text)
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    text, blocks = _read_readme(path)
     lines = text.splitlines(keepends=True)
     done = []
     for name, (begin, end) in sorted(blocks.items(), key=lambda kv: -kv[1][0]):
@@ -546,8 +555,7 @@ def _policy_summary(rows: list[dict[str, Any]], n_results: int) -> list[str]:
         "",
         (
             f"{n_results} result files. Raw return mean +- std over seeds (seeds; IQM of the normalised score "
-            "with its 95% stratified bootstrap interval); † = flagged by the report (mixed code versions or "
-            "settings, or code that differs from this checkout's)."
+            f"with its 95% stratified bootstrap interval); {_DAGGER_NOTE}"
         ),
     ]
     return lines
@@ -706,7 +714,8 @@ def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, ta
                     stds.append(float(acc.std()))
                     cells.append(f"{acc.mean():.3f} +- {acc.std():.3f} ({acc.size})")
                     same = all(r["mask"] == group[0]["mask"] for r in group)
-                    if same and acc.min() >= 0.95:
+                    is_efficient = bool(same and acc.min() >= 0.95)
+                    if is_efficient:
                         efficient.append(n)
                     csv_rows.append(
                         {
@@ -722,6 +731,8 @@ def _structure_report(name: str, results: list[dict[str, Any]], folder: Path, ta
                             "mean_edges": float(np.mean([r["mask_edges"] for r in group])),
                             "mean_seconds": float(np.mean([r["seconds"] for r in group])),
                             "flags": "; ".join(group_flags),
+                            # Read by the summary table, not written to the CSV.
+                            "efficient": is_efficient,
                         }
                     )
                 variance = "" if np.isnan(stds[-1]) else f"{stds[-1] ** 2:.4f}"
@@ -806,6 +817,7 @@ def threshold_rule_rows(results: list[dict[str, Any]]) -> tuple[list[str], list[
     true-mask kind) the accuracy mean +- std over seeds and the mean false and missed edges.
     Results without p-values (LNCM) are left out. Returns the markdown lines and the CSV rows."""
     from focus_rs.envs import true_mask
+    from focus_rs.structure import structure_accuracy
 
     with_p = [r for r in results if r.get("pvalues") is not None and r.get("threshold") is not None]
     if not with_p:
@@ -844,13 +856,13 @@ def threshold_rule_rows(results: list[dict[str, Any]]) -> tuple[list[str], list[
     for (dataset, method, n, kind), group in ordered:
         truth = truths[(group[0]["env_id"], kind)]
         assert truth is not None
+        pvalue_matrices = [np.asarray(r["pvalues"], dtype=float) for r in group]
         stats = []
         for rule in THRESHOLD_RULES:
             acc, false, missed = [], [], []
-            for r in group:
-                pvalues = np.asarray(r["pvalues"], dtype=float)
+            for r, pvalues in zip(group, pvalue_matrices, strict=True):
                 mask = pvalues <= _rule_threshold(rule, pvalues, r)
-                acc.append(float(np.mean(mask == truth)))
+                acc.append(structure_accuracy(mask, truth))
                 false.append(int(np.sum(mask & ~truth)))
                 missed.append(int(np.sum(~mask & truth)))
             stats.append((float(np.mean(acc)), float(np.std(acc)), float(np.mean(false)), float(np.mean(missed))))
@@ -879,10 +891,6 @@ def threshold_rule_rows(results: list[dict[str, Any]]) -> tuple[list[str], list[
     return lines, rows
 
 
-def _order_key(method: str) -> int:
-    return _ORDER.index(method) if method in _ORDER else len(_ORDER)
-
-
 def _structure_summary(rows: list[dict[str, Any]], n_results: int) -> list[str]:
     """The README table of a structure experiment: (dataset, mask kind, method) x n, accuracy mean
     +- std over seeds, and the smallest n where every seed gives the same mask at accuracy >= 0.95."""
@@ -905,8 +913,7 @@ def _structure_summary(rows: list[dict[str, Any]], n_results: int) -> list[str]:
             r = by_n[n]
             dagger = " †" if r["flags"] else ""
             cells.append(f"{r['accuracy_mean']:.3f} +- {r['accuracy_std']:.3f} ({r['seeds']}){dagger}")
-            # One mask in every seed means one accuracy, so its mean is its minimum.
-            if efficient is None and r["same_mask_all_seeds"] and r["accuracy_mean"] >= 0.95:
+            if efficient is None and r["efficient"]:
                 efficient = n
         label = _LABELS.get(method, method)
         at = "no n" if efficient is None else f"{efficient:,}"
@@ -915,8 +922,8 @@ def _structure_summary(rows: list[dict[str, Any]], n_results: int) -> list[str]:
         "",
         (
             f"{n_results} result files. Accuracy (share of mask cells equal to the true mask) mean +- std over "
-            "seeds (seeds); efficient at = the smallest n with the same mask in every seed and accuracy >= 0.95; "
-            "† = flagged by the report (mixed code versions or settings, or code that differs from this checkout's)."
+            f"seeds (seeds); efficient at = the smallest n with the same mask in every seed and accuracy >= 0.95; "
+            f"{_DAGGER_NOTE}"
         ),
     ]
     return lines
